@@ -1,0 +1,96 @@
+"""Energy-term protocol and the summed energy with a per-term breakdown.
+
+A term is a small object holding topology (index tensors) and names of the parameters it
+reads. ``term.energy(x, params)`` is a pure function of positions ``x`` (N, 3) and a
+parameter mapping (tensors, which may carry gradients) returning a 0-d tensor
+(nN um = 1e-15 J in physical scenes). Forces come from autograd.
+
+For the solver's preconditioner a term may also describe itself as *elements*: a local
+energy ``fn(xe, *args)`` of ``k`` nodes (``xe`` is (k, 3)) applied to every row of ``idx``
+(E, k) with per-element arguments. Its Hessian blocks are taken with
+``torch.func.vmap(torch.func.hessian(fn))`` -- still autograd, never written by hand.
+A term whose Hessian has a rank-one part per cell (the volume penalty) reports it via
+``low_rank`` as a sparse gradient and a weight, never assembled dense.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Mapping, Sequence
+
+import torch
+
+__all__ = ["Elements", "LowRank", "EnergyTerm", "Energy"]
+
+
+@dataclass(frozen=True)
+class Elements:
+    """Local energies ``fn(x[idx[e]], *[a[e] for a in args])`` summed over e."""
+
+    idx: torch.Tensor
+    fn: Callable
+    args: tuple
+
+
+@dataclass(frozen=True)
+class LowRank:
+    """Hessian part ``sum_c w_c g_c g_c^T`` with ``g_c`` given in COO as (row c, dof, value)."""
+
+    rows: torch.Tensor
+    dofs: torch.Tensor
+    vals: torch.Tensor
+    weights: torch.Tensor  # (C,)
+    n_rows: int
+
+
+class EnergyTerm:
+    """Base class: subclasses set ``name`` and implement :meth:`energy`."""
+
+    name: str = "term"
+
+    def energy(self, x: torch.Tensor, params: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        raise NotImplementedError
+
+    def elements(self, x, params) -> list[Elements]:
+        return []
+
+    def low_rank(self, x, params) -> list[LowRank]:
+        return []
+
+
+class Energy:
+    """Sum of energy terms. ``Energy(terms)(x, params)`` is the total; :meth:`breakdown` each term.
+
+    Term names must be unique: the breakdown is keyed by them and shows exactly the terms
+    that were built (an effect that is off adds no term).
+    """
+
+    def __init__(self, terms: Sequence[EnergyTerm]):
+        names = [t.name for t in terms]
+        if len(set(names)) != len(names):
+            raise ValueError(f"energy term names must be unique, got {names}")
+        self.terms = tuple(terms)
+
+    def __call__(self, x: torch.Tensor, params: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        total = self.terms[0].energy(x, params)
+        for t in self.terms[1:]:
+            total = total + t.energy(x, params)
+        return total
+
+    def without(self, *names: str) -> "Energy":
+        """The same sum without the named terms (e.g. the physical energy without the regulariser)."""
+        return Energy([t for t in self.terms if t.name not in names])
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(t.name for t in self.terms)
+
+    def breakdown(self, x, params) -> dict[str, float]:
+        """Energy of every term as Python floats, in term order."""
+        with torch.no_grad():
+            return {t.name: float(t.energy(x, params)) for t in self.terms}
+
+    def elements(self, x, params) -> list[Elements]:
+        return [e for t in self.terms for e in t.elements(x, params)]
+
+    def low_rank(self, x, params) -> list[LowRank]:
+        return [lr for t in self.terms for lr in t.low_rank(x, params)]

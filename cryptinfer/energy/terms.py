@@ -1,0 +1,200 @@
+"""The energy terms of the vertex model (DESIGN.md §1.2-1.3).
+
+Every term reads its parameters from the ``params`` mapping at call time:
+
+==================  =============================  =====================================
+term                parameters                     energy
+==================  =============================  =====================================
+SurfaceTension      ``gamma`` (F, 2) tension per   ``sum_t Gamma_t A_t``, Gamma_t = sum of
+                    (face, owner), nN/um = mN/m    the owners' tensions of t's face
+VolumePenalty       ``kappa`` (), ``V0`` (C,),     ``sum_c kappa/2 (V_c - V0_c)^2
+                    ``vol_multiplier`` (C,) opt.   + lambda_c (V_c - V0_c)`` (augmented
+                                                   Lagrangian when lambda is updated)
+LineTension         ``line_tension`` (E,) nN       ``sum_e lambda_e l_e`` on junction edges
+MembraneRegulariser ``X_ref`` (N, 3), ``reg_mu``,  2D compressible neo-Hookean membrane per
+                    ``reg_lam`` () nN/um           triangle, reference metric from X_ref
+==================  =============================  =====================================
+
+Owners absent from a face (``face_cells == -1``) contribute nothing whatever their entry in
+``gamma``. Energies are in nN um; x in um.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ..geometry import cell_volumes, edge_lengths, triangle_areas, triangle_cross, triangle_vectors, volume_gradient_coo
+from .base import Elements, EnergyTerm, LowRank
+from .topology import Topology
+
+__all__ = ["SurfaceTension", "VolumePenalty", "LineTension", "MembraneRegulariser",
+           "triangle_tensions", "membrane_psi"]
+
+
+def triangle_tensions(gamma: torch.Tensor, topo: Topology) -> torch.Tensor:
+    """(T,) summed tension ``Gamma_t`` of every triangle from per-(face, owner) ``gamma`` (F, 2)."""
+    g = gamma[topo.tri_face]
+    return torch.where(topo.tri_cells >= 0, g, torch.zeros_like(g)).sum(-1)
+
+
+def _area_local(xe, G):
+    x0, x1, x2 = xe.unbind(0)
+    return G * 0.5 * torch.linalg.vector_norm(torch.linalg.cross(x1 - x0, x2 - x0, dim=-1))
+
+
+class SurfaceTension(EnergyTerm):
+    """Surface tension times area over all triangles (DESIGN.md §1.2, eq. (2) of the note)."""
+
+    name = "surface_tension"
+
+    def __init__(self, topo: Topology):
+        self.topo = topo
+
+    def energy(self, x, params):
+        return (triangle_tensions(params["gamma"], self.topo) * triangle_areas(x, self.topo.tri)).sum()
+
+    def elements(self, x, params):
+        return [Elements(self.topo.tri, _area_local, (triangle_tensions(params["gamma"], self.topo),))]
+
+
+def _tetvol_local(xe, w, o):
+    # w (2,) weights per owner, o (2, 3) per-owner origins (the owners' centroids)
+    out = 0.0
+    for k in range(2):
+        y0, y1, y2 = (xe - o[k]).unbind(0)
+        out = out + w[k] * (y0 * torch.linalg.cross(y1, y2, dim=-1)).sum() / 6.0
+    return out
+
+
+class VolumePenalty(EnergyTerm):
+    """Cell-volume penalty ``kappa/2 (V - V0)^2``, plus ``lambda (V - V0)`` when a
+    multiplier is given (augmented Lagrangian; the outer loop updates
+    ``lambda <- lambda + kappa (V - V0)``). ``kappa`` in nN/um^5, ``lambda`` in nN/um^2 (a pressure).
+    """
+
+    name = "volume"
+
+    def __init__(self, topo: Topology):
+        self.topo = topo
+
+    def volumes(self, x):
+        t = self.topo
+        return cell_volumes(x, t.tri, t.tri_cells, t.tri_sign, t.n_cells)
+
+    def _pressure_like(self, x, params):
+        dV = self.volumes(x) - params["V0"]
+        lam = params.get("vol_multiplier")
+        return dV, params["kappa"] * dV + (0.0 if lam is None else lam)
+
+    def energy(self, x, params):
+        dV = self.volumes(x) - params["V0"]
+        e = 0.5 * (params["kappa"] * dV * dV).sum()
+        lam = params.get("vol_multiplier")
+        if lam is not None:
+            e = e + (lam * dV).sum()
+        return e
+
+    def elements(self, x, params):
+        t = self.topo
+        with torch.no_grad():
+            _, p = self._pressure_like(x, params)
+            C = t.n_cells
+            cent = torch.zeros(C + 1, 3, dtype=x.dtype, device=x.device)
+            cnt = torch.zeros(C + 1, dtype=x.dtype, device=x.device)
+            cells = torch.where(t.tri_cells < 0, C, t.tri_cells)
+            xt = x[t.tri].mean(1)
+            for k in range(2):
+                cent.index_add_(0, cells[:, k], xt)
+                cnt.index_add_(0, cells[:, k], torch.ones_like(xt[:, 0]))
+            cent = cent / cnt.clamp_min(1)[:, None]
+            pp = torch.cat([p, p.new_zeros(1)])
+            w = pp[cells] * t.tri_sign.to(x.dtype)
+            o = cent[cells]
+        return [Elements(t.tri, _tetvol_local, (w, o))]
+
+    def low_rank(self, x, params):
+        t = self.topo
+        with torch.no_grad():
+            rows, dofs, vals = volume_gradient_coo(x, t.tri, t.tri_cells, t.tri_sign)
+            kappa = torch.as_tensor(params["kappa"], dtype=x.dtype, device=x.device)
+            w = kappa.expand(t.n_cells) if kappa.ndim == 0 else kappa
+        return [LowRank(rows, dofs, vals, w, t.n_cells)]
+
+
+def _length_local(xe, lam):
+    x0, x1 = xe.unbind(0)
+    return lam * torch.linalg.vector_norm(x1 - x0)
+
+
+class LineTension(EnergyTerm):
+    """Line tension on apical/basal junction edges: ``sum_e lambda_e l_e`` (nN)."""
+
+    name = "line_tension"
+
+    def __init__(self, topo: Topology):
+        self.topo = topo
+
+    def energy(self, x, params):
+        return (params["line_tension"] * edge_lengths(x, self.topo.edges)).sum()
+
+    def elements(self, x, params):
+        return [Elements(self.topo.edges, _length_local, (params["line_tension"],))]
+
+
+def membrane_psi(d1, d2, D1, D2, mu, lam):
+    """Areal strain energy of a 2D compressible neo-Hookean membrane triangle.
+
+    ``d1, d2`` (..., 3) current and ``D1, D2`` reference edge vectors from node 0. With
+    ``G = D^T D``, ``g = d^T d``: ``tr C = tr(G^-1 g)``, ``J = sqrt(det g / det G)``,
+    ``psi = mu/2 (tr C - 2) - mu ln J + lam/2 (ln J)^2``. Returns ``(A_ref * psi, A_ref)``;
+    ``psi = 0`` and ``d psi = 0`` at ``d = D``.
+    """
+    G11, G12, G22 = (D1 * D1).sum(-1), (D1 * D2).sum(-1), (D2 * D2).sum(-1)
+    g11, g12, g22 = (d1 * d1).sum(-1), (d1 * d2).sum(-1), (d2 * d2).sum(-1)
+    detG = G11 * G22 - G12 * G12
+    trC = (G22 * g11 - 2.0 * G12 * g12 + G11 * g22) / detG
+    lnJ = 0.5 * torch.log((g11 * g22 - g12 * g12) / detG)
+    A_ref = 0.5 * torch.sqrt(detG)
+    return A_ref * (0.5 * mu * (trC - 2.0) - mu * lnJ + 0.5 * lam * lnJ * lnJ), A_ref
+
+
+def _membrane_local(xe, Xe, mu, lam):
+    x0, x1, x2 = xe.unbind(0)
+    X0, X1, X2 = Xe.unbind(0)
+    e, _ = membrane_psi(x1 - x0, x2 - x0, X1 - X0, X2 - X0, mu, lam)
+    return e
+
+
+class MembraneRegulariser(EnergyTerm):
+    """Fictitious surface hyperelastic energy controlling the mesh (DESIGN.md §1.3).
+
+    The reference is ``params["X_ref"]``, the previous converged configuration; the energy
+    and its gradient vanish at ``x = X_ref``, so a fixed point of the proximal iteration
+    ``x_{k+1} = argmin W + R(.; x_k)`` is an equilibrium of ``W``. A triangle whose normal
+    turns by more than 90 degrees from its reference normal, or degenerates, gives ``+inf``:
+    line searches back off instead of inverting the mesh. Moduli ``reg_mu``, ``reg_lam``
+    in nN/um (tension units), small compared with the cell tensions.
+    """
+
+    name = "regulariser"
+
+    def __init__(self, topo: Topology):
+        self.topo = topo
+
+    def energy(self, x, params):
+        tri = self.topo.tri
+        x0, x1, x2 = triangle_vectors(x, tri)
+        X0, X1, X2 = triangle_vectors(params["X_ref"], tri)
+        d1, d2, D1, D2 = x1 - x0, x2 - x0, X1 - X0, X2 - X0
+        e, _ = membrane_psi(d1, d2, D1, D2, params["reg_mu"], params["reg_lam"])
+        ok = (torch.linalg.cross(d1, d2, dim=-1) * torch.linalg.cross(D1, D2, dim=-1)).sum(-1) > 0
+        e = torch.where(ok & torch.isfinite(e), e, torch.full_like(e, math.inf))
+        return e.sum()
+
+    def elements(self, x, params):
+        tri = self.topo.tri
+        Xr = params["X_ref"]
+        mu = torch.as_tensor(params["reg_mu"], dtype=x.dtype, device=x.device).expand(len(tri))
+        lam = torch.as_tensor(params["reg_lam"], dtype=x.dtype, device=x.device).expand(len(tri))
+        return [Elements(tri, _membrane_local, (Xr[tri], mu, lam))]

@@ -1,0 +1,82 @@
+"""Pure geometric functions of node positions (torch, differentiable, any device/dtype).
+
+All functions take positions ``x`` of shape (N, 3) (micrometres in scenes) and integer
+index tensors; nothing is cached. Components are taken with ``unbind`` rather than fancy
+indexing because that keeps autograd graphs small.
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = ["triangle_vectors", "triangle_cross", "triangle_areas", "triangle_normals",
+           "signed_tet_volumes", "cell_volumes", "edge_lengths", "volume_gradient_coo"]
+
+
+def triangle_vectors(x: torch.Tensor, tri: torch.Tensor):
+    """Corner positions ``(x0, x1, x2)``, each (T, 3), of the triangles ``tri`` (T, 3)."""
+    return x[tri[:, 0]], x[tri[:, 1]], x[tri[:, 2]]
+
+
+def triangle_cross(x: torch.Tensor, tri: torch.Tensor) -> torch.Tensor:
+    """(T, 3) ``(x1 - x0) x (x2 - x0)``: twice the area times the unit normal (right-hand winding)."""
+    x0, x1, x2 = triangle_vectors(x, tri)
+    return torch.linalg.cross(x1 - x0, x2 - x0, dim=-1)
+
+
+def triangle_areas(x: torch.Tensor, tri: torch.Tensor) -> torch.Tensor:
+    """(T,) triangle areas (length^2)."""
+    return 0.5 * torch.linalg.vector_norm(triangle_cross(x, tri), dim=-1)
+
+
+def triangle_normals(x: torch.Tensor, tri: torch.Tensor) -> torch.Tensor:
+    """(T, 3) unit normals by the right-hand rule of the winding."""
+    c = triangle_cross(x, tri)
+    return c / torch.linalg.vector_norm(c, dim=-1, keepdim=True)
+
+
+def signed_tet_volumes(x: torch.Tensor, tri: torch.Tensor) -> torch.Tensor:
+    """(T,) signed volume ``x0 . (x1 x x2) / 6`` of the tetrahedron (origin, triangle)."""
+    x0, x1, x2 = triangle_vectors(x, tri)
+    return (x0 * torch.linalg.cross(x1, x2, dim=-1)).sum(-1) / 6.0
+
+
+def cell_volumes(x: torch.Tensor, tri: torch.Tensor, tri_cells: torch.Tensor,
+                 tri_sign: torch.Tensor, n_cells: int) -> torch.Tensor:
+    """(C,) cell volumes by the divergence theorem over each cell's closed boundary.
+
+    ``tri_cells`` (T, 2) are the owning cells (``-1``: none) and ``tri_sign`` (T, 2) the
+    orientation of the triangle relative to each owner's outward normal. The result is
+    independent of the origin for closed cell boundaries (translation invariant).
+    """
+    v = signed_tet_volumes(x, tri)
+    V = torch.zeros(n_cells + 1, dtype=x.dtype, device=x.device)
+    cells = torch.where(tri_cells < 0, n_cells, tri_cells)
+    V = V.index_add(0, cells[:, 0], v * tri_sign[:, 0].to(x.dtype))
+    V = V.index_add(0, cells[:, 1], v * tri_sign[:, 1].to(x.dtype))
+    return V[:n_cells]
+
+
+def edge_lengths(x: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
+    """(E,) lengths of the edges ``edges`` (E, 2)."""
+    return torch.linalg.vector_norm(x[edges[:, 1]] - x[edges[:, 0]], dim=-1)
+
+
+def volume_gradient_coo(x: torch.Tensor, tri: torch.Tensor, tri_cells: torch.Tensor,
+                        tri_sign: torch.Tensor):
+    """Sparse gradient of the cell volumes, ``dV_c / dx_{i,d}``, in COO form.
+
+    Returns ``(cell, dof, value)`` 1D tensors; entries for the same (cell, dof) must be
+    summed. ``dof = 3 * node + d``. Uses ``d(x0 . x1 x x2)/dx0 = x1 x x2`` and cyclic.
+    """
+    x0, x1, x2 = triangle_vectors(x, tri)
+    g = torch.stack([torch.linalg.cross(x1, x2, dim=-1), torch.linalg.cross(x2, x0, dim=-1),
+                     torch.linalg.cross(x0, x1, dim=-1)], dim=1) / 6.0  # (T, 3, 3)
+    dof = (3 * tri[:, :, None] + torch.arange(3, device=x.device)).reshape(len(tri), 9)
+    cells, vals, dofs = [], [], []
+    for k in range(2):
+        ok = tri_cells[:, k] >= 0
+        s = tri_sign[ok, k].to(x.dtype)[:, None]
+        cells.append(tri_cells[ok, k][:, None].expand(-1, 9).reshape(-1))
+        dofs.append(dof[ok].reshape(-1))
+        vals.append((g[ok].reshape(-1, 9) * s).reshape(-1))
+    return torch.cat(cells), torch.cat(dofs), torch.cat(vals)

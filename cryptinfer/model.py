@@ -1,0 +1,127 @@
+"""A vertex model: a monolayer, the energy terms its effects call for, and its constraints.
+
+Only what is asked for is built: ``line_tension=False`` adds no line-tension term, and the
+energy breakdown lists exactly the terms in :attr:`VertexModel.energy`.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .energy import Energy, LineTension, MembraneRegulariser, SurfaceTension, Topology, VolumePenalty
+from .geometry import cell_volumes, edge_lengths, triangle_areas, triangle_normals
+from .mesh import FACE_KIND_NAMES, Monolayer
+from .solver.objective import DofMap
+
+__all__ = ["VertexModel", "mesh_quality"]
+
+
+class VertexModel:
+    """Energy ``W`` of a monolayer (DESIGN.md §1.2) and its constraints.
+
+    Parameters
+    ----------
+    mono : the triangulated monolayer (reference geometry ``mono.X`` in um).
+    line_tension : add the junction line-tension term.
+    volume : "penalty" (``kappa/2 (V - V0)^2``) or "augmented" (augmented Lagrangian: the
+        same term plus ``lambda (V - V0)``, with ``lambda`` updated by :func:`relax`).
+    device, dtype : where the tensors live (float64 default; float32 selectable).
+    """
+
+    def __init__(self, mono: Monolayer, *, line_tension: bool = False, volume: str = "penalty",
+                 device=None, dtype=torch.float64):
+        if volume not in ("penalty", "augmented"):
+            raise ValueError(f"volume must be 'penalty' or 'augmented', got {volume!r}")
+        self.mono, self.device, self.dtype, self.volume_mode = mono, device, dtype, volume
+        self.topo = Topology.from_monolayer(mono, device)
+        terms = [SurfaceTension(self.topo), VolumePenalty(self.topo)]
+        if line_tension:
+            terms.append(LineTension(self.topo))
+        self.energy = Energy(terms)
+        self.regulariser = MembraneRegulariser(self.topo)
+
+    # -- positions and parameters ----------------------------------------------------------
+    def x0(self) -> torch.Tensor:
+        """(N, 3) reference positions as a tensor of the model's dtype/device."""
+        return torch.as_tensor(self.mono.X, dtype=self.dtype, device=self.device)
+
+    def volumes(self, x: torch.Tensor) -> torch.Tensor:
+        """(C,) cell volumes (um^3)."""
+        t = self.topo
+        return cell_volumes(x, t.tri, t.tri_cells, t.tri_sign, t.n_cells)
+
+    def uniform_gamma(self, value: float) -> torch.Tensor:
+        """(F, 2) tensions with every (face, owner) equal to ``value``."""
+        return torch.full((self.mono.n_faces, 2), float(value), dtype=self.dtype, device=self.device)
+
+    def params(self, gamma, kappa: float, V0=None, line_tension=None) -> dict:
+        """Validated parameter mapping for :attr:`energy`.
+
+        gamma : (F, 2) tensions per (face, owner) (nN/um); kappa : volume modulus (nN/um^5);
+        V0 : (C,) target volumes (default: the reference volumes); line_tension : (E,) or
+        scalar (nN), required iff the model has the line-tension term.
+        """
+        F, C = self.mono.n_faces, self.mono.n_cells
+        gamma = torch.as_tensor(gamma, dtype=self.dtype, device=self.device)
+        if gamma.shape != (F, 2):
+            raise ValueError(f"gamma must have shape (n_faces, 2) = ({F}, 2), got {tuple(gamma.shape)}")
+        if not torch.isfinite(gamma).all():
+            raise ValueError("gamma contains NaN or inf")
+        if not np.isfinite(kappa) or kappa <= 0:
+            raise ValueError(f"kappa must be positive and finite, got {kappa!r}")
+        if V0 is None:
+            V0 = self.volumes(self.x0()).detach()
+        V0 = torch.as_tensor(V0, dtype=self.dtype, device=self.device)
+        if V0.shape != (C,) or not torch.isfinite(V0).all() or (V0 <= 0).any():
+            raise ValueError(f"V0 must be ({C},) positive finite volumes, got shape {tuple(V0.shape)}")
+        p = {"gamma": gamma, "kappa": torch.tensor(float(kappa), dtype=self.dtype, device=self.device), "V0": V0}
+        if self.volume_mode == "augmented":
+            p["vol_multiplier"] = torch.zeros(C, dtype=self.dtype, device=self.device)
+        if "line_tension" in self.energy.names:
+            if line_tension is None:
+                raise ValueError("the model has line tension on: give line_tension (scalar or (E,))")
+            lt = torch.as_tensor(line_tension, dtype=self.dtype, device=self.device)
+            p["line_tension"] = lt.expand(len(self.mono.edges)).clone() if lt.ndim == 0 else lt
+            if p["line_tension"].shape != (len(self.mono.edges),):
+                raise ValueError(f"line_tension must be scalar or ({len(self.mono.edges)},)")
+        elif line_tension is not None:
+            raise ValueError("line_tension given but the model was built without the line-tension term")
+        return p
+
+    # -- constraints -----------------------------------------------------------------------
+    def free_dofs(self) -> DofMap:
+        """Every DOF free (a cell in suspension)."""
+        return DofMap.from_masks(self.mono.n_nodes, device=self.device)
+
+    def rigid_substrate_dofs(self, fix_boundary: bool = True) -> DofMap:
+        """Basal nodes held at z = 0 (sliding in x, y); outer lateral boundary nodes fixed."""
+        fixed = self.mono.boundary if fix_boundary else None
+        return DofMap.from_masks(self.mono.n_nodes, fixed=fixed, pinned_z=self.mono.basal, device=self.device)
+
+
+def mesh_quality(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor, area_tol: float = 1e-3,
+                 edge_tol: float = 1e-2) -> dict:
+    """Degeneracy report of the triangulation at ``x`` relative to ``x_init``.
+
+    Returns min triangle area ratio and min edge length ratio (current / initial), the
+    number of triangles whose normal reversed against ``x_init``, and the cells and faces
+    that own a triangle with area ratio below ``area_tol`` or an edge with length ratio below
+    ``edge_tol`` (collapsed).
+    """
+    tri = torch.as_tensor(mono.tri, device=x.device)
+    with torch.no_grad():
+        ar = (triangle_areas(x, tri) / triangle_areas(x_init, tri)).cpu().numpy()
+        e = torch.cat([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
+        er = (edge_lengths(x, e) / edge_lengths(x_init, e)).cpu().numpy().reshape(3, -1).min(0)
+        flip = ((triangle_normals(x, tri) * triangle_normals(x_init, tri)).sum(-1) <= 0).cpu().numpy()
+    ar = np.where(np.isfinite(ar), ar, 0.0)
+    er = np.where(np.isfinite(er), er, 0.0)
+    bad = (ar < area_tol) | (er < edge_tol)
+    faces = np.unique(mono.tri_face[bad])
+    cells = np.unique(mono.face_cells[faces].ravel())
+    cells = cells[cells >= 0]
+    return {
+        "min_area_ratio": float(ar.min()), "min_edge_ratio": float(er.min()), "n_flipped": int(flip.sum()),
+        "collapsed": bool(bad.any()), "collapsed_faces": faces.tolist(), "collapsed_cells": cells.tolist(),
+        "collapsed_face_kinds": sorted({FACE_KIND_NAMES[k] for k in mono.face_kind[faces]}),
+    }

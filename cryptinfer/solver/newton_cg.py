@@ -1,0 +1,154 @@
+"""Preconditioned truncated Newton-CG with a negative-curvature exit and a line search.
+
+Algorithm (Nocedal & Wright, *Numerical Optimization*, 2nd ed., Alg. 7.1 with a
+preconditioner):
+
+1. At ``z_k`` build the preconditioner ``M`` (see :mod:`.precond`) and prepare HVPs.
+2. Preconditioned CG on ``H p = -g`` to the relative residual
+   ``eta_k = min(0.5, sqrt(||g_k|| / ||g_0||))`` (Eisenstat-Walker forcing), at most
+   ``max_cg`` products. If a direction of non-positive curvature ``d^T H d <= 0`` appears,
+   CG stops: on its first iteration the step is the preconditioned steepest-descent
+   direction ``-M g``, afterwards the last iterate.
+3. The step is capped so no node moves more than ``max_step`` (a length), then an
+   Armijo backtracking line search; non-finite energies (inverted mesh, ``+inf`` from a
+   barrier) are rejected like any failed trial. Close to round-off, where the energy can
+   no longer decrease measurably, a trial whose gradient norm drops is accepted.
+
+Stopping (documented criterion, the same for every method in the benchmarks):
+``max_i |g_i| <= gtol`` over the free DOFs, ``gtol`` an absolute force in the energy's
+units (the callers make it relative to the force scale ``gamma_ref * width``).
+A run that stops for any other reason has ``success=False`` and says why.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import torch
+from scipy.optimize import OptimizeResult
+
+from .objective import Objective
+
+__all__ = ["NewtonOptions", "newton_cg", "pcg"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class NewtonOptions:
+    """Options of :func:`newton_cg`.
+
+    max_iter : Newton steps.  max_cg : HVPs per Newton step.
+    precond : "lu" | "jacobi" | "none".  hvp_mode : "reverse" | "forward".
+    max_step : largest node displacement of one step (length; None: no cap).
+    c1 : Armijo constant.  max_backtrack : halvings before the line search gives up.
+    """
+
+    max_iter: int = 200
+    max_cg: int = 200
+    precond: str = "lu"
+    hvp_mode: str = "reverse"
+    max_step: float | None = None
+    c1: float = 1e-4
+    max_backtrack: int = 40
+
+
+def pcg(hvp, b, M, rtol: float, maxiter: int):
+    """Preconditioned CG for ``H p = b`` with a negative-curvature exit.
+
+    Returns ``(p, iterations, status)`` with status "converged", "maxiter" or
+    "negative_curvature" (then ``p`` is the last iterate, or ``None`` on the first iteration).
+    """
+    p = torch.zeros_like(b)
+    r = b.clone()
+    y = M(r)
+    d = y.clone()
+    ry = torch.dot(r, y)
+    bnorm = torch.linalg.vector_norm(b)
+    for i in range(maxiter):
+        Hd = hvp(d)
+        dHd = torch.dot(d, Hd)
+        if not torch.isfinite(dHd) or dHd <= 0:
+            return (None if i == 0 else p), i + 1, "negative_curvature"
+        alpha = ry / dHd
+        p = p + alpha * d
+        r = r - alpha * Hd
+        if torch.linalg.vector_norm(r) <= rtol * bnorm:
+            return p, i + 1, "converged"
+        y = M(r)
+        ry_new = torch.dot(r, y)
+        d = y + (ry_new / ry) * d
+        ry = ry_new
+    return p, maxiter, "maxiter"
+
+
+def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOptions = NewtonOptions(),
+              precond_builder=None, callback=None) -> OptimizeResult:
+    """Minimise ``obj`` from ``z0`` (n_free,) until ``max|grad| <= gtol``.
+
+    ``precond_builder(z) -> M`` returns a callable approximating the inverse Hessian (None:
+    identity). ``callback(info: dict)`` is called after every accepted step.
+    Returns an ``OptimizeResult`` with ``x`` (n_free,), ``fun``, ``jac``, ``success``,
+    ``status`` (0 ok, 1 iteration limit, 2 line search failed, 3 non-finite), ``message``,
+    ``nit`` (Newton steps), ``nhvp``, ``ncg`` (CG iterations), ``nfev``, ``ngev``.
+    """
+    z = z0.detach().clone()
+    f, g = obj.f_and_grad(z)
+    eps = torch.finfo(z.dtype).eps
+    if not math.isfinite(f) or not torch.isfinite(g).all():
+        return OptimizeResult(x=z, fun=f, jac=g, success=False, status=3, nit=0, nhvp=obj.nhvp, ncg=0,
+                              nfev=obj.nfev, ngev=obj.ngev, message="energy or gradient not finite at the start point")
+    g0 = float(torch.linalg.vector_norm(g))
+    ncg = 0
+    status, message = 1, f"reached max_iter={options.max_iter} Newton steps"
+    k = 0
+    for k in range(options.max_iter + 1):
+        gmax = float(g.abs().max()) if g.numel() else 0.0
+        if gmax <= gtol:
+            status, message = 0, f"converged: max|grad| = {gmax:.3e} <= gtol = {gtol:.3e}"
+            break
+        if k == options.max_iter:
+            break
+        M = precond_builder(z) if precond_builder is not None else (lambda r: r)
+        obj.set_point(z)
+        gn = float(torch.linalg.vector_norm(g))
+        eta = min(0.5, math.sqrt(gn / max(g0, 1e-300)))
+        p, it, cg_status = pcg(obj.hvp, -g, M, eta, options.max_cg)
+        obj.release()
+        ncg += it
+        if p is None or float(torch.dot(g, p)) >= 0:
+            p = -M(g)
+        if options.max_step is not None:
+            pm = float(p.abs().max())
+            if pm > options.max_step:
+                p = p * (options.max_step / pm)
+        gp = float(torch.dot(g, p))
+        t, accepted = 1.0, False
+        for _ in range(options.max_backtrack):
+            zt = z + t * p
+            ft = obj.f(zt)
+            if math.isfinite(ft) and ft <= f + options.c1 * t * gp:
+                accepted = True
+                break
+            if math.isfinite(ft) and abs(ft - f) <= 100 * eps * max(abs(f), 1e-300):
+                ft2, gt = obj.f_and_grad(zt)
+                if float(gt.abs().max()) < gmax:
+                    accepted = True
+                    break
+            t *= 0.5
+        if not accepted:
+            status, message = 2, (f"line search failed at Newton step {k} (max|grad| = {gmax:.3e}, "
+                                  f"gtol = {gtol:.3e}, CG: {cg_status})")
+            break
+        z = zt
+        f, g = obj.f_and_grad(z)
+        if not math.isfinite(f) or not torch.isfinite(g).all():
+            status, message = 3, f"non-finite energy or gradient after Newton step {k}"
+            break
+        if callback is not None:
+            callback({"nit": k + 1, "fun": f, "gmax": float(g.abs().max()), "step": t, "cg": it,
+                      "cg_status": cg_status})
+        log.debug("newton %d: f=%.10e max|g|=%.3e t=%.3g cg=%d (%s)", k + 1, f, float(g.abs().max()), t, it, cg_status)
+    return OptimizeResult(x=z, fun=f, jac=g, success=status == 0, status=status, message=message,
+                          nit=k, nhvp=obj.nhvp, ncg=ncg, nfev=obj.nfev, ngev=obj.ngev)

@@ -1,0 +1,118 @@
+"""Free degrees of freedom and the objective seen by the solvers.
+
+The solvers work on a flat vector ``z`` of the *free* DOFs only. :class:`DofMap` maps it to
+node positions ``x`` (N, 3): fixed nodes keep all three coordinates of ``x_fixed``, nodes
+on a rigid plane keep their z (they slide in x, y), every other DOF is free.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Mapping
+
+import numpy as np
+import torch
+
+__all__ = ["DofMap", "Objective"]
+
+
+@dataclass(frozen=True)
+class DofMap:
+    """Free-DOF bookkeeping.
+
+    Attributes
+    ----------
+    free : (n_free,) int64 tensor, flat DOF indices ``3 * node + d`` that are free.
+    dof_to_free : (3N,) int64 numpy array, position of a DOF in ``z`` or -1 if constrained.
+    n_nodes : int.
+    """
+
+    free: torch.Tensor
+    dof_to_free: np.ndarray
+    n_nodes: int
+
+    @classmethod
+    def from_masks(cls, n_nodes: int, fixed=None, pinned_z=None, device=None) -> "DofMap":
+        """``fixed`` (N,) bool: all three coordinates held; ``pinned_z`` (N,) bool: z held."""
+        keep = np.ones((n_nodes, 3), dtype=bool)
+        if fixed is not None:
+            keep[np.asarray(fixed, dtype=bool)] = False
+        if pinned_z is not None:
+            keep[np.asarray(pinned_z, dtype=bool), 2] = False
+        flat = np.nonzero(keep.reshape(-1))[0]
+        d2f = -np.ones(3 * n_nodes, dtype=np.int64)
+        d2f[flat] = np.arange(len(flat))
+        return cls(torch.as_tensor(flat, dtype=torch.int64, device=device), d2f, n_nodes)
+
+    @property
+    def n_free(self) -> int:
+        return int(self.free.numel())
+
+    def gather(self, x: torch.Tensor) -> torch.Tensor:
+        """Free DOFs ``z`` (n_free,) of positions ``x`` (N, 3)."""
+        return x.reshape(-1)[self.free]
+
+    def scatter(self, z: torch.Tensor, x_base: torch.Tensor) -> torch.Tensor:
+        """Positions (N, 3): ``x_base`` with the free DOFs replaced by ``z`` (differentiable in z)."""
+        return x_base.reshape(-1).index_put((self.free,), z).reshape(-1, 3)
+
+
+class Objective:
+    """``f(z) = energy(dofs.scatter(z, x_base), params)`` with gradients and HVPs from autograd.
+
+    HVP modes (both exact Hessian-vector products from autograd):
+
+    * ``"reverse"``: the gradient is built once per Newton step with ``create_graph=True``
+      and every product is one backward pass through that graph (double backward).
+    * ``"forward"``: ``torch.func.jvp`` of ``torch.func.grad`` (forward-over-reverse),
+      recomputed per product.
+    """
+
+    def __init__(self, energy: Callable, params: Mapping, dofs: DofMap, x_base: torch.Tensor,
+                 hvp_mode: str = "reverse"):
+        if hvp_mode not in ("reverse", "forward"):
+            raise ValueError(f"hvp_mode must be 'reverse' or 'forward', got {hvp_mode!r}")
+        self.energy, self.params, self.dofs, self.x_base = energy, params, dofs, x_base
+        self.hvp_mode = hvp_mode
+        self.nfev = self.ngev = self.nhvp = 0
+        self._graph = None
+
+    def x(self, z):
+        return self.dofs.scatter(z, self.x_base)
+
+    def f(self, z: torch.Tensor) -> float:
+        self.nfev += 1
+        with torch.no_grad():
+            return float(self.energy(self.x(z), self.params))
+
+    def f_and_grad(self, z: torch.Tensor):
+        self.nfev += 1
+        self.ngev += 1
+        zz = z.detach().requires_grad_(True)
+        e = self.energy(self.x(zz), self.params)
+        (g,) = torch.autograd.grad(e, zz)
+        return float(e), g.detach()
+
+    def set_point(self, z: torch.Tensor) -> None:
+        """Prepare HVPs at ``z`` (builds the differentiable gradient in reverse mode)."""
+        self._z = z.detach()
+        if self.hvp_mode == "reverse":
+            zz = self._z.clone().requires_grad_(True)
+            e = self.energy(self.x(zz), self.params)
+            (g,) = torch.autograd.grad(e, zz, create_graph=True)
+            self._graph = (zz, g)
+        else:
+            params, x_base, dofs, energy = self.params, self.x_base, self.dofs, self.energy
+            self._gradfn = torch.func.grad(lambda q: energy(dofs.scatter(q, x_base), params))
+
+    def hvp(self, v: torch.Tensor) -> torch.Tensor:
+        """Hessian of ``f`` at the point of :meth:`set_point` times ``v`` (n_free,)."""
+        self.nhvp += 1
+        if self.hvp_mode == "reverse":
+            zz, g = self._graph
+            (hv,) = torch.autograd.grad(g, zz, v, retain_graph=True)
+            return hv.detach()
+        _, hv = torch.func.jvp(self._gradfn, (self._z,), (v,))
+        return hv.detach()
+
+    def release(self) -> None:
+        self._graph = None

@@ -1,0 +1,140 @@
+"""Preconditioners for Newton-CG built from per-element Hessian blocks.
+
+Every energy term describes itself as local element energies
+(:class:`~cryptinfer.energy.Elements`); their Hessian blocks come from
+``torch.func.vmap(torch.func.hessian(fn))`` (autograd). Each block is projected onto the
+positive semi-definite cone (negative eigenvalues clamped to zero; area Hessians are
+indefinite), the blocks are assembled into a sparse matrix ``A`` over the free DOFs, and
+the cell-volume rank-one parts ``kappa grad V_c grad V_c^T`` are added exactly through the
+Woodbury identity -- never assembled dense.
+
+* ``"lu"``: sparse LU (SuperLU, scipy) of ``A + shift I`` with the Woodbury correction.
+  Host-side: on a CUDA device each application copies one vector to and from the host.
+  CG iterations stay nearly flat under mesh refinement.
+* ``"jacobi"``: the diagonal of ``A + G^T W G`` (pure torch, stays on the device); cheap
+  to build, but CG iterations grow with refinement.
+* ``"none"``: identity.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+import torch
+
+from .objective import DofMap
+
+__all__ = ["element_blocks", "project_psd", "build_preconditioner"]
+
+
+def element_blocks(energy, x: torch.Tensor, params):
+    """List of ``(dof_idx (E, 3k) int64, H (E, 3k, 3k))`` exact element Hessian blocks at ``x``."""
+    out = []
+    for el in energy.elements(x, params):
+        k = el.idx.shape[1]
+        xe = x.detach()[el.idx]  # (E, k, 3)
+        H = torch.func.vmap(torch.func.hessian(el.fn, argnums=0))(xe, *el.args)
+        H = H.reshape(len(xe), 3 * k, 3 * k)
+        dof = (3 * el.idx[:, :, None] + torch.arange(3, device=x.device)).reshape(len(xe), 3 * k)
+        out.append((dof, H))
+    return out
+
+
+def project_psd(H: torch.Tensor) -> torch.Tensor:
+    """Nearest symmetric PSD matrices of a batch (E, m, m) (negative eigenvalues -> 0)."""
+    H = 0.5 * (H + H.transpose(-1, -2))
+    w, Q = torch.linalg.eigh(H)
+    return (Q * w.clamp_min(0.0)[..., None, :]) @ Q.transpose(-1, -2)
+
+
+class _Identity:
+    kind = "none"
+
+    def __call__(self, r):
+        return r
+
+
+class _Jacobi:
+    kind = "jacobi"
+
+    def __init__(self, dinv):
+        self.dinv = dinv
+
+    def __call__(self, r):
+        return r * self.dinv
+
+
+class _SparseLU:
+    kind = "lu"
+
+    def __init__(self, lu, Z, S_inv, G, device, dtype):
+        self.lu, self.Z, self.S_inv, self.G = lu, Z, S_inv, G
+        self.device, self.dtype = device, dtype
+
+    def __call__(self, r):
+        rn = r.detach().cpu().numpy().astype(np.float64)
+        y = self.lu.solve(rn)
+        if self.G is not None:
+            y = y - self.Z @ (self.S_inv @ (self.G @ y))
+        return torch.as_tensor(y, dtype=self.dtype, device=self.device)
+
+
+def _free_coo(blocks, dofs: DofMap):
+    rows, cols, vals = [], [], []
+    d2f = dofs.dof_to_free
+    for dof, H in blocks:
+        d = d2f[dof.cpu().numpy()]  # (E, m)
+        m = d.shape[1]
+        r = np.repeat(d, m, axis=1).reshape(-1)
+        c = np.tile(d, (1, m)).reshape(-1)
+        v = H.detach().cpu().numpy().reshape(-1)
+        ok = (r >= 0) & (c >= 0)
+        rows.append(r[ok]); cols.append(c[ok]); vals.append(v[ok])
+    return np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+
+
+def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs: DofMap, shift_rel: float = 1e-8):
+    """Preconditioner ``M ~ H^-1`` at ``x`` as a callable on free-DOF vectors (n_free,).
+
+    ``shift_rel`` adds ``shift_rel * mean(diag A)`` to the diagonal so that rigid-body
+    modes of a free cell do not make ``A`` singular.
+    """
+    if kind == "none":
+        return _Identity()
+    if kind not in ("lu", "jacobi"):
+        raise ValueError(f"preconditioner must be 'lu', 'jacobi' or 'none', got {kind!r}")
+    blocks = [(dof, project_psd(H)) for dof, H in element_blocks(energy, x, params)]
+    lowrank = energy.low_rank(x, params)
+    n = dofs.n_free
+    if kind == "jacobi":
+        diag = torch.zeros(3 * dofs.n_nodes, dtype=x.dtype, device=x.device)
+        for dof, H in blocks:
+            diag.index_add_(0, dof.reshape(-1), torch.diagonal(H, dim1=-2, dim2=-1).reshape(-1))
+        for lr in lowrank:
+            # sum_c w_c g_c,i^2 (COO entries of one (cell, dof) may repeat: sum them first)
+            key = lr.rows * (3 * dofs.n_nodes) + lr.dofs
+            uk, inv = torch.unique(key, return_inverse=True)
+            gsum = torch.zeros(len(uk), dtype=x.dtype, device=x.device).index_add_(0, inv, lr.vals)
+            diag.index_add_(0, uk % (3 * dofs.n_nodes), lr.weights[uk // (3 * dofs.n_nodes)] * gsum**2)
+        d = diag[dofs.free]
+        d = d + shift_rel * d.mean() + torch.finfo(x.dtype).tiny
+        return _Jacobi(1.0 / d)
+    r, c, v = _free_coo(blocks, dofs)
+    A = sp.coo_matrix((v, (r, c)), shape=(n, n)).tocsc()
+    A = A + sp.identity(n, format="csc") * (shift_rel * max(float(A.diagonal().mean()), 1e-300))
+    lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    G = Z = S_inv = None
+    if lowrank:
+        Gs, ws = [], []
+        for lr in lowrank:
+            f = dofs.dof_to_free[lr.dofs.cpu().numpy()]
+            ok = f >= 0
+            Gs.append(sp.coo_matrix((lr.vals.cpu().numpy()[ok], (lr.rows.cpu().numpy()[ok], f[ok])),
+                                    shape=(lr.n_rows, n)))
+            ws.append(lr.weights.detach().cpu().numpy())
+        G = sp.vstack(Gs).tocsr()
+        w = np.concatenate(ws)
+        Z = lu.solve(np.asarray(G.T.todense()))  # (n, C)
+        S = np.diag(1.0 / w) + G @ Z
+        S_inv = np.linalg.inv(S)
+    return _SparseLU(lu, Z, S_inv, G, x.device, x.dtype)

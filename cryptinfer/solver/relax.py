@@ -1,0 +1,239 @@
+"""Relaxation to the equilibrium of ``W``: the proximal (updated-reference) outer loop.
+
+``x_{k+1} = argmin_x W(x) + R(x; x_k)`` (DESIGN.md §1.3), where ``R`` is the fictitious
+membrane :class:`~cryptinfer.energy.MembraneRegulariser` with reference ``x_k`` and moduli
+``reg_mu = reg_eta * gamma_ref``. Each inner problem is solved by Newton-CG (or, for
+comparison, scipy ``trust-krylov`` or ``L-BFGS-B`` on the same torch energy).
+
+Stopping criteria (both must hold, checked after every outer step):
+
+* ``max|grad W(x_{k+1})| <= gtol * force_scale`` on the free DOFs -- the gradient of ``W``
+  alone, without the regulariser, so the result is a true equilibrium; and
+* ``max|x_{k+1} - x_k| <= xtol * width``.
+
+``force_scale`` defaults to ``gamma_ref * width`` with ``gamma_ref`` the largest tension.
+With the augmented-Lagrangian volume term, multipliers are updated after every outer
+step (``lambda += kappa (V - V0)``) and the volume error enters the criteria through the
+gradient of ``W``.
+
+Degeneracy is reported, never hidden: after every outer step the mesh quality relative to
+the initial configuration is measured (:func:`~cryptinfer.model.mesh_quality`); a run
+whose triangles collapse stops with ``success=False`` naming the cells and faces.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import numpy as np
+import scipy.optimize as so
+import torch
+from scipy.optimize import OptimizeResult
+
+from ..energy import Energy
+from .newton_cg import NewtonOptions, newton_cg
+from .objective import DofMap, Objective
+from .precond import build_preconditioner
+
+__all__ = ["RelaxOptions", "relax", "METHODS"]
+
+log = logging.getLogger(__name__)
+METHODS = ("newton-cg", "trust-krylov", "l-bfgs-b")
+
+
+@dataclass(frozen=True)
+class RelaxOptions:
+    """Options of :func:`relax` (all lengths relative to ``width``, forces to ``force_scale``).
+
+    gtol, xtol : stopping tolerances (see module docstring); defaults 1e-8 / 1e-8 in float64.
+        In float32 use about 1e-4 (round-off floor).
+    max_outer : outer (reference-update) steps.
+    reg_eta : regulariser shear modulus relative to ``gamma_ref``; reg_lam_ratio: its
+        ``lam / mu``. On an inner failure the modulus is raised 4x and the step retried
+        (at most ``max_retries`` times).
+    inner_rtol : inner tolerance relative to the current ``max|grad W|`` (inexact proximal
+        steps; never below ``gtol / 2``).
+    method : "newton-cg" (ours), "trust-krylov" or "l-bfgs-b" (scipy peers, same energy).
+    newton : :class:`NewtonOptions` of the inner Newton-CG.
+    collapse_area, collapse_edge : area and edge-length ratios (current / initial) below
+        which a triangle counts as collapsed.
+    force_scale, gamma_ref, width : None = derived from params and the mesh.
+    """
+
+    gtol: float = 1e-8
+    xtol: float = 1e-8
+    max_outer: int = 200
+    reg_eta: float = 0.05
+    reg_eta_min: float = 1e-7
+    reg_shrink: float = 0.25
+    reg_lam_ratio: float = 1.0
+    max_retries: int = 6
+    inner_rtol: float = 0.05
+    method: str = "newton-cg"
+    newton: NewtonOptions = field(default_factory=NewtonOptions)
+    collapse_area: float = 1e-3
+    collapse_edge: float = 1e-2
+    force_scale: float | None = None
+    gamma_ref: float | None = None
+    width: float | None = None
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        for k in ("gtol", "xtol", "reg_eta"):
+            v = getattr(self, k)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{k} must be positive, got {v!r}")
+
+
+def _scipy_inner(method: str, obj: Objective, z0: torch.Tensor, gtol: float, max_iter: int):
+    dt, dev = z0.dtype, z0.device
+    T = lambda a: torch.as_tensor(a, dtype=dt, device=dev)
+    state = {"z": None}
+
+    def fun(zn):
+        f, g = obj.f_and_grad(T(zn))
+        if not math.isfinite(f):
+            return math.inf, np.zeros_like(zn)
+        return f, g.cpu().numpy().astype(np.float64)
+
+    if method == "l-bfgs-b":
+        r = so.minimize(fun, z0.cpu().numpy().astype(np.float64), jac=True, method="L-BFGS-B",
+                        options={"maxiter": max_iter * 20, "maxfun": max_iter * 40, "gtol": gtol, "ftol": 0.0, "maxcor": 20})
+    else:
+        def hessp(zn, v):
+            zt = T(zn)
+            if state["z"] is None or not np.array_equal(state["z"], zn):
+                obj.set_point(zt)
+                state["z"] = zn.copy()
+            return obj.hvp(T(v)).cpu().numpy().astype(np.float64)
+
+        r = so.minimize(fun, z0.cpu().numpy().astype(np.float64), jac=True, hessp=hessp, method="trust-krylov",
+                        options={"maxiter": max_iter, "gtol": gtol})
+    f, g = obj.f_and_grad(T(r.x))
+    ok = math.isfinite(f) and float(g.abs().max()) <= gtol * 1.0000001
+    return OptimizeResult(x=T(r.x), fun=f, jac=g, success=ok, status=0 if ok else 1,
+                          message=str(r.message), nit=int(r.get("nit", 0)), nhvp=obj.nhvp, ncg=0,
+                          nfev=obj.nfev, ngev=obj.ngev)
+
+
+def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
+          options: RelaxOptions = RelaxOptions(), callback=None) -> OptimizeResult:
+    """Relax ``model`` (a :class:`~cryptinfer.model.VertexModel`) to an equilibrium of ``W``.
+
+    Parameters
+    ----------
+    model : provides ``energy`` (W), ``regulariser``, ``mono``.
+    params : parameter mapping from ``model.params(...)`` (copied; multipliers updated in the copy).
+    dofs : the constraints (``model.free_dofs()`` or ``model.rigid_substrate_dofs()``).
+    x0 : (N, 3) start positions (default: the reference monolayer). Fixed DOFs keep x0.
+    callback : called with a dict after every outer step.
+
+    Returns
+    -------
+    OptimizeResult with ``x`` (N, 3) tensor, ``success``, ``message``, ``n_outer``, ``nit``
+    (Newton steps, all outer steps), ``nhvp``, ``ncg``, ``nfev``, ``ngev``, ``grad_max``
+    (max|grad W| at the end), ``step_max``, ``volumes`` (C,), ``volume_rel_error`` (C,),
+    ``breakdown`` (energy per term of W), ``quality`` (degeneracy report), ``history``,
+    ``params`` (with final multipliers), ``options`` (resolved) and ``wall_time`` (s).
+    """
+    from ..model import mesh_quality
+
+    t0 = time.perf_counter()
+    W: Energy = model.energy
+    x0 = model.x0() if x0 is None else torch.as_tensor(x0, dtype=model.dtype, device=model.device)
+    if x0.shape != (model.mono.n_nodes, 3):
+        raise ValueError(f"x0 must have shape ({model.mono.n_nodes}, 3), got {tuple(x0.shape)}")
+    if not torch.isfinite(x0).all():
+        raise ValueError("x0 contains NaN or inf positions")
+    params = dict(params)
+    gamma_ref = options.gamma_ref or float(params["gamma"].abs().max())
+    width = options.width or model.mono.width
+    force_scale = options.force_scale or gamma_ref * width
+    gtol_abs, xtol_abs = options.gtol * force_scale, options.xtol * width
+    resolved = replace(options, gamma_ref=gamma_ref, width=width, force_scale=force_scale)
+    WR = Energy(list(W.terms) + [model.regulariser])
+    reg_mu = options.reg_eta * gamma_ref
+    x = x0.detach().clone()
+    x_init = x.clone()
+    counts = dict(nit=0, nhvp=0, ncg=0, nfev=0, ngev=0)
+    history = []
+    success, message = False, f"reached max_outer={options.max_outer} outer steps"
+    newton_opts = options.newton
+    if newton_opts.max_step is None:
+        newton_opts = replace(newton_opts, max_step=0.5 * width)
+
+    def grad_W(xc):
+        obj = Objective(W, params, dofs, xc)
+        f, g = obj.f_and_grad(dofs.gather(xc))
+        return f, g
+
+    _, gW = grad_W(x)
+    gmax = float(gW.abs().max()) if gW.numel() else 0.0
+    step = math.inf
+    quality = mesh_quality(model.mono, x, x_init, options.collapse_area, options.collapse_edge)
+    k = 0
+    for k in range(1, options.max_outer + 1):
+        inner_gtol = max(0.5 * gtol_abs, options.inner_rtol * gmax)
+        res = None
+        for attempt in range(options.max_retries + 1):
+            p = dict(params, X_ref=x, reg_mu=torch.tensor(reg_mu, dtype=x.dtype, device=x.device),
+                     reg_lam=torch.tensor(reg_mu * options.reg_lam_ratio, dtype=x.dtype, device=x.device))
+            obj = Objective(WR, p, dofs, x, hvp_mode=newton_opts.hvp_mode)
+            z0 = dofs.gather(x)
+            if options.method == "newton-cg":
+                pb = lambda z, p=p: build_preconditioner(newton_opts.precond, WR, dofs.scatter(z, x), p, dofs)
+                res = newton_cg(obj, z0, inner_gtol, newton_opts, precond_builder=pb)
+            else:
+                res = _scipy_inner(options.method, obj, z0, inner_gtol, newton_opts.max_iter)
+            for c in counts:
+                counts[c] += int(res.get(c, 0))
+            if res.success:
+                break
+            log.info("outer %d: inner solve failed (%s); raising regulariser modulus to %.3g", k, res.message, 4 * reg_mu)
+            reg_mu *= 4.0
+        if not res.success:
+            message = f"inner solve failed at outer step {k} after {options.max_retries} retries: {res.message}"
+            break
+        x_new = dofs.scatter(res.x, x).detach()
+        step = float((x_new - x).abs().max())
+        x = x_new
+        if step < 0.1 * width:
+            reg_mu = max(reg_mu * options.reg_shrink, options.reg_eta_min * gamma_ref)
+        if "vol_multiplier" in params:
+            with torch.no_grad():
+                params["vol_multiplier"] = params["vol_multiplier"] + params["kappa"] * (model.volumes(x) - params["V0"])
+        fW, gW = grad_W(x)
+        gmax = float(gW.abs().max()) if gW.numel() else 0.0
+        quality = mesh_quality(model.mono, x, x_init, options.collapse_area, options.collapse_edge)
+        info = {"outer": k, "energy": fW, "grad_max": gmax, "step_max": step, "newton": int(res.nit),
+                "reg_mu": reg_mu, "min_area_ratio": quality["min_area_ratio"]}
+        history.append(info)
+        log.info("outer %3d: W=%.10g max|grad W|=%.3e step=%.3e newton=%d min area ratio=%.3g",
+                 k, fW, gmax, step, res.nit, quality["min_area_ratio"])
+        if callback is not None:
+            callback(info)
+        if quality["collapsed"]:
+            message = (f"mesh collapsed at outer step {k}: cells {quality['collapsed_cells']}, faces "
+                       f"{quality['collapsed_faces']} ({', '.join(quality['collapsed_face_kinds'])}); "
+                       f"min area ratio {quality['min_area_ratio']:.2e}, min edge ratio {quality['min_edge_ratio']:.2e}")
+            break
+        if not math.isfinite(fW) or not math.isfinite(gmax):
+            message = f"non-finite energy or gradient at outer step {k}"
+            break
+        if gmax <= gtol_abs and step <= xtol_abs:
+            success = True
+            message = (f"converged in {k} outer steps: max|grad W| = {gmax:.3e} <= {gtol_abs:.3e}, "
+                       f"max step = {step:.3e} <= {xtol_abs:.3e}")
+            break
+    with torch.no_grad():
+        V = model.volumes(x)
+        verr = ((V - params["V0"]) / params["V0"]).abs()
+    return OptimizeResult(
+        x=x, success=success, status=0 if success else 1, message=message, n_outer=k, **counts,
+        grad_max=gmax, step_max=step, gtol_abs=gtol_abs, xtol_abs=xtol_abs,
+        volumes=V, volume_rel_error=verr, breakdown=W.breakdown(x, params), quality=quality,
+        history=history, params=params, options=asdict(resolved), wall_time=time.perf_counter() - t0,
+    )
