@@ -38,7 +38,7 @@ import torch
 from .tridiag import TridiagFactor, tridiag_solve_rows
 
 __all__ = ["Geometry", "geometry", "assemble", "load_vector", "element_stresses",
-           "material_jumps", "recover_nodal", "solve_rows"]
+           "material_jumps", "recover_nodal", "stress_operator", "solve_rows"]
 
 
 @dataclass(frozen=True)
@@ -193,6 +193,66 @@ def recover_nodal(g: Geometry, s_mid: torch.Tensor, jumps: torch.Tensor | None) 
     return torch.cat((first.unsqueeze(0), interior, last.unsqueeze(0)), 0)
 
 
+def stress_operator(g: Geometry, lam: torch.Tensor, mu: torch.Tensor,
+                    jumps: torch.Tensor | None) -> dict:
+    """Linear maps from nodal ``u`` to midpoint and nodal stresses (material-dependent).
+
+    Midpoint: ``s_e = a_e u_{e+1} + b_e u_e`` (eqs. (6), (7) with ``u' = (u_{e+1}-u_e)/h``,
+    ``u/r = (u_e + u_{e+1})/(2 m)``). Nodal: the recovery of :func:`recover_nodal` (plus the
+    axis isotropy) composed with the midpoint map is a 5-point stencil
+    ``s_i = sum_{k=-2..2} c_k[i] u_{i+k}`` (offsets +-2 only next to material jumps); its
+    coefficients are found by applying the recovery to 5 periodic probe fields. All arrays
+    are small, (M, *mb); differentiable w.r.t. ``lam``, ``mu``.
+
+    Returns
+    -------
+    dict with ``rr_a, rr_b, tt_a, tt_b`` (M-1, *mb) and ``rr_st, tt_st`` (5, M, *mb).
+    """
+    shp = (g.h.shape[0],) + (1,) * (lam.ndim - 1)
+    ih = 1.0 / g.h.reshape(shp)
+    i2m = 0.5 / g.m.reshape(shp)
+    c = 2.0 * mu + lam
+    op = {"rr_a": c * ih + lam * i2m, "rr_b": lam * i2m - c * ih,
+          "tt_a": c * i2m + lam * ih, "tt_b": c * i2m - lam * ih}
+    M = g.r.shape[0]
+    node = torch.arange(M, device=g.r.device)
+    probes = (node[:, None] % 5 == torch.arange(5, device=g.r.device)).to(g.r.dtype)
+    probes = probes.reshape((M,) + (1,) * (lam.ndim - 1) + (5,))  # (M, 1.., 5)
+    ext = lambda t: t.unsqueeze(-1)  # noqa: E731  (M-1, *mb, 1)
+    nod = {}
+    for key in ("rr", "tt"):
+        s_mid = ext(op[key + "_a"]) * probes[1:] + ext(op[key + "_b"]) * probes[:-1]
+        nod[key] = recover_nodal(g, s_mid, jumps)
+    axis = 0.5 * (nod["rr"][0] + nod["tt"][0])
+    for key in ("rr", "tt"):
+        n = torch.cat((axis.unsqueeze(0), nod[key][1:]), 0)  # (M, *mb, 5)
+        cols = []
+        for k in range(-2, 3):
+            j = (node + k) % 5
+            idx = j.reshape((M,) + (1,) * (n.ndim - 1)).expand(n.shape[:-1] + (1,))
+            ck = torch.gather(n, -1, idx).squeeze(-1)
+            valid = ((node + k >= 0) & (node + k < M)).to(ck.dtype)
+            cols.append(ck * valid.reshape((M,) + (1,) * (ck.ndim - 1)))
+        op[key + "_st"] = torch.stack(cols)
+    return op
+
+
+def _apply_stencil(st: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
+    """``sum_k st[k] * u[i+k]`` with ``up`` = ``u`` padded by 2 zero rows on each side.
+
+    Offsets -1, 0, +1 are applied to all rows; offsets +-2 (end nodes, nodes next to a
+    material jump) only to the few rows where their coefficient is nonzero.
+    """
+    M = st.shape[1]
+    out = torch.addcmul(st[2] * up[2:M + 2], st[1], up[1:M + 1])
+    out = torch.addcmul(out, st[3], up[3:M + 3])
+    with torch.no_grad():
+        wide = ((st[0] != 0) | (st[4] != 0)).reshape(M, -1).any(1)
+        rows = torch.nonzero(wide)[:, 0]
+    extra = st[0][rows] * up[rows] + st[4][rows] * up[rows + 4]
+    return out.index_add_(0, rows, extra)
+
+
 def solve_rows(g: Geometry, t_rows: torch.Tensor, lam: torch.Tensor, mu: torch.Tensor,
                U: torch.Tensor, jumps: torch.Tensor | None,
                factor: TridiagFactor | None = None):
@@ -200,7 +260,7 @@ def solve_rows(g: Geometry, t_rows: torch.Tensor, lam: torch.Tensor, mu: torch.T
 
     Parameters
     ----------
-    t_rows : (M, *batch) radial traction T_r in kPa (exerted by cells on the substrate,
+    t_rows : (M, *batch) radial traction T_r in kPa (exerted by the cells on the substrate,
         positive along +e_r, eq. (8)).
     lam, mu : (M-1, *mb) element moduli.
     U : tensor broadcastable to ``batch`` (um), ``u(R_out) = U``.
@@ -211,19 +271,30 @@ def solve_rows(g: Geometry, t_rows: torch.Tensor, lam: torch.Tensor, mu: torch.T
     -------
     dict with ``u`` (M, *b), ``sigma_rr``, ``sigma_tt`` (M, *b), ``sigma_rr_mid``,
     ``sigma_tt_mid`` (M-1, *b), before any ``sigma_0`` shift.
+
+    Notes
+    -----
+    Written for memory traffic (the batch is large): the load, the stresses and their
+    recovery are fused multiply-adds with precomputed (M, *mb) coefficients, about 25 passes
+    over the (M, B) arrays in total besides the solve.
     """
     diag, off, k_bc = assemble(g, lam, mu)
-    rhs = -load_vector(g, t_rows)
-    rhs = torch.cat((rhs[:-1], (rhs[-1] - k_bc * U).unsqueeze(0)), 0)
+    shp = (g.h.shape[0],) + (1,) * (t_rows.ndim - 1)
+    w_ll, w_lr, w_rr = (w.reshape(shp) for w in (g.w_ll, g.w_lr, g.w_rr))
+    rhs = (-(w_rr[:-1] + w_ll[1:])) * t_rows[1:-1]          # rhs = -F
+    rhs = torch.addcmul(rhs, -w_lr[:-1], t_rows[:-2])
+    rhs = torch.addcmul(rhs, -w_lr[1:], t_rows[2:])
+    if U.ndim > 0 or bool(U != 0) or U.requires_grad:
+        rhs = torch.cat((rhs[:-1], (rhs[-1] - k_bc * U).unsqueeze(0)), 0)
     u_free = tridiag_solve_rows(diag, off, rhs, factor)
-    zero = torch.zeros_like(u_free[:1])
-    u_last = (zero[0] + U).unsqueeze(0)
-    u = torch.cat((zero, u_free, u_last), 0)
-    srr_m, stt_m = element_stresses(g, u, lam, mu)
-    srr = recover_nodal(g, srr_m, jumps)
-    stt = recover_nodal(g, stt_m, jumps)
-    axis = 0.5 * (srr[0] + stt[0])  # isotropy at r = 0
-    srr = torch.cat((axis.unsqueeze(0), srr[1:]), 0)
-    stt = torch.cat((axis.unsqueeze(0), stt[1:]), 0)
+    z = torch.zeros((3,) + tuple(u_free.shape[1:]), dtype=u_free.dtype, device=u_free.device)
+    last = (torch.zeros_like(u_free[0]) + U).unsqueeze(0)
+    up = torch.cat((z, u_free, last, z[:2]), 0)             # u padded by 2 zero rows each side
+    u = up[2:-2]
+    op = stress_operator(g, lam, mu, jumps)
+    srr_m = torch.addcmul(op["rr_b"] * u[:-1], op["rr_a"], u[1:])
+    stt_m = torch.addcmul(op["tt_b"] * u[:-1], op["tt_a"], u[1:])
+    srr = _apply_stencil(op["rr_st"], up)
+    stt = _apply_stencil(op["tt_st"], up)
     return {"u": u, "sigma_rr": srr, "sigma_tt": stt,
             "sigma_rr_mid": srr_m, "sigma_tt_mid": stt_m}

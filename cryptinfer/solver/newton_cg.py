@@ -5,7 +5,7 @@ preconditioner):
 
 1. At ``z_k`` build the preconditioner ``M`` (see :mod:`.precond`) and prepare HVPs.
 2. Preconditioned CG on ``H p = -g`` to the relative residual
-   ``eta_k = min(0.5, sqrt(||g_k|| / ||g_0||))`` (Eisenstat-Walker forcing), at most
+   ``eta_k = min(cg_rtol, ||g_k|| / ||g_0||)`` (superlinear forcing), at most
    ``max_cg`` products. If a direction of non-positive curvature ``d^T H d <= 0`` appears,
    CG stops: on its first iteration the step is the preconditioned steepest-descent
    direction ``-M g``, afterwards the last iterate.
@@ -40,18 +40,25 @@ class NewtonOptions:
     """Options of :func:`newton_cg`.
 
     max_iter : Newton steps.  max_cg : HVPs per Newton step.
-    precond : "lu" | "jacobi" | "none".  hvp_mode : "reverse" | "forward".
+    precond : "lu" | "jacobi" | "none".  hvp_mode : "element" | "reverse" | "forward"
+    (see :class:`~cryptinfer.solver.objective.Objective`; all exact autograd HVPs).
     max_step : largest node displacement of one step (length; None: no cap).
     c1 : Armijo constant.  max_backtrack : halvings before the line search gives up.
+    cg_rtol : largest relative CG residual (forcing term).
+    precond_refresh : the preconditioner is rebuilt when a CG solve needs more than this
+        factor times the iterations of the first solve after the last build (or at least
+        8), or meets negative curvature; 0 rebuilds it at every Newton step.
     """
 
     max_iter: int = 200
     max_cg: int = 200
     precond: str = "lu"
-    hvp_mode: str = "reverse"
+    hvp_mode: str = "element"
     max_step: float | None = None
     c1: float = 1e-4
     max_backtrack: int = 40
+    precond_refresh: float = 2.0
+    cg_rtol: float = 0.05
 
 
 def pcg(hvp, b, M, rtol: float, maxiter: int):
@@ -87,7 +94,7 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
               precond_builder=None, callback=None) -> OptimizeResult:
     """Minimise ``obj`` from ``z0`` (n_free,) until ``max|grad| <= gtol``.
 
-    ``precond_builder(z) -> M`` returns a callable approximating the inverse Hessian (None:
+    ``precond_builder(z, obj) -> M`` (called after ``obj.set_point(z)``) returns a callable approximating the inverse Hessian (None:
     identity). ``callback(info: dict)`` is called after every accepted step.
     Returns an ``OptimizeResult`` with ``x`` (n_free,), ``fun``, ``jac``, ``success``,
     ``status`` (0 ok, 1 iteration limit, 2 line search failed, 3 non-finite), ``message``,
@@ -101,6 +108,7 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
                               nfev=obj.nfev, ngev=obj.ngev, message="energy or gradient not finite at the start point")
     g0 = float(torch.linalg.vector_norm(g))
     ncg = 0
+    M, cg_ref, rebuild = None, None, True
     status, message = 1, f"reached max_iter={options.max_iter} Newton steps"
     k = 0
     for k in range(options.max_iter + 1):
@@ -110,13 +118,18 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
             break
         if k == options.max_iter:
             break
-        M = precond_builder(z) if precond_builder is not None else (lambda r: r)
         obj.set_point(z)
+        if rebuild or M is None:
+            M = precond_builder(z, obj) if precond_builder is not None else (lambda r: r)
+            cg_ref = None
         gn = float(torch.linalg.vector_norm(g))
-        eta = min(0.5, math.sqrt(gn / max(g0, 1e-300)))
+        eta = min(options.cg_rtol, gn / max(g0, 1e-300))
         p, it, cg_status = pcg(obj.hvp, -g, M, eta, options.max_cg)
         obj.release()
         ncg += it
+        cg_ref = it if cg_ref is None else cg_ref
+        rebuild = (options.precond_refresh <= 0 or cg_status == "negative_curvature"
+                   or it > max(8, options.precond_refresh * cg_ref))
         if p is None or float(torch.dot(g, p)) >= 0:
             p = -M(g)
         if options.max_step is not None:

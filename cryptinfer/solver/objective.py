@@ -65,12 +65,16 @@ class Objective:
       and every product is one backward pass through that graph (double backward).
     * ``"forward"``: ``torch.func.jvp`` of ``torch.func.grad`` (forward-over-reverse),
       recomputed per product.
+    * ``"element"``: per-element Hessian blocks (``vmap`` of ``hessian``, autograd) computed
+      once per Newton step, then each product is a batched small mat-vec plus a scatter
+      (:class:`~cryptinfer.solver.precond.ElementHessian`); needs an energy whose terms all
+      describe themselves as elements (every vertex-model term does).
     """
 
     def __init__(self, energy: Callable, params: Mapping, dofs: DofMap, x_base: torch.Tensor,
                  hvp_mode: str = "reverse"):
-        if hvp_mode not in ("reverse", "forward"):
-            raise ValueError(f"hvp_mode must be 'reverse' or 'forward', got {hvp_mode!r}")
+        if hvp_mode not in ("reverse", "forward", "element"):
+            raise ValueError(f"hvp_mode must be 'reverse', 'forward' or 'element', got {hvp_mode!r}")
         self.energy, self.params, self.dofs, self.x_base = energy, params, dofs, x_base
         self.hvp_mode = hvp_mode
         self.nfev = self.ngev = self.nhvp = 0
@@ -95,7 +99,13 @@ class Objective:
     def set_point(self, z: torch.Tensor) -> None:
         """Prepare HVPs at ``z`` (builds the differentiable gradient in reverse mode)."""
         self._z = z.detach()
-        if self.hvp_mode == "reverse":
+        if self.hvp_mode == "element":
+            from .precond import ElementHessian, element_blocks
+            x = self.x(self._z)
+            self.blocks = element_blocks(self.energy, x, self.params)
+            self.lowrank = self.energy.low_rank(x, self.params)
+            self._op = ElementHessian(self.blocks, self.lowrank, self.dofs, x.dtype, x.device)
+        elif self.hvp_mode == "reverse":
             zz = self._z.clone().requires_grad_(True)
             e = self.energy(self.x(zz), self.params)
             (g,) = torch.autograd.grad(e, zz, create_graph=True)
@@ -107,6 +117,8 @@ class Objective:
     def hvp(self, v: torch.Tensor) -> torch.Tensor:
         """Hessian of ``f`` at the point of :meth:`set_point` times ``v`` (n_free,)."""
         self.nhvp += 1
+        if self.hvp_mode == "element":
+            return self._op(v)
         if self.hvp_mode == "reverse":
             zz, g = self._graph
             (hv,) = torch.autograd.grad(g, zz, v, retain_graph=True)
@@ -116,3 +128,4 @@ class Objective:
 
     def release(self) -> None:
         self._graph = None
+        self._op = None

@@ -24,20 +24,79 @@ import torch
 
 from .objective import DofMap
 
-__all__ = ["element_blocks", "project_psd", "build_preconditioner"]
+__all__ = ["element_blocks", "project_psd", "build_preconditioner", "ElementHessian"]
+
+
+def _merged(elements):
+    """Group element sets that share one ``idx`` tensor into a single summed local energy."""
+    groups = {}
+    for el in elements:
+        groups.setdefault(id(el.idx), []).append(el)
+    out = []
+    for els in groups.values():
+        if len(els) == 1:
+            out.append((els[0].idx, els[0].fn, els[0].args))
+            continue
+        sizes = [len(e.args) for e in els]
+        fns = [e.fn for e in els]
+
+        def fn(xe, *args, fns=fns, sizes=sizes):
+            total, i = 0.0, 0
+            for f, k in zip(fns, sizes):
+                total = total + f(xe, *args[i:i + k])
+                i += k
+            return total
+
+        out.append((els[0].idx, fn, tuple(a for e in els for a in e.args)))
+    return out
 
 
 def element_blocks(energy, x: torch.Tensor, params):
-    """List of ``(dof_idx (E, 3k) int64, H (E, 3k, 3k))`` exact element Hessian blocks at ``x``."""
+    """List of ``(dof_idx (E, 3k) int64, H (E, 3k, 3k))`` exact element Hessian blocks at ``x``.
+
+    Terms defined on the same elements (all per-triangle terms) are summed before
+    differentiation, so each element gets one block.
+    """
     out = []
-    for el in energy.elements(x, params):
-        k = el.idx.shape[1]
-        xe = x.detach()[el.idx]  # (E, k, 3)
-        H = torch.func.vmap(torch.func.hessian(el.fn, argnums=0))(xe, *el.args)
+    for idx, fn, args in _merged(energy.elements(x, params)):
+        k = idx.shape[1]
+        xe = x.detach()[idx]  # (E, k, 3)
+        H = torch.func.vmap(torch.func.hessian(fn, argnums=0))(xe, *args)
         H = H.reshape(len(xe), 3 * k, 3 * k)
-        dof = (3 * el.idx[:, :, None] + torch.arange(3, device=x.device)).reshape(len(xe), 3 * k)
+        dof = (3 * idx[:, :, None] + torch.arange(3, device=x.device)).reshape(len(xe), 3 * k)
         out.append((dof, H))
     return out
+
+
+class ElementHessian:
+    """Exact Hessian operator from element blocks plus the low-rank volume part.
+
+    ``H v = sum_e P_e^T H_e P_e v + sum_c w_c g_c (g_c . v)`` on the free DOFs: one batched
+    small mat-vec and a scatter per product (DESIGN.md §4, "element-by-element" HVP).
+    The blocks are exact autograd Hessians of the element energies, so this is the same
+    operator as a double-backward HVP of the whole energy, at a fraction of the cost.
+    """
+
+    def __init__(self, blocks, lowrank, dofs: DofMap, dtype, device):
+        n3 = 3 * dofs.n_nodes
+        self.n3, self.free = n3, dofs.free
+        self.blocks = blocks
+        self.lowrank = []
+        for lr in lowrank:
+            key = lr.rows * n3 + lr.dofs
+            uk, inv = torch.unique(key, return_inverse=True)
+            vals = torch.zeros(len(uk), dtype=dtype, device=device).index_add_(0, inv, lr.vals)
+            self.lowrank.append((uk // n3, uk % n3, vals, lr.weights, lr.n_rows))
+
+    def __call__(self, v: torch.Tensor) -> torch.Tensor:
+        full = torch.zeros(self.n3, dtype=v.dtype, device=v.device).index_put((self.free,), v)
+        out = torch.zeros_like(full)
+        for dof, H in self.blocks:
+            out.index_add_(0, dof.reshape(-1), torch.bmm(H, full[dof].unsqueeze(-1)).reshape(-1))
+        for rows, cols, vals, w, nr in self.lowrank:
+            gv = torch.zeros(nr, dtype=v.dtype, device=v.device).index_add_(0, rows, vals * full[cols])
+            out.index_add_(0, cols, vals * (w * gv)[rows])
+        return out[self.free]
 
 
 def project_psd(H: torch.Tensor) -> torch.Tensor:
@@ -93,18 +152,21 @@ def _free_coo(blocks, dofs: DofMap):
     return np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
 
 
-def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs: DofMap, shift_rel: float = 1e-8):
+def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs: DofMap, shift_rel: float = 1e-8,
+                         blocks=None, lowrank=None):
     """Preconditioner ``M ~ H^-1`` at ``x`` as a callable on free-DOF vectors (n_free,).
 
     ``shift_rel`` adds ``shift_rel * mean(diag A)`` to the diagonal so that rigid-body
-    modes of a free cell do not make ``A`` singular.
+    modes of a free cell do not make ``A`` singular. ``blocks`` / ``lowrank`` may be passed
+    when already computed (exact, unprojected blocks from :func:`element_blocks`).
     """
     if kind == "none":
         return _Identity()
     if kind not in ("lu", "jacobi"):
         raise ValueError(f"preconditioner must be 'lu', 'jacobi' or 'none', got {kind!r}")
-    blocks = [(dof, project_psd(H)) for dof, H in element_blocks(energy, x, params)]
-    lowrank = energy.low_rank(x, params)
+    blocks = element_blocks(energy, x, params) if blocks is None else blocks
+    blocks = [(dof, project_psd(H)) for dof, H in blocks]
+    lowrank = energy.low_rank(x, params) if lowrank is None else lowrank
     n = dofs.n_free
     if kind == "jacobi":
         diag = torch.zeros(3 * dofs.n_nodes, dtype=x.dtype, device=x.device)

@@ -66,7 +66,7 @@ class RelaxOptions:
     xtol: float = 1e-8
     max_outer: int = 200
     reg_eta: float = 0.05
-    reg_eta_min: float = 1e-7
+    reg_eta_min: float = 1e-3
     reg_shrink: float = 0.25
     reg_lam_ratio: float = 1.0
     max_retries: int = 6
@@ -184,7 +184,11 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
             obj = Objective(WR, p, dofs, x, hvp_mode=newton_opts.hvp_mode)
             z0 = dofs.gather(x)
             if options.method == "newton-cg":
-                pb = lambda z, p=p: build_preconditioner(newton_opts.precond, WR, dofs.scatter(z, x), p, dofs)
+                def pb(z, o, p=p):
+                    shared = o.hvp_mode == "element"
+                    return build_preconditioner(newton_opts.precond, WR, dofs.scatter(z, x), p, dofs,
+                                                blocks=o.blocks if shared else None,
+                                                lowrank=o.lowrank if shared else None)
                 res = newton_cg(obj, z0, inner_gtol, newton_opts, precond_builder=pb)
             else:
                 res = _scipy_inner(options.method, obj, z0, inner_gtol, newton_opts.max_iter)

@@ -1,0 +1,13 @@
+import warnings
+
+import pytest
+import torch
+
+# Shared 2-core machines: one intra-op thread is faster and reproducible (DESIGN.md §4).
+torch.set_num_threads(1)
+warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+
+
+@pytest.fixture(params=[torch.float64])
+def dtype(request):
+    return request.param
