@@ -94,7 +94,7 @@ class Objective:
         zz = z.detach().requires_grad_(True)
         e = self.energy(self.x(zz), self.params)
         (g,) = torch.autograd.grad(e, zz)
-        return float(e), g.detach()
+        return e.item(), g.detach()
 
     def set_point(self, z: torch.Tensor) -> None:
         """Prepare HVPs at ``z`` (builds the differentiable gradient in reverse mode)."""

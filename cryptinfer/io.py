@@ -1,0 +1,53 @@
+"""Viewer files and JSON summaries (archives for the crypt scenes come with them)."""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import meshio
+import numpy as np
+
+from .mesh import Monolayer
+
+__all__ = ["write_vtu", "write_json_atomic"]
+
+
+def write_vtu(path, mono: Monolayer, x, gamma=None) -> Path:
+    """Write the tissue at positions ``x`` (N, 3) as a VTU of triangles (ParaView opens it).
+
+    Cell data: ``face_kind`` (0 apical, 1 basal, 2 lateral, 3 boundary), ``face``,
+    ``owner0``/``owner1`` (cells, -1 none) and, if given, ``tension`` (sum of the owners'
+    tensions of each triangle's face, the unit of ``gamma``).
+    """
+    x = np.asarray(x.detach().cpu() if hasattr(x, "detach") else x, dtype=np.float64)
+    data = {"face_kind": [mono.face_kind[mono.tri_face]], "face": [mono.tri_face],
+            "owner0": [mono.tri_cells[:, 0]], "owner1": [mono.tri_cells[:, 1]]}
+    if gamma is not None:
+        g = np.asarray(gamma.detach().cpu() if hasattr(gamma, "detach") else gamma)[mono.tri_face]
+        data["tension"] = [np.where(mono.tri_cells >= 0, g, 0.0).sum(1)]
+    path = Path(path)
+    meshio.write(path, meshio.Mesh(x, [("triangle", np.asarray(mono.tri))], cell_data=data))
+    return path
+
+
+def write_json_atomic(path, obj) -> Path:
+    """Write JSON to ``path`` through a temporary file and an atomic rename (never half-written)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".json")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=2, default=_default)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _default(o):
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    return str(o)

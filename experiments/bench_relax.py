@@ -1,0 +1,185 @@
+"""Benchmark of the relaxation solver: cost of an HVP, Newton-CG against scipy peers, and
+sphere accuracy against time.
+
+Reproduce (writes experiments/results/bench_relax.json and prints markdown tables)::
+
+    python experiments/bench_relax.py            # full run, a few minutes on 2 cores
+    python experiments/bench_relax.py --smoke    # tiny sizes (the test suite runs this)
+
+Tables:
+
+1. HVP cost: time per gradient and per Hessian-vector product for the three exact
+   autograd HVP modes (element blocks, double backward, jvp-of-grad), on a monolayer with
+   the regulariser on.
+2. Solvers on the same problems and the same stopping rule (max|grad| on free DOFs):
+   our Newton-CG (element HVP, sparse-LU block preconditioner) vs scipy ``trust-krylov``
+   (same torch energy and HVP) vs scipy ``L-BFGS-B``; the outer proximal loop is the same.
+   Sphere: full relaxation. Monolayer: the first ``K`` outer steps (same inner problems).
+3. Free cell -> sphere: relative area error against the sphere of the same volume and
+   wall time, next to Surface Evolver's figures for a unit cube (5.8e-5 at 24 576 facets in
+   1.2 s; 1.4e-5 at 98 304 facets in 7.7 s on this kind of machine).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import scipy
+import torch
+
+from cryptinfer.energy import Energy
+from cryptinfer.mesh import hex_monolayer, single_cell
+from cryptinfer.model import VertexModel
+from cryptinfer.patterns import radial_pattern
+from cryptinfer.solver import Objective, RelaxOptions, relax
+
+warnings.filterwarnings("ignore")
+KAPPA = 1e4
+
+
+def machine(dtype):
+    return {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count(),
+            "torch": torch.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
+            "threads": torch.get_num_threads(), "dtype": str(dtype)}
+
+
+def _timeit(fn, reps):
+    fn()
+    t = time.perf_counter()
+    for _ in range(reps):
+        fn()
+    return (time.perf_counter() - t) / reps
+
+
+def hvp_table(rings, n, dtype, reps):
+    m = hex_monolayer(rings, n=n)
+    vm = VertexModel(m, dtype=dtype)
+    g = radial_pattern(m, apical=lambda r: 1 + np.exp(-r**2 / 8), basal=1.0, lateral=0.5, dtype=dtype)
+    p = vm.params(g, kappa=KAPPA)
+    gen = torch.Generator().manual_seed(0)
+    x = vm.x0() + 0.02 * torch.randn(m.n_nodes, 3, generator=gen, dtype=dtype)
+    p.update(X_ref=vm.x0(), reg_mu=torch.tensor(0.05, dtype=dtype), reg_lam=torch.tensor(0.05, dtype=dtype))
+    WR = Energy(list(vm.energy.terms) + [vm.regulariser])
+    dofs = vm.rigid_substrate_dofs()
+    z = dofs.gather(x)
+    v = torch.randn(dofs.n_free, generator=gen, dtype=dtype)
+    base = Objective(WR, p, dofs, x)
+    t_grad = _timeit(lambda: base.f_and_grad(z), reps)
+    rows = []
+    for mode in ("element", "reverse", "forward"):
+        o = Objective(WR, p, dofs, x, hvp_mode=mode)
+        t_setup = _timeit(lambda: o.set_point(z), max(1, reps // 4))
+        o.set_point(z)
+        t_hvp = _timeit(lambda: o.hvp(v), reps)
+        rows.append({"mode": mode, "triangles": m.n_tri, "free_dofs": dofs.n_free, "t_grad_ms": 1e3 * t_grad,
+                     "t_setup_ms": 1e3 * t_setup, "t_hvp_ms": 1e3 * t_hvp, "hvp_over_grad": t_hvp / t_grad})
+    return rows
+
+
+def _solve(vm, p, dofs, method, opts):
+    r = relax(vm, p, dofs, options=RelaxOptions(method=method, **opts))
+    return {"method": method, "success": bool(r.success), "wall_s": r.wall_time, "outer": int(r.n_outer),
+            "newton_or_iters": int(r.nit), "hvps": int(r.nhvp), "cg": int(r.ncg),
+            "cg_per_newton": (r.ncg / r.nit) if (method == "newton-cg" and r.nit) else None,
+            "grad_max": r.grad_max, "message": r.message[:80]}
+
+
+def solver_table(cases, dtype):
+    rows = []
+    for name, make, constraint, opts in cases:
+        vm, p = make(dtype)
+        dofs = vm.free_dofs() if constraint == "free" else vm.rigid_substrate_dofs()
+        res = [dict(case=name, triangles=vm.mono.n_tri, **_solve(vm, p, dofs, meth, opts))
+               for meth in ("newton-cg", "trust-krylov", "l-bfgs-b")]
+        peers = [r["wall_s"] for r in res[1:]]
+        for r in res:
+            r["speedup_vs_best_peer"] = min(peers) / res[0]["wall_s"] if r["method"] == "newton-cg" else None
+        rows += res
+    return rows
+
+
+def sphere_table(ns, dtype):
+    rows = []
+    for n in ns:
+        m = single_cell(n=n)
+        vm = VertexModel(m, dtype=dtype)
+        p = vm.params(vm.uniform_gamma(1.0), kappa=KAPPA)
+        r = relax(vm, p, vm.free_dofs())
+        A = float(r.breakdown["surface_tension"])  # uniform tension 1: energy = area
+        V = float(r.volumes[0])
+        rows.append({"n": n, "facets": m.n_tri, "success": bool(r.success), "wall_s": r.wall_time,
+                     "area_rel_error": A / (36 * math.pi * V * V) ** (1 / 3) - 1.0, "newton": int(r.nit)})
+    return rows
+
+
+def md(rows, cols):
+    out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        cells = []
+        for c in cols:
+            v = r.get(c)
+            cells.append(f"{v:.3g}" if isinstance(v, float) else str(v))
+        out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out)
+
+
+def main(smoke: bool = False, out: str | None = None, threads: int = 1, dtype=torch.float64) -> dict:
+    torch.set_num_threads(threads)
+
+    def sphere_case(n):
+        def make(dt):
+            vm = VertexModel(single_cell(n=n), dtype=dt)
+            return vm, vm.params(vm.uniform_gamma(1.0), kappa=KAPPA)
+        return make
+
+    def mono_case(rings, n):
+        def make(dt):
+            m = hex_monolayer(rings, n=n)
+            vm = VertexModel(m, dtype=dt)
+            g = radial_pattern(m, apical=lambda r: 1 + 0.5 * np.exp(-r**2 / 8), basal=1.0, lateral=0.5, dtype=dt)
+            return vm, vm.params(g, kappa=KAPPA)
+        return make
+
+    if smoke:
+        hv = hvp_table(1, 1, dtype, 3)
+        cases = [("sphere n=2", sphere_case(2), "free", {"max_outer": 3})]
+        sph = sphere_table([2], dtype)
+    else:
+        hv = hvp_table(2, 2, dtype, 20) + hvp_table(2, 4, dtype, 10)
+        K = {"max_outer": 5}
+        cases = [("sphere n=4", sphere_case(4), "free", {}), ("sphere n=8", sphere_case(8), "free", {}),
+                 ("monolayer 19 cells n=2, 5 outer", mono_case(2, 2), "rigid", K),
+                 ("monolayer 19 cells n=4, 5 outer", mono_case(2, 4), "rigid", K)]
+        sph = sphere_table([4, 8, 16], dtype)
+    sol = solver_table(cases, dtype)
+    result = {"machine": machine(dtype), "hvp": hv, "solvers": sol, "sphere": sph,
+              "surface_evolver_reference": [{"facets": 24576, "area_rel_error": 5.8e-5, "wall_s": 1.2},
+                                            {"facets": 98304, "area_rel_error": 1.4e-5, "wall_s": 7.7}]}
+    print("## HVP cost\n" + md(hv, ["mode", "triangles", "free_dofs", "t_grad_ms", "t_setup_ms", "t_hvp_ms", "hvp_over_grad"]))
+    print("\n## Solvers\n" + md(sol, ["case", "triangles", "method", "success", "wall_s", "outer", "newton_or_iters", "hvps",
+                                      "cg_per_newton", "speedup_vs_best_peer"]))
+    print("\n## Sphere accuracy vs time\n" + md(sph, ["n", "facets", "success", "wall_s", "area_rel_error", "newton"]))
+    print("\nSurface Evolver (unit cube -> sphere): 5.8e-5 at 24576 facets in 1.2 s; 1.4e-5 at 98304 facets in 7.7 s")
+    if out is None:
+        out = Path(__file__).parent / "results" / ("bench_relax_smoke.json" if smoke else "bench_relax.json")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--smoke", action="store_true")
+    ap.add_argument("--out")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--dtype", choices=["float64", "float32"], default="float64")
+    a = ap.parse_args()
+    main(a.smoke, a.out, a.threads, {"float64": torch.float64, "float32": torch.float32}[a.dtype])
