@@ -7,8 +7,8 @@ Each case is a shape with a known answer, so the summary says how far from it we
 * ``cap``: a cell on a rigid plane with basal tension ``gamma_b = gamma / 2`` relaxes to a
   spherical cap with Young's contact angle ``arccos(-gamma_b / gamma) = 120 deg``;
 * ``monolayer``: a hexagonal monolayer on a rigid plane (fixed rim, sliding basal nodes)
-  with a mild radial apical-tension peak, at refinement 1; reports volume errors and
-  mesh quality.
+  with a smooth apical-tension peak (3x baseline), at refinement ``n // 2``; reports
+  volume errors and mesh quality.
 
 Dimensionless units: cell width 1, baseline tension 1.
 """
@@ -74,11 +74,9 @@ def run_default_cases(n: int = 4, rings: int = 2, dtype=torch.float64, device=No
     if out_dir is not None:
         write_vtu(out_dir / "cap.vtu", m, r.x, p["gamma"])
     # 3. monolayer
-    # Refinement 1 (no interior face nodes): at n >= 2 the interior nodes of curved faces
-    # drift tangentially under the updated-reference regulariser (README, known limitations).
-    m = hex_monolayer(rings, n=1)
+    m = hex_monolayer(rings, n=max(1, n // 2))
     vm = VertexModel(m, dtype=dtype, device=device)
-    g = radial_pattern(m, apical=lambda rr: 1.0 + 0.5 * np.exp(-rr**2 / 8.0), basal=1.0, lateral=0.5, dtype=dtype, device=device)
+    g = radial_pattern(m, apical=lambda rr: 1.0 + 2.0 * np.exp(-rr**2 / 8.0), basal=1.0, lateral=0.5, dtype=dtype, device=device)
     p = vm.params(g, kappa=KAPPA)
     log.info("case monolayer: %s", m.summary())
     r = relax(vm, p, vm.rigid_substrate_dofs(), options=RelaxOptions(max_outer=60))

@@ -88,3 +88,17 @@ def test_bad_tessellation_parameters_raise():
         hexagonal_disc(1, width=0.0)
     with pytest.raises(ValueError, match="jitter"):
         voronoi_disc(1, jitter=0.7)
+
+
+def test_base_triangles_are_lattice_corners():
+    m = hex_monolayer(1, n=3)
+    bt = m.base_tri
+    assert np.array_equal(bt[:, 0], m.lattice[:, 0, 0]) and np.array_equal(bt[:, 1], m.lattice[:, 3, 0])
+    # every sub-triangle's nodes are affine combinations of its base triangle's corners
+    t = m.tri_parent
+    X = m.X
+    for k in range(3):
+        p = X[m.tri[:, k]]
+        a, b, c = X[bt[t, 0]], X[bt[t, 1]], X[bt[t, 2]]
+        n = np.cross(b - a, c - a)
+        assert np.abs(((p - a) * n).sum(1)).max() < 1e-12  # coplanar with the base triangle

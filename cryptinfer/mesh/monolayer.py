@@ -264,7 +264,7 @@ def build_monolayer(tess: Tessellation, height: float = 1.0, n: int = 2, width: 
         cell_centres=_ro(np.asarray(tess.centres, dtype=np.float64)),
         edges=_ro(edges), edge_kind=_ro(edge_kind), edge_cells=_ro(edge_cells),
         basal=_ro(mask([BASAL])), apical=_ro(mask([APICAL])), boundary=_ro(mask([BOUNDARY])),
-        lattice=_ro(lattice), base_tri=_ro(tri0), n=n, width=float(width), height=float(height),
+        lattice=_ro(lattice), base_tri=_ro(np.stack([lattice[:, 0, 0], lattice[:, n, 0], lattice[:, 0, n]], 1)), n=n, width=float(width), height=float(height),
         tessellation=tess,
     )
 

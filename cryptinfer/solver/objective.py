@@ -29,6 +29,8 @@ class DofMap:
     free: torch.Tensor
     dof_to_free: np.ndarray
     n_nodes: int
+    fixed: np.ndarray | None = None
+    pinned_z: np.ndarray | None = None
 
     @classmethod
     def from_masks(cls, n_nodes: int, fixed=None, pinned_z=None, device=None) -> "DofMap":
@@ -41,7 +43,9 @@ class DofMap:
         flat = np.nonzero(keep.reshape(-1))[0]
         d2f = -np.ones(3 * n_nodes, dtype=np.int64)
         d2f[flat] = np.arange(len(flat))
-        return cls(torch.as_tensor(flat, dtype=torch.int64, device=device), d2f, n_nodes)
+        fx = None if fixed is None else np.asarray(fixed, dtype=bool).copy()
+        pz = None if pinned_z is None else np.asarray(pinned_z, dtype=bool).copy()
+        return cls(torch.as_tensor(flat, dtype=torch.int64, device=device), d2f, n_nodes, fx, pz)
 
     @property
     def n_free(self) -> int:
@@ -50,6 +54,21 @@ class DofMap:
     def gather(self, x: torch.Tensor) -> torch.Tensor:
         """Free DOFs ``z`` (n_free,) of positions ``x`` (N, 3)."""
         return x.reshape(-1)[self.free]
+
+    def lift(self, z: torch.Tensor) -> torch.Tensor:
+        """(3N,) full vector with ``z`` on the free DOFs and zeros elsewhere."""
+        return torch.zeros(3 * self.n_nodes, dtype=z.dtype, device=z.device).index_put((self.free,), z)
+
+    def restrict(self, g: torch.Tensor) -> torch.Tensor:
+        """(n_free,) free entries of a full vector ``g`` (3N,)."""
+        return g[self.free]
+
+    @property
+    def B(self):
+        """(3N, n_free) scipy selection matrix (``lift`` as a matrix)."""
+        import scipy.sparse as sp
+        f = self.free.cpu().numpy()
+        return sp.csr_matrix((np.ones(len(f)), (f, np.arange(len(f)))), shape=(3 * self.n_nodes, len(f)))
 
     def scatter(self, z: torch.Tensor, x_base: torch.Tensor) -> torch.Tensor:
         """Positions (N, 3): ``x_base`` with the free DOFs replaced by ``z`` (differentiable in z)."""

@@ -77,9 +77,9 @@ class ElementHessian:
     operator as a double-backward HVP of the whole energy, at a fraction of the cost.
     """
 
-    def __init__(self, blocks, lowrank, dofs: DofMap, dtype, device):
+    def __init__(self, blocks, lowrank, dofs, dtype, device):
         n3 = 3 * dofs.n_nodes
-        self.n3, self.free = n3, dofs.free
+        self.n3, self.dofs = n3, dofs
         self.blocks = blocks
         self.lowrank = []
         for lr in lowrank:
@@ -89,14 +89,14 @@ class ElementHessian:
             self.lowrank.append((uk // n3, uk % n3, vals, lr.weights, lr.n_rows))
 
     def __call__(self, v: torch.Tensor) -> torch.Tensor:
-        full = torch.zeros(self.n3, dtype=v.dtype, device=v.device).index_put((self.free,), v)
+        full = self.dofs.lift(v)
         out = torch.zeros_like(full)
         for dof, H in self.blocks:
             out.index_add_(0, dof.reshape(-1), torch.bmm(H, full[dof].unsqueeze(-1)).reshape(-1))
         for rows, cols, vals, w, nr in self.lowrank:
             gv = torch.zeros(nr, dtype=v.dtype, device=v.device).index_add_(0, rows, vals * full[cols])
             out.index_add_(0, cols, vals * (w * gv)[rows])
-        return out[self.free]
+        return self.dofs.restrict(out)
 
 
 def project_psd(H: torch.Tensor) -> torch.Tensor:
@@ -138,21 +138,22 @@ class _SparseLU:
         return torch.as_tensor(y, dtype=self.dtype, device=self.device)
 
 
-def _free_coo(blocks, dofs: DofMap):
+def _assemble(blocks, dofs):
+    """``B^T (sum_e P_e^T H_e P_e) B`` as a scipy CSC matrix over the reduced DOFs."""
+    n3 = 3 * dofs.n_nodes
     rows, cols, vals = [], [], []
-    d2f = dofs.dof_to_free
     for dof, H in blocks:
-        d = d2f[dof.cpu().numpy()]  # (E, m)
+        d = dof.cpu().numpy()
         m = d.shape[1]
-        r = np.repeat(d, m, axis=1).reshape(-1)
-        c = np.tile(d, (1, m)).reshape(-1)
-        v = H.detach().cpu().numpy().reshape(-1)
-        ok = (r >= 0) & (c >= 0)
-        rows.append(r[ok]); cols.append(c[ok]); vals.append(v[ok])
-    return np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+        rows.append(np.repeat(d, m, axis=1).reshape(-1))
+        cols.append(np.tile(d, (1, m)).reshape(-1))
+        vals.append(H.detach().cpu().numpy().reshape(-1))
+    A = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n3, n3)).tocsr()
+    B = dofs.B
+    return (B.T @ A @ B).tocsc(), B
 
 
-def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs: DofMap, shift_rel: float = 1e-8,
+def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift_rel: float = 1e-8,
                          blocks=None, lowrank=None):
     """Preconditioner ``M ~ H^-1`` at ``x`` as a callable on free-DOF vectors (n_free,).
 
@@ -168,6 +169,15 @@ def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs: DofMa
     blocks = [(dof, project_psd(H)) for dof, H in blocks]
     lowrank = energy.low_rank(x, params) if lowrank is None else lowrank
     n = dofs.n_free
+    if kind == "jacobi" and not isinstance(dofs, DofMap):
+        A, B = _assemble(blocks, dofs)
+        d = A.diagonal()
+        for lr in lowrank:
+            f = sp.coo_matrix((lr.vals.cpu().numpy(), (lr.rows.cpu().numpy(), lr.dofs.cpu().numpy())),
+                              shape=(lr.n_rows, 3 * dofs.n_nodes)).tocsr() @ B
+            d = d + np.asarray(f.multiply(f).T @ lr.weights.cpu().numpy()).ravel()
+        d = d + shift_rel * d.mean() + 1e-300
+        return _Jacobi(torch.as_tensor(1.0 / d, dtype=x.dtype, device=x.device))
     if kind == "jacobi":
         diag = torch.zeros(3 * dofs.n_nodes, dtype=x.dtype, device=x.device)
         for dof, H in blocks:
@@ -181,18 +191,15 @@ def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs: DofMa
         d = diag[dofs.free]
         d = d + shift_rel * d.mean() + torch.finfo(x.dtype).tiny
         return _Jacobi(1.0 / d)
-    r, c, v = _free_coo(blocks, dofs)
-    A = sp.coo_matrix((v, (r, c)), shape=(n, n)).tocsc()
+    A, B = _assemble(blocks, dofs)
     A = A + sp.identity(n, format="csc") * (shift_rel * max(float(A.diagonal().mean()), 1e-300))
     lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     G = Z = S_inv = None
     if lowrank:
         Gs, ws = [], []
         for lr in lowrank:
-            f = dofs.dof_to_free[lr.dofs.cpu().numpy()]
-            ok = f >= 0
-            Gs.append(sp.coo_matrix((lr.vals.cpu().numpy()[ok], (lr.rows.cpu().numpy()[ok], f[ok])),
-                                    shape=(lr.n_rows, n)))
+            Gs.append(sp.coo_matrix((lr.vals.cpu().numpy(), (lr.rows.cpu().numpy(), lr.dofs.cpu().numpy())),
+                                    shape=(lr.n_rows, 3 * dofs.n_nodes)).tocsr() @ B)
             ws.append(lr.weights.detach().cpu().numpy())
         G = sp.vstack(Gs).tocsr()
         w = np.concatenate(ws)

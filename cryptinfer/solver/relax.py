@@ -7,8 +7,10 @@ comparison, scipy ``trust-krylov`` or ``L-BFGS-B`` on the same torch energy).
 
 Stopping criteria (both must hold, checked after every outer step):
 
-* ``max|grad W(x_{k+1})| <= gtol * force_scale`` on the free DOFs -- the gradient of ``W``
-  alone, without the regulariser, so the result is a true equilibrium; and
+* ``max|B^T grad W(x_{k+1})| <= gtol * force_scale`` -- the gradient of ``W`` alone,
+  without the regulariser, on the reduced coordinates of :mod:`.slaved` (with
+  ``parametrisation="full"``: the full gradient on the free DOFs), so the result is an
+  equilibrium of ``W`` with the nodes distributed by the parametrisation; and
 * ``max|x_{k+1} - x_k| <= xtol * width``.
 
 ``force_scale`` defaults to ``gamma_ref * width`` with ``gamma_ref`` the largest tension.
@@ -36,6 +38,7 @@ from ..energy import Energy
 from .newton_cg import NewtonOptions, newton_cg
 from .objective import DofMap, Objective
 from .precond import build_preconditioner
+from .slaved import slaved_dofs
 
 __all__ = ["RelaxOptions", "relax", "METHODS"]
 
@@ -56,6 +59,10 @@ class RelaxOptions:
     inner_rtol : inner tolerance relative to the current ``max|grad W|`` (inexact proximal
         steps; never below ``gtol / 2``).
     method : "newton-cg" (ours), "trust-krylov" or "l-bfgs-b" (scipy peers, same energy).
+    parametrisation : "slaved" (default): each outer step works on the reduced coordinates
+        of :mod:`.slaved` (nodes follow the cell vertices tangentially; the stopping rule
+        uses ``B^T grad W``); "full": every free coordinate (the discrete tangential
+        minimiser can be degenerate on curved heterogeneous faces).
     newton : :class:`NewtonOptions` of the inner Newton-CG.
     collapse_area, collapse_edge : area and edge-length ratios (current / initial) below
         which a triangle counts as collapsed.
@@ -72,6 +79,7 @@ class RelaxOptions:
     max_retries: int = 6
     inner_rtol: float = 0.05
     method: str = "newton-cg"
+    parametrisation: str = "slaved"
     newton: NewtonOptions = field(default_factory=NewtonOptions)
     collapse_area: float = 1e-3
     collapse_edge: float = 1e-2
@@ -80,6 +88,8 @@ class RelaxOptions:
     width: float | None = None
 
     def __post_init__(self):
+        if self.parametrisation not in ("slaved", "full"):
+            raise ValueError(f"parametrisation must be 'slaved' or 'full', got {self.parametrisation!r}")
         if self.method not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         for k in ("gtol", "xtol", "reg_eta"):
@@ -135,7 +145,7 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
     -------
     OptimizeResult with ``x`` (N, 3) tensor, ``success``, ``message``, ``n_outer``, ``nit``
     (Newton steps, all outer steps), ``nhvp``, ``ncg``, ``nfev``, ``ngev``, ``grad_max``
-    (max|grad W| at the end), ``step_max``, ``volumes`` (C,), ``volume_rel_error`` (C,),
+    (max|B^T grad W| at the end), ``grad_max_full`` (max|grad W| over all free DOFs), ``step_max``, ``volumes`` (C,), ``volume_rel_error`` (C,),
     ``breakdown`` (energy per term of W), ``quality`` (degeneracy report), ``history``,
     ``params`` (with final multipliers), ``options`` (resolved) and ``wall_time`` (s).
     """
@@ -165,12 +175,21 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
     if newton_opts.max_step is None:
         newton_opts = replace(newton_opts, max_step=0.5 * width)
 
-    def grad_W(xc):
-        obj = Objective(W, params, dofs, xc)
-        f, g = obj.f_and_grad(dofs.gather(xc))
-        return f, g
+    def reduced(xc):
+        if options.parametrisation == "full":
+            return dofs
+        return slaved_dofs(model.mono, xc, dofs.fixed, dofs.pinned_z)
 
-    _, gW = grad_W(x)
+    def grad_W(xc, dk):
+        """W and ``B^T grad W`` on the reduced DOFs, plus the max of the full free gradient."""
+        xx = xc.detach().clone().requires_grad_(True)
+        e = W(xx, params)
+        (G,) = torch.autograd.grad(e, xx)
+        full = float(dofs.gather(G).abs().max()) if dofs.n_free else 0.0
+        return e.item(), dk.restrict(G.reshape(-1)), full
+
+    dk = reduced(x)
+    _, gW, gfull = grad_W(x, dk)
     gmax = float(gW.abs().max()) if gW.numel() else 0.0
     step = math.inf
     quality = mesh_quality(model.mono, x, x_init, options.collapse_area, options.collapse_edge)
@@ -181,12 +200,12 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
         for attempt in range(options.max_retries + 1):
             p = dict(params, X_ref=x, reg_mu=torch.tensor(reg_mu, dtype=x.dtype, device=x.device),
                      reg_lam=torch.tensor(reg_mu * options.reg_lam_ratio, dtype=x.dtype, device=x.device))
-            obj = Objective(WR, p, dofs, x, hvp_mode=newton_opts.hvp_mode)
-            z0 = dofs.gather(x)
+            obj = Objective(WR, p, dk, x, hvp_mode=newton_opts.hvp_mode)
+            z0 = dk.gather(x)
             if options.method == "newton-cg":
                 def pb(z, o, p=p):
                     shared = o.hvp_mode == "element"
-                    return build_preconditioner(newton_opts.precond, WR, dofs.scatter(z, x), p, dofs,
+                    return build_preconditioner(newton_opts.precond, WR, dk.scatter(z, x), p, dk,
                                                 blocks=o.blocks if shared else None,
                                                 lowrank=o.lowrank if shared else None)
                 res = newton_cg(obj, z0, inner_gtol, newton_opts, precond_builder=pb)
@@ -201,7 +220,7 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
         if not res.success:
             message = f"inner solve failed at outer step {k} after {options.max_retries} retries: {res.message}"
             break
-        x_new = dofs.scatter(res.x, x).detach()
+        x_new = dk.scatter(res.x, x).detach()
         step = float((x_new - x).abs().max())
         x = x_new
         if step < 0.1 * width:
@@ -209,10 +228,11 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
         if "vol_multiplier" in params:
             with torch.no_grad():
                 params["vol_multiplier"] = params["vol_multiplier"] + params["kappa"] * (model.volumes(x) - params["V0"])
-        fW, gW = grad_W(x)
+        dk = reduced(x)
+        fW, gW, gfull = grad_W(x, dk)
         gmax = float(gW.abs().max()) if gW.numel() else 0.0
         quality = mesh_quality(model.mono, x, x_init, options.collapse_area, options.collapse_edge)
-        info = {"outer": k, "energy": fW, "grad_max": gmax, "step_max": step, "newton": int(res.nit),
+        info = {"outer": k, "energy": fW, "grad_max": gmax, "grad_max_full": gfull, "step_max": step, "newton": int(res.nit),
                 "reg_mu": reg_mu, "min_area_ratio": quality["min_area_ratio"]}
         history.append(info)
         log.info("outer %3d: W=%.10g max|grad W|=%.3e step=%.3e newton=%d min area ratio=%.3g",
@@ -237,7 +257,7 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
         verr = ((V - params["V0"]) / params["V0"]).abs()
     return OptimizeResult(
         x=x, success=success, status=0 if success else 1, message=message, n_outer=k, **counts,
-        grad_max=gmax, step_max=step, gtol_abs=gtol_abs, xtol_abs=xtol_abs,
+        grad_max=gmax, grad_max_full=gfull, step_max=step, gtol_abs=gtol_abs, xtol_abs=xtol_abs,
         volumes=V, volume_rel_error=verr, breakdown=W.breakdown(x, params), quality=quality,
         history=history, params=params, options=asdict(resolved), wall_time=time.perf_counter() - t0,
     )
