@@ -9,7 +9,8 @@ import torch
 from cryptinfer.mesh import BASAL, hex_monolayer, single_cell
 from cryptinfer.model import VertexModel
 from cryptinfer.patterns import radial_pattern, single_cell_contrast
-from cryptinfer.solver import Objective, RelaxOptions, relax
+from cryptinfer.solver import RelaxOptions, relax
+from cryptinfer.solver.slaved import slaved_dofs
 
 KAPPA = 1e4
 
@@ -45,12 +46,22 @@ def test_free_cell_becomes_a_sphere_and_obeys_laplace(spheres):
 
 
 def test_relax_reaches_an_equilibrium_of_W_alone(spheres):
+    """The reduced gradient of W alone (no regulariser), recomputed independently, is below
+    tolerance; and the slaved equilibrium agrees with the all-coordinates equilibrium, which is
+    well posed for a uniform sphere."""
     vm, p, r = spheres[4]
-    obj = Objective(vm.energy, p, vm.free_dofs(), r.x)
-    _, g = obj.f_and_grad(vm.free_dofs().gather(r.x))
-    assert float(g.abs().max()) <= r.gtol_abs
+    dk = slaved_dofs(vm.mono, r.x)
+    xx = r.x.clone().requires_grad_(True)
+    (G,) = torch.autograd.grad(vm.energy(xx, p), xx)
+    assert float(dk.restrict(G.reshape(-1)).abs().max()) <= r.gtol_abs
     assert r.step_max <= r.xtol_abs
     assert set(r.breakdown) == {"surface_tension", "volume"}  # no regulariser in the result
+    full = relax(vm, p, vm.free_dofs(), options=RelaxOptions(parametrisation="full"))
+    assert full.success and full.grad_max_full <= full.gtol_abs
+    e_s, e_f = sum(r.breakdown.values()), sum(full.breakdown.values())
+    # the slaved minimum is over a constrained node distribution: never below the full one,
+    # and above it only by a discretisation-size amount
+    assert e_f <= e_s + 1e-12 and e_s - e_f <= 1e-3 * abs(e_f)
 
 
 @pytest.mark.parametrize("ratio", [-0.5, 0.0, 0.5])
@@ -79,33 +90,54 @@ def _never_false_converged(r, mono):
         assert r.message  # says why
 
 
-def test_hard_young_angle_is_reported_honestly():
-    """gamma_b / gamma = 0.9 (contact angle 154 deg): converges, or reports the collapse."""
-    mono = single_cell(n=4)
-    vm = VertexModel(mono)
-    g = vm.uniform_gamma(1.0)
-    g[torch.as_tensor(mono.face_kind == BASAL), 0] = 0.9
-    r = relax(vm, vm.params(g, kappa=KAPPA), vm.rigid_substrate_dofs(fix_boundary=False),
-              options=RelaxOptions(max_outer=80))
-    _never_false_converged(r, mono)
-    if not r.success:
-        assert "collapsed" in r.message and r.quality["collapsed_cells"] == [0]
+def test_hard_young_angle_converges_under_refinement():
+    """gamma_b / gamma = 0.9: contact angle 154.2 deg, a nearly spherical cell on a small
+    contact disc. Converges, and the angle error falls with refinement."""
+    errs = []
+    for n in (4, 6):
+        mono = single_cell(n=n)
+        vm = VertexModel(mono)
+        g = vm.uniform_gamma(1.0)
+        g[torch.as_tensor(mono.face_kind == BASAL), 0] = 0.9
+        r = relax(vm, vm.params(g, kappa=KAPPA), vm.rigid_substrate_dofs(fix_boundary=False))
+        _never_false_converged(r, mono)
+        assert r.success, r.message
+        x = r.x.numpy()
+        rim = mono.basal & mono.boundary
+        a = np.linalg.norm(x[rim, :2] - x[rim, :2].mean(0), axis=1).mean()
+        errs.append(abs(2 * math.degrees(math.atan(x[:, 2].max() / a)) - math.degrees(math.acos(-0.9))))
+    assert errs[1] < 0.7 * errs[0] and errs[1] < 2.0, errs
 
 
-def _crypt_gamma(mono, dtype):
-    return radial_pattern(mono, apical=lambda r: 1 + 9 * np.exp(-r**2 / (2 * 1.5**2)), basal=1.0, lateral=0.1, dtype=dtype)
-
-
-@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-8), (torch.float32, 1e-4)], ids=["f64", "f32"])
-def test_monolayer_crypt_pattern_is_stable(dtype, tol):
-    """37 cells, apical peak 10x baseline, lateral 0.1 baseline. The apical tension jump
-    between neighbouring rings exceeds the summed lateral tension (Neumann triangle
-    inequality), so the central apical faces constrict to a point: the run must end with a
-    collapse report naming central cells -- never NaN, never a false "converged"."""
+@pytest.mark.parametrize("dtype,tol,volume,kappa", [(torch.float64, 1e-8, "penalty", KAPPA),
+                                                    (torch.float64, 1e-8, "augmented", 100.0),
+                                                    (torch.float32, 1e-4, "augmented", 100.0)],
+                         ids=["f64-penalty", "f64-augmented", "f32-augmented"])
+def test_monolayer_crypt_pattern_converges(dtype, tol, volume, kappa):
+    """37 cells on a rigid plane, smooth crypt-like pattern: apical tension peaking at 10x the
+    baseline over the central cells (Gaussian, sigma = 4 cell widths), lateral tension a tenth
+    of the peak, which keeps every apical junction inside the Neumann triangle inequality.
+    float32 uses the augmented Lagrangian: with a kappa = 1e4 penalty the volume term's
+    round-off (kappa * eps * V) sits at the gradient tolerance."""
     mono = hex_monolayer(3, n=2)
-    vm = VertexModel(mono, dtype=dtype)
-    r = relax(vm, vm.params(_crypt_gamma(mono, dtype), kappa=KAPPA), vm.rigid_substrate_dofs(),
-              options=RelaxOptions(gtol=tol, xtol=tol, max_outer=40))
+    vm = VertexModel(mono, dtype=dtype, volume=volume)
+    g = radial_pattern(mono, apical=lambda r: 1 + 9 * np.exp(-r**2 / 32.0), basal=1.0, lateral=1.0, dtype=dtype)
+    r = relax(vm, vm.params(g, kappa=kappa), vm.rigid_substrate_dofs(), options=RelaxOptions(gtol=tol, xtol=tol))
+    assert r.success, r.message
+    _never_false_converged(r, mono)
+    assert r.quality["n_flipped"] == 0
+    assert r.x.dtype == dtype
+
+
+def test_monolayer_pattern_without_equilibrium_is_reported():
+    """Apical peak 10x baseline with lateral tension 0.1 baseline: the apical tension jump
+    between neighbouring rings (1-3) exceeds the summed lateral tension (0.2), so no junction
+    can balance (Neumann triangle inequality) and the central apical faces constrict to a
+    point. The run must end with a collapse report naming central cells."""
+    mono = hex_monolayer(3, n=2)
+    vm = VertexModel(mono)
+    g = radial_pattern(mono, apical=lambda r: 1 + 9 * np.exp(-r**2 / (2 * 1.5**2)), basal=1.0, lateral=0.1)
+    r = relax(vm, vm.params(g, kappa=KAPPA), vm.rigid_substrate_dofs(), options=RelaxOptions(max_outer=40))
     _never_false_converged(r, mono)
     assert not r.success and "collapsed" in r.message
     assert set(r.quality["collapsed_cells"]) <= set(range(7)), r.quality["collapsed_cells"]
@@ -118,6 +150,7 @@ def test_thousandfold_contrast_on_one_cell_names_that_cell():
     g = single_cell_contrast(mono, base, cell=10, factor=1000.0)
     r = relax(vm, vm.params(g, kappa=KAPPA), vm.rigid_substrate_dofs(), options=RelaxOptions(max_outer=40))
     _never_false_converged(r, mono)
+    assert not r.success  # a 1000x apical tension constricts that cell's apical face to a point
     if not r.success:
         assert 10 in r.quality["collapsed_cells"], r.message
         assert "cells" in r.message and "10" in r.message
