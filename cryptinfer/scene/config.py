@@ -1,0 +1,437 @@
+"""Scene files: a TOML description of one crypt simulation, read into frozen dataclasses.
+
+A scene declares the tissue, its tension pattern, the substrate, the optional effects, the
+solver options and the outputs (DESIGN.md §1.4, §1.6). Every field has a default, so an
+empty file is a valid scene (:func:`default_scene`); the shipped, fully commented default
+is ``cryptinfer/scenes/default.toml`` (:data:`DEFAULT_SCENE_PATH`).
+
+Units (DESIGN.md §2): lengths in micrometres (``*_um``), tensions in mN/m (= nN/um). The
+tension pattern itself is dimensionless: tensions are in units of ``gamma_max`` and
+positions/widths of the pattern in cell widths (``cell_width_um``); the runner multiplies
+tensions by ``gamma_max_mN_per_m``.
+
+Validation is strict: unknown sections and keys, wrong TOML types (a TOML integer is accepted
+where a float is expected; a boolean is never accepted as a number and an integer never as a
+boolean), out-of-range values and inconsistent combinations raise :class:`SceneError`, whose
+message names the file, the ``[section] key`` and what was expected, e.g.
+``scene.toml: [tissue] cell_width_um must be a positive number, got -2 (integer)``.
+
+Example
+-------
+>>> from cryptinfer.scene import load_scene
+>>> scene = load_scene("my_crypt.toml")            # doctest: +SKIP
+>>> scene.tissue.rings, scene.tension.gamma_max_mN_per_m  # doctest: +SKIP
+(6, 4.6)
+"""
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+__all__ = [
+    "SceneError", "Scene", "TissueConfig", "TensionConfig", "SubstrateConfig", "EffectsConfig",
+    "SolverConfig", "OutputConfig", "load_scene", "parse_scene", "scene_from_toml_string",
+    "default_scene", "DEFAULT_SCENE_PATH",
+]
+
+#: The shipped default scene (identical to :func:`default_scene`).
+DEFAULT_SCENE_PATH = Path(__file__).resolve().parent.parent / "scenes" / "default.toml"
+
+
+class SceneError(ValueError):
+    """An invalid scene or tension-profile file; the message names file, key and expectation."""
+
+
+# -- field specifications ----------------------------------------------------------------
+# Each dataclass field carries metadata: kind (float | int | bool | choice | path),
+# a predicate ``ok`` on the converted value and the human-readable ``expect`` text.
+
+def _f(default, kind, expect, ok=None, choices=None, optional=False):
+    return field(default=default, metadata=dict(kind=kind, expect=expect, ok=ok, choices=choices,
+                                                optional=optional))
+
+
+_pos = (lambda v: v > 0, "a positive number")
+_nonneg = (lambda v: v >= 0, "a non-negative number")
+
+
+def _num(default, rule=_nonneg, optional=False):
+    ok, expect = rule
+    return _f(default, "float", expect, ok, optional=optional)
+
+
+def _int(default, lo):
+    return _f(default, "int", f"an integer >= {lo}", lambda v: v >= lo)
+
+
+def _choice(default, choices):
+    return _f(default, "choice", "one of " + ", ".join(repr(c) for c in choices), choices=tuple(choices))
+
+
+@dataclass(frozen=True)
+class TissueConfig:
+    """``[tissue]``: the planar tessellation and the prismatic cells built on it.
+
+    Attributes
+    ----------
+    tessellation : ``"hexagonal"`` (regular hexagons) or ``"voronoi"`` (jittered seeds).
+    rings : int >= 0, rings of cells around the central cell (6 rings = 127 cells).
+    cell_width_um : float > 0, centre-to-centre distance of neighbouring cells (um); also the
+        length unit of the tension pattern.
+    cell_height_um : float > 0, cell height (um).
+    refinement : int >= 1, triangle segments per junction edge (``n`` of the mesh).
+    voronoi_jitter : float in [0, 0.5), seed displacement in cell widths (voronoi only).
+    seed : int >= 0, RNG seed of the voronoi jitter.
+    """
+
+    tessellation: str = _choice("hexagonal", ("hexagonal", "voronoi"))
+    rings: int = _int(6, 0)
+    cell_width_um: float = _num(6.0, _pos)
+    cell_height_um: float = _num(18.0, _pos)
+    refinement: int = _int(2, 1)
+    voronoi_jitter: float = _f(0.15, "float", "a number in [0, 0.5)", lambda v: 0 <= v < 0.5)
+    seed: int = _int(0, 0)
+
+
+@dataclass(frozen=True)
+class TensionConfig:
+    """``[tension]``: the surface-tension pattern (DESIGN.md §1.6).
+
+    Tensions are in units of ``gamma_max``; radii and widths in cell widths. The parametric
+    profiles are Gaussian bumps over a baseline,
+
+    ``apical(r) = apical_baseline + (apical_peak - apical_baseline) * exp(-(r - apical_peak_radius)**2 / (2 s_a**2))``
+
+    with ``s_a = sqrt(apical_width**2 + broadening**2)`` (the widths are Gaussian standard
+    deviations), the same for ``basal``; ``lateral`` is constant. So ``*_peak`` is the tension
+    *at* the peak (1.0 = ``gamma_max``), and ``broadening`` widens the peaks in quadrature
+    without changing their heights.
+
+    Attributes
+    ----------
+    gamma_max_mN_per_m : float > 0, the tension scale gamma_max (mN/m = nN/um).
+    source : ``"parametric"`` (the fields below) or ``"profile"`` (``profile_file``).
+    profile_file : path or None; required iff ``source == "profile"``. A CSV read by
+        :func:`cryptinfer.scene.profiles.read_profile_csv`; relative paths resolve against
+        the scene file's directory (stored resolved, absolute).
+    apical_baseline, apical_peak : float >= 0, apical tension far from / at the peak.
+    apical_peak_radius : float >= 0, peak position (0 = crypt centre), cell widths.
+    apical_width : float > 0, Gaussian SD of the apical peak, cell widths.
+    basal_baseline, basal_peak, basal_peak_radius, basal_width : the same for the basal
+        faces (the peak is the ring of the transit-amplifying zone).
+    lateral : float >= 0, lateral tension per owner cell (also the lateral value of a
+        measured profile without a lateral column). A lateral face shared by two cells
+        carries ``2 * lateral``.
+    broadening : float >= 0, extra Gaussian width added in quadrature to both peaks (cell
+        widths); parametric profiles only.
+
+    Notes
+    -----
+    Equilibrium needs the Neumann triangle inequality at every apical and basal junction,
+    ``|gamma(c1) - gamma(c2)| <= lateral(c1) + lateral(c2)``; check a pattern with
+    :func:`cryptinfer.scene.profiles.neumann_margin`. The defaults satisfy it on the default
+    6-ring hexagonal patch with a margin of about 0.16 gamma_max.
+    """
+
+    gamma_max_mN_per_m: float = _num(4.6, _pos)
+    source: str = _choice("parametric", ("parametric", "profile"))
+    profile_file: str | None = _f(None, "path", "a file path (string)", optional=True)
+    apical_baseline: float = _num(0.3)
+    apical_peak: float = _num(1.0)
+    apical_peak_radius: float = _num(0.0)
+    apical_width: float = _num(3.0, _pos)
+    basal_baseline: float = _num(0.3)
+    basal_peak: float = _num(0.6)
+    basal_peak_radius: float = _num(3.0)
+    basal_width: float = _num(1.5, _pos)
+    lateral: float = _num(0.15)
+    broadening: float = _num(0.0)
+
+
+@dataclass(frozen=True)
+class SubstrateConfig:
+    """``[substrate]``: only ``kind = "rigid"`` in this version.
+
+    A rigid substrate pins the basal nodes to ``z = 0`` (they slide in x, y) and fixes the
+    outer lateral boundary. ``"neo-hookean"`` (deformable gel, DESIGN.md §1.5) is rejected
+    with a clear error until it is implemented.
+    """
+
+    kind: str = _choice("rigid", ("rigid",))
+
+
+@dataclass(frozen=True)
+class EffectsConfig:
+    """``[effects]``: optional energy terms.
+
+    Attributes
+    ----------
+    line_tension : bool, add apical/basal junction line tension (off by default).
+    line_tension_value : float >= 0, line tension in units of ``gamma_max * cell width``
+        (nN when multiplied out).
+    volume : ``"penalty"`` (``kappa/2 (V - V0)^2``) or ``"augmented"`` (augmented Lagrangian).
+    kappa : float > 0, dimensionless volume stiffness; physical
+        ``kappa_phys = kappa * gamma_max / cell_width**4`` (nN/um^5).
+    """
+
+    line_tension: bool = _f(False, "bool", "a boolean (true or false)")
+    line_tension_value: float = _num(0.05)
+    volume: str = _choice("penalty", ("penalty", "augmented"))
+    kappa: float = _num(1e4, _pos)
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """``[solver]``: relaxation options.
+
+    Attributes
+    ----------
+    gtol : float > 0, stopping tolerance on ``||grad||_inf`` of the free DOFs relative to
+        ``gamma_max * cell_width``.
+    xtol : float > 0, stopping tolerance on the outer-step displacement relative to the
+        cell width.
+    max_outer : int >= 1, maximum proximal (outer) steps.
+    dtype : ``"float64"`` (default) or ``"float32"``.
+    threads : int >= 1, torch intra-op threads (1 is usually fastest on 2-core machines).
+    """
+
+    gtol: float = _num(1e-8, _pos)
+    xtol: float = _num(1e-8, _pos)
+    max_outer: int = _int(200, 1)
+    dtype: str = _choice("float64", ("float64", "float32"))
+    threads: int = _int(1, 1)
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """``[output]``: what is written.
+
+    Attributes
+    ----------
+    vtu : bool, write viewer (``.vtu``) files.
+    png : bool, write figures.
+    traction_filter_width_um : float > 0, Gaussian filter width of the traction field (um);
+        omitted = the cell width (resolved by :func:`parse_scene`, so a parsed scene always
+        holds a number).
+    profile_bins : int >= 2, radial bins of the azimuthally averaged profiles.
+    sectors : int >= 2, angular sectors for the sector-wise profiles.
+    """
+
+    vtu: bool = _f(True, "bool", "a boolean (true or false)")
+    png: bool = _f(True, "bool", "a boolean (true or false)")
+    traction_filter_width_um: float | None = _num(None, _pos, optional=True)
+    profile_bins: int = _int(20, 2)
+    sectors: int = _int(6, 2)
+
+
+_SECTIONS: dict[str, type] = {
+    "tissue": TissueConfig, "tension": TensionConfig, "substrate": SubstrateConfig,
+    "effects": EffectsConfig, "solver": SolverConfig, "output": OutputConfig,
+}
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A fully resolved scene (all sections, every field set).
+
+    ``source`` (the file it came from, or ``"<string>"``/``"<default>"``) is informative
+    only: it is not compared by ``==`` and not part of :meth:`to_dict`.
+    """
+
+    tissue: TissueConfig = field(default_factory=TissueConfig)
+    tension: TensionConfig = field(default_factory=TensionConfig)
+    substrate: SubstrateConfig = field(default_factory=SubstrateConfig)
+    effects: EffectsConfig = field(default_factory=EffectsConfig)
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    source: str = field(default="<default>", compare=False)
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """Nested ``{section: {key: value}}``, JSON-serialisable (paths as strings).
+
+        ``parse_scene(scene.to_dict()) == scene``.
+        """
+        return {name: asdict(getattr(self, name)) for name in _SECTIONS}
+
+    def updated(self, overrides: Mapping[str, Any]) -> "Scene":
+        """A validated copy with ``{"section.key": value}`` overrides (e.g. for ensembles).
+
+        Raises :class:`SceneError` like :func:`parse_scene` for invalid keys or values.
+        """
+        d = self.to_dict()
+        for dotted, value in overrides.items():
+            sec, _, key = str(dotted).partition(".")
+            if sec not in d or not key:
+                raise SceneError(f"{self.source}: override {dotted!r} must be 'section.key' with section one of "
+                                 + ", ".join(_SECTIONS))
+            d[sec][key] = value
+        # traction filter width was resolved from the cell width: re-resolve if that changes
+        if "tissue.cell_width_um" in overrides and "output.traction_filter_width_um" not in overrides \
+                and self.output.traction_filter_width_um == self.tissue.cell_width_um:
+            d["output"]["traction_filter_width_um"] = None
+        return parse_scene(d, source=self.source)
+
+
+# -- parsing -----------------------------------------------------------------------------
+
+def _toml_type(v: Any) -> str:
+    if isinstance(v, bool):
+        return "boolean"
+    if isinstance(v, int):
+        return "integer"
+    if isinstance(v, float):
+        return "float"
+    if isinstance(v, str):
+        return "string"
+    if isinstance(v, Mapping):
+        return "table"
+    if isinstance(v, (list, tuple)):
+        return "array"
+    return type(v).__name__
+
+
+def _convert(src: str, section: str, f, v: Any) -> Any:
+    m = f.metadata
+    kind, expect = m["kind"], m["expect"]
+
+    def bad(extra=""):
+        return SceneError(f"{src}: [{section}] {f.name} must be {expect}, got {v!r} ({_toml_type(v)}){extra}")
+
+    if v is None:
+        if m["optional"]:
+            return None
+        raise bad()
+    if kind == "float":
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise bad()
+        x = float(v)
+        if not math.isfinite(x) or not m["ok"](x):
+            raise bad()
+        return x
+    if kind == "int":
+        if isinstance(v, bool) or not isinstance(v, int) or not m["ok"](v):
+            raise bad()
+        return int(v)
+    if kind == "bool":
+        if not isinstance(v, bool):
+            raise bad()
+        return v
+    if kind == "choice":
+        if not isinstance(v, str):
+            raise bad()
+        if v not in m["choices"]:
+            if section == "substrate" and f.name == "kind" and v.lower().replace("_", "-") in ("neo-hookean", "neohookean"):
+                raise SceneError(f"{src}: [substrate] kind = {v!r} (deformable neo-Hookean gel) is not implemented "
+                                 f"in this version; only 'rigid' is supported")
+            raise bad()
+        return v
+    if kind == "path":
+        if not isinstance(v, (str, os.PathLike)) or str(v) == "":
+            raise bad()
+        return os.fspath(v)
+    raise AssertionError(kind)  # pragma: no cover
+
+
+def parse_scene(data: Mapping[str, Any], source: str = "<string>", base_dir: str | os.PathLike | None = None) -> Scene:
+    """Validate a scene mapping (as read from TOML) into a :class:`Scene`.
+
+    Parameters
+    ----------
+    data : ``{section: {key: value}}``; missing sections and keys take their defaults.
+    source : name used in error messages and stored as ``Scene.source`` (a file path, or
+        ``"<string>"``).
+    base_dir : directory against which a relative ``[tension] profile_file`` resolves;
+        default: the directory of ``source`` when it names a file, else the current
+        working directory.
+
+    Returns
+    -------
+    Scene, with ``profile_file`` absolute and ``traction_filter_width_um`` resolved.
+
+    Raises
+    ------
+    SceneError
+        Unknown section/key, wrong type, out-of-range value, ``profile_file`` missing with
+        ``source = "profile"`` (or given without it) or not an existing file,
+        ``[substrate] kind = "neo-hookean"``.
+    """
+    src = str(source)
+    if not isinstance(data, Mapping):
+        raise SceneError(f"{src}: a scene must be a table of sections, got {_toml_type(data)}")
+    unknown = [k for k in data if k not in _SECTIONS]
+    if unknown:
+        k = unknown[0]
+        what = f"section [{k}]" if isinstance(data[k], Mapping) else f"top-level key {k!r}"
+        raise SceneError(f"{src}: unknown {what}; expected sections: " + ", ".join(f"[{s}]" for s in _SECTIONS))
+    parts = {}
+    for name, cls in _SECTIONS.items():
+        sec = data.get(name, {})
+        if not isinstance(sec, Mapping):
+            raise SceneError(f"{src}: {name} must be a table [{name}], got {sec!r} ({_toml_type(sec)})")
+        flds = {f.name: f for f in fields(cls)}
+        for k in sec:
+            if k not in flds:
+                raise SceneError(f"{src}: [{name}] unknown key {k!r}; expected one of: " + ", ".join(flds))
+        kw = {k: _convert(src, name, flds[k], v) for k, v in sec.items()}
+        parts[name] = kw
+    # cross-field rules
+    ten = parts["tension"]
+    src_kind = ten.get("source", "parametric")
+    pf = ten.get("profile_file")
+    if src_kind == "profile" and pf is None:
+        raise SceneError(f"{src}: [tension] profile_file is required when source = 'profile'")
+    if src_kind != "profile" and pf is not None:
+        raise SceneError(f"{src}: [tension] profile_file is given but source = {src_kind!r}; "
+                         f"set source = 'profile' or remove profile_file")
+    if pf is not None:
+        p = Path(pf).expanduser()
+        if not p.is_absolute():
+            if base_dir is None:
+                base_dir = Path(src).parent if not src.startswith("<") else Path.cwd()
+            p = Path(base_dir) / p
+        p = p.resolve()
+        if not p.is_file():
+            raise SceneError(f"{src}: [tension] profile_file {pf!r} does not exist (resolved to {str(p)!r})")
+        ten["profile_file"] = str(p)
+    tissue = TissueConfig(**parts["tissue"])
+    out = parts["output"]
+    if out.get("traction_filter_width_um") is None:
+        out["traction_filter_width_um"] = tissue.cell_width_um
+    return Scene(tissue=tissue, tension=TensionConfig(**ten), substrate=SubstrateConfig(**parts["substrate"]),
+                 effects=EffectsConfig(**parts["effects"]), solver=SolverConfig(**parts["solver"]),
+                 output=OutputConfig(**out), source=src)
+
+
+def scene_from_toml_string(text: str, source: str = "<string>", base_dir: str | os.PathLike | None = None) -> Scene:
+    """Parse TOML text into a :class:`Scene` (see :func:`parse_scene`); syntax errors raise SceneError."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{source}: invalid TOML: {e}") from e
+    return parse_scene(data, source=source, base_dir=base_dir)
+
+
+def load_scene(path: str | os.PathLike) -> Scene:
+    """Read a scene TOML file (relative ``profile_file`` resolves against its directory).
+
+    Raises
+    ------
+    SceneError
+        The file cannot be read, is not valid TOML, or is not a valid scene.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise SceneError(f"{p}: cannot read scene file: {e}") from e
+    return scene_from_toml_string(text, source=str(p), base_dir=p.resolve().parent)
+
+
+def default_scene() -> Scene:
+    """The built-in default scene (the same as an empty TOML file and as ``default.toml``)."""
+    return parse_scene({}, source="<default>")
+
