@@ -1,0 +1,129 @@
+"""Figures of a crypt scene (matplotlib, optional: ``pip install cryptinfer[plot]``).
+
+matplotlib is imported lazily inside the functions, with the non-interactive "Agg" backend
+(selected only if ``matplotlib.pyplot`` has not been imported yet, so an interactive
+session keeps its backend); figures are drawn on :class:`matplotlib.figure.Figure` objects
+and written as PNG, no global pyplot state is touched. Without matplotlib the functions
+raise ``RuntimeError``; :func:`have_matplotlib` tells in advance.
+
+Sign convention of the plotted normal traction: positive when the tissue pushes into the
+substrate (-z), DESIGN.md §2.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["have_matplotlib", "plot_traction_profile", "plot_cross_section", "plot_crypt"]
+
+_MISSING = "matplotlib is not installed: pip install cryptinfer[plot]"
+
+
+def have_matplotlib() -> bool:
+    """True if matplotlib can be imported."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _figure(**kw):
+    try:
+        import matplotlib
+        if "matplotlib.pyplot" not in sys.modules:
+            matplotlib.use("Agg")
+        from matplotlib.figure import Figure
+    except ImportError as e:
+        raise RuntimeError(_MISSING) from e
+    return Figure(**kw)
+
+
+def _np(a) -> np.ndarray:
+    if hasattr(a, "detach"):
+        a = a.detach().cpu().numpy()
+    return np.asarray(a, dtype=np.float64)
+
+
+def _draw_profile(ax, profile: dict, title, r_unit: str, traction_unit: str) -> None:
+    for k in ("r_centres", "mean", "std"):
+        if k not in profile:
+            raise ValueError(f"profile needs key {k!r} (see cryptinfer.traction.radial_profile)")
+    r, m, s = _np(profile["r_centres"]), _np(profile["mean"]), _np(profile["std"])
+    if not (r.ndim == 1 and m.shape == r.shape and s.shape == r.shape):
+        raise ValueError(f"profile r_centres, mean, std must be 1D of equal length, got {r.shape}, {m.shape}, {s.shape}")
+    ax.fill_between(r, m - s, m + s, alpha=0.3, color="C0", linewidth=0, label="mean ± std")
+    ax.plot(r, m, "-o", color="C0", markersize=3, label="mean")
+    ax.axhline(0.0, color="k", linewidth=0.8)
+    ax.set_xlabel(f"r ({r_unit})")
+    ax.set_ylabel(f"normal traction ({traction_unit}), + into substrate")
+    ax.set_xlim(left=0.0)
+    ax.legend(loc="best", fontsize="small")
+    if title:
+        ax.set_title(title)
+
+
+def _draw_cross_section(ax, mono, x, y_band: float, length_unit: str) -> None:
+    x = _np(x)
+    if x.shape != (mono.n_nodes, 3):
+        raise ValueError(f"x must have shape ({mono.n_nodes}, 3), got {x.shape}")
+    if not (np.isfinite(y_band) and y_band > 0):
+        raise ValueError(f"y_band must be positive, got {y_band!r}")
+    band = np.abs(x[:, 1]) < y_band
+    apical, basal = np.asarray(mono.apical) & band, np.asarray(mono.basal) & band
+    other = band & ~apical & ~basal
+    if other.any():
+        ax.scatter(x[other, 0], x[other, 2], s=4, color="0.6", label="lateral")
+    ax.scatter(x[apical, 0], x[apical, 2], s=6, color="C3", label="apical")
+    ax.scatter(x[basal, 0], x[basal, 2], s=6, color="C0", label="basal")
+    ax.axhline(0.0, color="k", linewidth=0.6)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel(f"x ({length_unit})")
+    ax.set_ylabel(f"z ({length_unit})")
+    ax.set_title(f"cross-section |y| < {y_band:g} {length_unit}")
+    ax.legend(loc="best", fontsize="small")
+
+
+def plot_traction_profile(path, profile: dict, title: str | None = None, *, r_unit: str = "um",
+                          traction_unit: str = "kPa") -> Path:
+    """PNG of a radial normal-traction profile: mean ± std band vs r, with the zero line.
+
+    ``profile`` is the dict of :func:`cryptinfer.traction.radial_profile` (``r_centres``,
+    ``mean``, ``std``; NaN bins leave gaps). Returns the path.
+    """
+    fig = _figure(figsize=(5, 3.5), layout="constrained")
+    _draw_profile(fig.add_subplot(), profile, title, r_unit, traction_unit)
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def plot_cross_section(path, mono, x, y_band: float, *, length_unit: str = "um") -> Path:
+    """PNG of the nodes with ``|y| < y_band`` of positions ``x`` (N, 3) on the x-z plane.
+
+    Apical nodes red, basal nodes blue, others grey; equal aspect. Returns the path.
+    """
+    fig = _figure(figsize=(6, 3), layout="constrained")
+    _draw_cross_section(fig.add_subplot(), mono, x, y_band, length_unit)
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def plot_crypt(path, mono, x, profile: dict, y_band: float | None = None, title: str | None = None, *,
+               length_unit: str = "um", traction_unit: str = "kPa") -> Path:
+    """One PNG with two panels: the cross-section (left) and the traction profile (right).
+
+    ``y_band`` defaults to a quarter of the cell width ``mono.width``. Returns the path.
+    """
+    if y_band is None:
+        y_band = 0.25 * float(mono.width)
+    fig = _figure(figsize=(11, 3.8), layout="constrained")
+    a1, a2 = fig.subplots(1, 2, width_ratios=[1.4, 1.0])
+    _draw_cross_section(a1, mono, x, y_band, length_unit)
+    _draw_profile(a2, profile, title, length_unit, traction_unit)
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    return path
