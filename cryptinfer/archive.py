@@ -40,14 +40,14 @@ torch arrays and scalars are converted; any other object raises ``TypeError``).
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Mapping
 
 import h5py
 import numpy as np
+
+from .io import atomic_path
 
 __all__ = ["write_archive", "read_archive", "FORMAT", "FORMAT_VERSION"]
 
@@ -233,16 +233,8 @@ def write_archive(path, *, config: dict, versions: dict, units: dict, signs: dic
                 reference_positions=reference_positions, final_positions=final_positions, topology=topology,
                 cell_volumes=cell_volumes, volume_rel_error=volume_rel_error, energy_breakdown=energy_breakdown,
                 solver_report=solver_report, traction=traction, profile=profile, extra=extra)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".tmp-{path.name}-", suffix=".h5")
-    os.close(fd)
-    try:
-        with h5py.File(tmp, "w") as f:
-            _write(f, args)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path, ".h5") as tmp, h5py.File(tmp, "w") as f:
+        _write(f, args)
     return path
 
 

@@ -1,4 +1,5 @@
-"""Command line: ``cryptinfer run`` (the main job) and ``cryptinfer msm``."""
+"""Command line: ``cryptinfer run [SCENE.toml]`` (the main job: a crypt on a rigid substrate),
+``cryptinfer shapes`` (relaxation cases with exact answers) and ``cryptinfer msm``."""
 from __future__ import annotations
 
 import argparse
@@ -14,7 +15,37 @@ from . import __version__
 __all__ = ["main", "build_parser"]
 
 
-def _run(args) -> int:
+def _run_scene(args) -> int:
+    from .scene import SceneError, default_scene, load_scene, scene_profile
+    from .scene.run import run_scene
+
+    try:
+        scene = default_scene() if args.scene is None else load_scene(args.scene)
+        scene_profile(scene)  # reads and validates a measured profile file before anything runs
+    except SceneError as e:
+        print(f"cryptinfer run: {e}", file=sys.stderr)
+        return 2
+    if args.threads_given:
+        scene = scene.updated({"solver.threads": args.threads})
+    label = "the default crypt scene" if args.scene is None else args.scene
+    print(f"cryptinfer {__version__}: {label}: {scene.tissue.rings} rings, refinement {scene.tissue.refinement}, "
+          f"gamma_max = {scene.tension.gamma_max_mN_per_m:g} mN/m, cell {scene.tissue.cell_width_um:g} x "
+          f"{scene.tissue.cell_height_um:g} um, substrate {scene.substrate.kind}")
+    s = run_scene(scene, args.out)
+    status = "converged" if s["success"] else "FAILED"
+    print(f"  {status} in {s['wall_time_s']:.1f} s: {s['outer_steps']} outer / {s['newton_steps']} Newton steps, "
+          f"{s['cells']} cells, {s['triangles']} triangles")
+    if not s["success"]:
+        print(f"  {s['message']}")
+    print(f"  normal traction (filtered): peak push {1e3 * s['peak_push_kPa']:.1f} Pa, "
+          f"peak pull {1e3 * s['peak_pull_kPa']:.1f} Pa (positive = into the substrate)")
+    print(f"  max cell volume error {s['max_volume_error']:.1e}; force balance residual "
+          f"{s['force_balance_relative_residual']:.1e} (relative); energy terms: {', '.join(s['energy_terms'])}")
+    print("  files: " + ", ".join(s["files"]))
+    return 0 if s["success"] else 1
+
+
+def _shapes(args) -> int:
     from .defaults import run_default_cases
     from .io import write_json_atomic
 
@@ -24,9 +55,9 @@ def _run(args) -> int:
     t0 = time.perf_counter()
     res = run_default_cases(n=args.n, rings=args.rings, dtype=dtype, out_dir=out)
     meta = {"cryptinfer": __version__, "torch": torch.__version__, "dtype": args.dtype, "threads": torch.get_num_threads(),
-            "units": "dimensionless: cell width 1, baseline tension 1", "options": vars(args) | {"func": None}}
+            "units": "dimensionless: cell width 1, baseline tension 1", "options": {k: v for k, v in vars(args).items() if k != "func"}}
     write_json_atomic(out / "summary.json", {"meta": meta, "cases": res})
-    print(f"cryptinfer {__version__}: default relaxation cases (n={args.n}, {args.dtype}) in {time.perf_counter() - t0:.1f} s")
+    print(f"cryptinfer {__version__}: relaxation cases with exact answers (n={args.n}, {args.dtype}) in {time.perf_counter() - t0:.1f} s")
     for name, r in res.items():
         extra = ""
         if "laplace_rel_error" in r:
@@ -45,14 +76,19 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="cryptinfer", description=__doc__)
     ap.add_argument("--version", action="version", version=f"cryptinfer {__version__}")
     ap.add_argument("-v", "--verbose", action="count", default=0, help="-v: progress per outer step; -vv: per Newton step")
-    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1: fastest on shared 2-core machines)")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch intra-op threads (default: the scene's, else 1; 1 is fastest on shared 2-core machines)")
     sub = ap.add_subparsers(dest="command")
-    run = sub.add_parser("run", help="relax the default cases (sphere, spherical cap, monolayer) and summarise")
+    run = sub.add_parser("run", help="run a scene (default: the built-in crypt on a rigid substrate)")
+    run.add_argument("scene", nargs="?", default=None, help="scene TOML file (default: cryptinfer/scenes/default.toml)")
     run.add_argument("--out", default="cryptinfer-out", help="output directory (default: ./cryptinfer-out)")
-    run.add_argument("--n", type=int, default=4, help="refinement: segments per junction edge (default 4)")
-    run.add_argument("--rings", type=int, default=2, help="rings of the monolayer case (default 2: 19 cells)")
-    run.add_argument("--dtype", choices=["float64", "float32"], default="float64")
-    run.set_defaults(func=_run)
+    run.set_defaults(func=_run_scene)
+    sh = sub.add_parser("shapes", help="relax the cases with exact answers (sphere, spherical cap, monolayer)")
+    sh.add_argument("--out", default="cryptinfer-shapes", help="output directory (default: ./cryptinfer-shapes)")
+    sh.add_argument("--n", type=int, default=4, help="refinement: segments per junction edge (default 4)")
+    sh.add_argument("--rings", type=int, default=2, help="rings of the monolayer case (default 2: 19 cells)")
+    sh.add_argument("--dtype", choices=["float64", "float32"], default="float64")
+    sh.set_defaults(func=_shapes)
     try:
         from .msm.cli import add_parser as add_msm
     except ImportError:  # pragma: no cover - msm ships with the package
@@ -71,7 +107,9 @@ def main(argv=None) -> int:
                         format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     if args.verbose == 0:
         logging.getLogger("cryptinfer.solver").setLevel(logging.WARNING)
-    torch.set_num_threads(max(1, args.threads))
+    args.threads_given = args.threads is not None
+    args.threads = max(1, args.threads or 1)
+    torch.set_num_threads(args.threads)
     return args.func(args)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
 
 import meshio
@@ -11,15 +12,32 @@ import numpy as np
 
 from .mesh import Monolayer
 
-__all__ = ["write_vtu", "write_json_atomic"]
+__all__ = ["write_vtu", "write_json_atomic", "atomic_path"]
 
 
-def write_vtu(path, mono: Monolayer, x, gamma=None) -> Path:
+@contextmanager
+def atomic_path(path, suffix: str = ""):
+    """Yield a temporary path beside ``path``; on success move it onto ``path`` (``os.replace``),
+    on any exception remove it. A reader never sees a half-written file."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".tmp-{path.name}-", suffix=suffix)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_vtu(path, mono: Monolayer, x, gamma=None, point_data=None) -> Path:
     """Write the tissue at positions ``x`` (N, 3) as a VTU of triangles (ParaView opens it).
 
     Cell data: ``face_kind`` (0 apical, 1 basal, 2 lateral, 3 boundary), ``face``,
     ``owner0``/``owner1`` (cells, -1 none) and, if given, ``tension`` (sum of the owners'
-    tensions of each triangle's face, the unit of ``gamma``).
+    tensions of each triangle's face, the unit of ``gamma``). ``point_data``: optional dict of
+    (N,) nodal arrays (e.g. normal traction).
     """
     x = np.asarray(x.detach().cpu() if hasattr(x, "detach") else x, dtype=np.float64)
     data = {"face_kind": [mono.face_kind[mono.tri_face]], "face": [mono.tri_face],
@@ -28,22 +46,16 @@ def write_vtu(path, mono: Monolayer, x, gamma=None) -> Path:
         g = np.asarray(gamma.detach().cpu() if hasattr(gamma, "detach") else gamma)[mono.tri_face]
         data["tension"] = [np.where(mono.tri_cells >= 0, g, 0.0).sum(1)]
     path = Path(path)
-    meshio.write(path, meshio.Mesh(x, [("triangle", np.asarray(mono.tri))], cell_data=data))
+    pdata = {k: np.asarray(v, dtype=np.float64) for k, v in (point_data or {}).items()}
+    meshio.write(path, meshio.Mesh(x, [("triangle", np.asarray(mono.tri))], cell_data=data, point_data=pdata))
     return path
 
 
 def write_json_atomic(path, obj) -> Path:
     """Write JSON to ``path`` through a temporary file and an atomic rename (never half-written)."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".json")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2, default=_default)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path, ".json") as tmp, open(tmp, "w") as f:
+        json.dump(obj, f, indent=2, default=_default)
     return path
 
 

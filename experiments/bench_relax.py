@@ -14,7 +14,10 @@ Tables:
 2. Solvers on the same problems and the same stopping rule (max|grad| on free DOFs):
    our Newton-CG (element HVP, sparse-LU block preconditioner) vs scipy ``trust-krylov``
    (same torch energy and HVP) vs scipy ``L-BFGS-B``; the outer proximal loop is the same.
-   Sphere: full relaxation. Monolayer: the first ``K`` outer steps (same inner problems).
+   Sphere and the 37-cell crypt-like monolayer: full relaxation to the same tolerance;
+   the speed-up is against the fastest peer that reached it.
+4. The default crypt scene (127 cells) at refinements 1 and 2, each in a fresh process:
+   wall time, Newton steps, HVPs, time per HVP against time per gradient, peak memory (RSS).
 3. Free cell -> sphere: relative area error against the sphere of the same volume and
    wall time, next to Surface Evolver's figures for a unit cube (5.8e-5 at 24 576 facets in
    1.2 s; 1.4e-5 at 98 304 facets in 7.7 s on this kind of machine).
@@ -98,9 +101,11 @@ def solver_table(cases, dtype):
         dofs = vm.free_dofs() if constraint == "free" else vm.rigid_substrate_dofs()
         res = [dict(case=name, triangles=vm.mono.n_tri, **_solve(vm, p, dofs, meth, opts))
                for meth in ("newton-cg", "trust-krylov", "l-bfgs-b")]
-        peers = [r["wall_s"] for r in res[1:]]
+        # only peers that reached the same tolerance count (L-BFGS-B stops at the first +inf)
+        peers = [r["wall_s"] for r in res[1:] if r["success"]]
         for r in res:
-            r["speedup_vs_best_peer"] = min(peers) / res[0]["wall_s"] if r["method"] == "newton-cg" else None
+            ok = r["method"] == "newton-cg" and res[0]["success"] and peers
+            r["speedup_vs_best_peer"] = min(peers) / res[0]["wall_s"] if ok else None
         rows += res
     return rows
 
@@ -116,6 +121,51 @@ def sphere_table(ns, dtype):
         V = float(r.volumes[0])
         rows.append({"n": n, "facets": m.n_tri, "success": bool(r.success), "wall_s": r.wall_time,
                      "area_rel_error": A / (36 * math.pi * V * V) ** (1 / 3) - 1.0, "newton": int(r.nit)})
+    return rows
+
+
+_CRYPT_CASE = r"""
+import json, resource, sys, time, warnings
+warnings.filterwarnings("ignore")
+import torch
+torch.set_num_threads(1)
+from cryptinfer.scene import default_scene
+from cryptinfer.scene.run import simulate
+from cryptinfer.energy import Energy
+from cryptinfer.solver import Objective
+n = int(sys.argv[1])
+t = time.perf_counter()
+sim = simulate(default_scene().updated({"tissue.refinement": n}))
+wall = time.perf_counter() - t
+r, m = sim["result"], sim["model"]
+p = dict(r.params, X_ref=r.x, reg_mu=torch.tensor(0.01, dtype=r.x.dtype), reg_lam=torch.tensor(0.01, dtype=r.x.dtype))
+WR = Energy(list(m.energy.terms) + [m.regulariser])
+dofs = m.rigid_substrate_dofs()
+o = Objective(WR, p, dofs, r.x, hvp_mode="element")  # the solver default
+z = dofs.gather(r.x)
+def timeit(f, k=10):
+    f(); t0 = time.perf_counter()
+    for _ in range(k): f()
+    return (time.perf_counter() - t0) / k
+tg = timeit(lambda: o.f_and_grad(z))
+o.set_point(z); v = torch.randn(dofs.n_free, dtype=r.x.dtype)
+th = timeit(lambda: o.hvp(v))
+ts = timeit(lambda: o.set_point(z), 3)
+print(json.dumps({"case": f"default crypt n={n}", "cells": sim["mono"].n_cells, "triangles": sim["mono"].n_tri,
+                  "success": bool(r.success), "wall_s": wall, "outer": int(r.n_outer), "newton": int(r.nit),
+                  "hvps": int(r.nhvp), "t_grad_ms": 1e3 * tg, "t_hvp_ms": 1e3 * th, "t_setup_ms": 1e3 * ts,
+                  "hvp_over_grad": th / tg, "peak_rss_MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+
+def crypt_table(ns):
+    """The default crypt scene at refinements ``ns``, each in a fresh process (peak RSS)."""
+    import subprocess
+    import sys
+    rows = []
+    for n in ns:
+        out = subprocess.run([sys.executable, "-c", _CRYPT_CASE, str(n)], capture_output=True, text=True, check=True)
+        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
     return rows
 
 
@@ -140,10 +190,10 @@ def main(smoke: bool = False, out: str | None = None, threads: int = 1, dtype=to
         return make
 
     def mono_case(rings, n):
-        def make(dt):
+        def make(dt):  # the crypt-like pattern of tests/test_relax_shapes.py
             m = hex_monolayer(rings, n=n)
             vm = VertexModel(m, dtype=dt)
-            g = radial_pattern(m, apical=lambda r: 1 + 0.5 * np.exp(-r**2 / 8), basal=1.0, lateral=0.5, dtype=dt)
+            g = radial_pattern(m, apical=lambda r: 1 + 9 * np.exp(-r**2 / 32), basal=1.0, lateral=1.0, dtype=dt)
             return vm, vm.params(g, kappa=KAPPA)
         return make
 
@@ -151,15 +201,16 @@ def main(smoke: bool = False, out: str | None = None, threads: int = 1, dtype=to
         hv = hvp_table(1, 1, dtype, 3)
         cases = [("sphere n=2", sphere_case(2), "free", {"max_outer": 3})]
         sph = sphere_table([2], dtype)
+        crypt = []
     else:
         hv = hvp_table(2, 2, dtype, 20) + hvp_table(2, 4, dtype, 10)
-        K = {"max_outer": 5}
         cases = [("sphere n=4", sphere_case(4), "free", {}), ("sphere n=8", sphere_case(8), "free", {}),
-                 ("monolayer 19 cells n=2, 5 outer", mono_case(2, 2), "rigid", K),
-                 ("monolayer 19 cells n=4, 5 outer", mono_case(2, 4), "rigid", K)]
+                 ("monolayer 37 cells n=2", mono_case(3, 2), "rigid", {}),
+                 ("monolayer 37 cells n=4", mono_case(3, 4), "rigid", {})]
         sph = sphere_table([4, 8, 16], dtype)
+        crypt = crypt_table([1, 2])
     sol = solver_table(cases, dtype)
-    result = {"machine": machine(dtype), "hvp": hv, "solvers": sol, "sphere": sph,
+    result = {"machine": machine(dtype), "hvp": hv, "solvers": sol, "sphere": sph, "crypt": crypt,
               "surface_evolver_reference": [{"facets": 24576, "area_rel_error": 5.8e-5, "wall_s": 1.2},
                                             {"facets": 98304, "area_rel_error": 1.4e-5, "wall_s": 7.7}]}
     print("## HVP cost\n" + md(hv, ["mode", "triangles", "free_dofs", "t_grad_ms", "t_setup_ms", "t_hvp_ms", "hvp_over_grad"]))
@@ -167,6 +218,10 @@ def main(smoke: bool = False, out: str | None = None, threads: int = 1, dtype=to
                                       "cg_per_newton", "speedup_vs_best_peer"]))
     print("\n## Sphere accuracy vs time\n" + md(sph, ["n", "facets", "success", "wall_s", "area_rel_error", "newton"]))
     print("\nSurface Evolver (unit cube -> sphere): 5.8e-5 at 24576 facets in 1.2 s; 1.4e-5 at 98304 facets in 7.7 s")
+    if crypt:
+        print("\n## Default crypt (rigid substrate)\n" + md(crypt, ["case", "cells", "triangles", "success", "wall_s", "outer",
+                                                                   "newton", "hvps", "t_grad_ms", "t_hvp_ms", "t_setup_ms",
+                                                                   "hvp_over_grad", "peak_rss_MB"]))
     if out is None:
         out = Path(__file__).parent / "results" / ("bench_relax_smoke.json" if smoke else "bench_relax.json")
     out = Path(out)

@@ -22,7 +22,6 @@ import json
 import logging
 import os
 
-import numpy as np
 import torch
 
 from cryptinfer.msm import element_moduli, msm_solve, radial_grid

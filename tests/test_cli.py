@@ -1,11 +1,11 @@
-"""The main job end to end at smoke size."""
+"""The shapes command end to end at smoke size (the crypt main job: tests/test_crypt_rigid.py)."""
 import json
 
 from cryptinfer.cli import main
 
 
-def test_main_job_runs_and_writes_summary(tmp_path):
-    rc = main(["run", "--out", str(tmp_path), "--n", "2", "--rings", "1"])
+def test_shapes_command_runs_and_writes_summary(tmp_path):
+    rc = main(["shapes", "--out", str(tmp_path), "--n", "2", "--rings", "1"])
     s = json.loads((tmp_path / "summary.json").read_text())
     assert set(s["cases"]) == {"sphere", "cap", "monolayer"}
     assert s["cases"]["sphere"]["success"] and s["cases"]["sphere"]["laplace_rel_error"] < 0.05

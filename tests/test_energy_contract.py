@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from cryptinfer.energy import Energy, LineTension, MembraneRegulariser, SurfaceTension, Topology, VolumePenalty
+from cryptinfer.energy import LineTension, MembraneRegulariser, SurfaceTension, Topology, VolumePenalty
 from cryptinfer.geometry import cell_volumes, triangle_areas
 from cryptinfer.mesh import hex_monolayer, single_cell, voronoi_monolayer
 from cryptinfer.model import VertexModel

@@ -1,6 +1,5 @@
 """`cryptinfer msm` CLI: every input format, the HDF5 layout, and bad-input rejection."""
 import json
-import os
 
 import h5py
 import numpy as np

@@ -1,5 +1,4 @@
 """Exact SD propagation vs Monte Carlo; bootstrap band properties."""
-import numpy as np
 import pytest
 import torch
 

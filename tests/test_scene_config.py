@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from cryptinfer.mesh import APICAL, BASAL, hex_monolayer
+from cryptinfer.mesh import APICAL, hex_monolayer
 from cryptinfer.scene import (DEFAULT_SCENE_PATH, MeasuredProfile, ParametricProfile, Scene, SceneError,
                               default_scene, load_scene, neumann_margin, parse_scene, read_profile_csv,
                               scene_from_toml_string, scene_profile, tension_pattern)
@@ -205,7 +205,7 @@ def test_shipped_csv_profile_pattern(mono6, tmp_path):
 
 def test_parametric_profile_shape():
     p = ParametricProfile.from_config(default_scene().tension)
-    assert p.apical(0.0) == pytest.approx(1.0) and p.basal(3.0) == pytest.approx(0.6)
+    assert p.apical(0.0) == pytest.approx(1.0) and p.basal(3.0) == pytest.approx(0.45)
     assert p.apical(50.0) == pytest.approx(0.3) and p.basal(50.0) == pytest.approx(0.3)
     wide = ParametricProfile(broadening=2.0)
     assert wide.apical(0.0) == pytest.approx(1.0) and wide.apical(3.0) > p.apical(3.0)

@@ -24,7 +24,7 @@ import math
 
 import torch
 
-from ..geometry import cell_volumes, edge_lengths, triangle_areas, triangle_cross, triangle_vectors, volume_gradient_coo
+from ..geometry import cell_volumes, edge_lengths, triangle_areas, triangle_vectors, volume_gradient_coo
 from .base import Elements, EnergyTerm, LowRank
 from .topology import Topology
 

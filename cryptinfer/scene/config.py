@@ -145,10 +145,10 @@ class TensionConfig:
     apical_peak_radius: float = _num(0.0)
     apical_width: float = _num(3.0, _pos)
     basal_baseline: float = _num(0.3)
-    basal_peak: float = _num(0.6)
+    basal_peak: float = _num(0.45)
     basal_peak_radius: float = _num(3.0)
     basal_width: float = _num(1.5, _pos)
-    lateral: float = _num(0.15)
+    lateral: float = _num(0.25)
     broadening: float = _num(0.0)
 
 

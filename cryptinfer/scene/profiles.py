@@ -50,10 +50,10 @@ class ParametricProfile:
     apical_peak_radius: float = 0.0
     apical_width: float = 3.0
     basal_baseline: float = 0.3
-    basal_peak: float = 0.6
+    basal_peak: float = 0.45
     basal_peak_radius: float = 3.0
     basal_width: float = 1.5
-    lateral_tension: float = 0.15
+    lateral_tension: float = 0.25
     broadening: float = 0.0
 
     @classmethod

@@ -1,0 +1,177 @@
+"""Run a scene: build what it calls for, relax it, measure tractions, write the results.
+
+Pipeline (each step only if the scene asks for it):
+
+1. mesh: hexagonal or Voronoi monolayer, lengths in micrometres;
+2. tensions: the scene's profile times ``gamma_max`` (mN/m = nN/um);
+3. model: surface tension + volume (penalty or augmented Lagrangian) + line tension if on;
+   a rigid substrate builds no substrate mesh, only constraints (basal z = 0 sliding, outer
+   lateral boundary fixed);
+4. relax (:func:`cryptinfer.solver.relax`), progress logged per outer step;
+5. normal tractions at the basal nodes (reaction / lumped area, kPa, positive when the
+   tissue pushes into the substrate), Gaussian filtered, radial profile around the axis,
+   force balance between basal and boundary reactions;
+6. one HDF5 archive, and viewer files (VTU, PNG) if asked.
+
+All files are written into a temporary directory beside ``out_dir`` and moved into place
+only when everything succeeded: a failed run leaves nothing half-written.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import platform
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .. import __version__
+from ..archive import write_archive
+from ..io import write_vtu
+from ..mesh import hex_monolayer, voronoi_monolayer
+from ..model import VertexModel
+from ..solver import RelaxOptions, relax
+from ..traction import force_balance, normal_traction, radial_profile
+from .config import Scene
+from .profiles import neumann_margin, tension_pattern
+
+__all__ = ["build_monolayer_from_scene", "run_scene", "UNITS", "SIGNS"]
+
+log = logging.getLogger(__name__)
+
+UNITS = {"length": "um", "force": "nN", "traction": "kPa", "tension": "mN/m", "energy": "nN um", "volume": "um^3"}
+SIGNS = {
+    "normal_traction": "positive when the tissue pushes into the substrate (-z); traction = -f_z / A, "
+                       "f_z = -dW/dz_i the tissue's force on the substrate at basal node i, A its lumped area",
+    "z": "the substrate is the plane z = 0, the tissue lies at z >= 0 (apical side up)",
+    "tension": "positive tensions contract surfaces",
+}
+
+
+def build_monolayer_from_scene(scene: Scene):
+    """The scene's monolayer, lengths in micrometres."""
+    t = scene.tissue
+    if t.tessellation == "voronoi":
+        return voronoi_monolayer(t.rings, width=t.cell_width_um, height=t.cell_height_um, n=t.refinement,
+                                 jitter=t.voronoi_jitter, seed=t.seed)
+    return hex_monolayer(t.rings, width=t.cell_width_um, height=t.cell_height_um, n=t.refinement)
+
+
+def _versions():
+    import h5py
+    import scipy
+    return {"cryptinfer": __version__, "python": platform.python_version(), "torch": torch.__version__,
+            "numpy": np.__version__, "scipy": scipy.__version__, "h5py": h5py.__version__,
+            "platform": platform.platform()}
+
+
+def simulate(scene: Scene, device=None, callback=None) -> dict:
+    """Build and relax the scene; returns the in-memory result (no files written)."""
+    dtype = {"float64": torch.float64, "float32": torch.float32}[scene.solver.dtype]
+    w, gmax = scene.tissue.cell_width_um, scene.tension.gamma_max_mN_per_m
+    mono = build_monolayer_from_scene(scene)
+    log.info("%s", mono.summary())
+    gamma = tension_pattern(mono, scene, dtype=dtype, device=device) * gmax
+    margin = neumann_margin(mono, gamma / gmax)
+    if margin["min_margin"] < 0:
+        log.warning("the tension pattern violates the Neumann triangle inequality at %s junction of cells %s "
+                    "(margin %.3g gamma_max): no regular equilibrium exists there, expect a collapse report",
+                    margin["kind"], margin["cells"], margin["min_margin"])
+    eff = scene.effects
+    model = VertexModel(mono, line_tension=eff.line_tension, volume=eff.volume, device=device, dtype=dtype)
+    kappa = eff.kappa * gmax / w**4
+    params = model.params(gamma, kappa=kappa, line_tension=eff.line_tension_value * gmax * w if eff.line_tension else None)
+    dofs = model.rigid_substrate_dofs(fix_boundary=True)
+    opts = RelaxOptions(gtol=scene.solver.gtol, xtol=scene.solver.xtol, max_outer=scene.solver.max_outer,
+                        gamma_ref=gmax, width=w)
+    res = relax(model, params, dofs, options=opts, callback=callback)
+    xx = res.x.detach().clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(model.energy(xx, res.params), xx)
+    fw = scene.output.traction_filter_width_um or w
+    tr = normal_traction(grad, res.x, mono, filter_width=fw)
+    r_max = float(np.linalg.norm(mono.cell_centres, axis=1).max())
+    prof = radial_profile(tr["points"], tr["traction_filtered"], tr["area"], centre=(0.0, 0.0),
+                          bins=scene.output.profile_bins, r_max=r_max, sectors=scene.output.sectors)
+    bal = force_balance(grad, mono, mono.boundary)
+    return {"scene": scene, "mono": mono, "model": model, "gamma": gamma, "result": res, "grad": grad,
+            "traction": tr, "profile": prof, "balance": bal, "neumann": margin, "kappa_phys": kappa}
+
+
+def _summary(sim, wall):
+    res, tr, prof, bal = sim["result"], sim["traction"], sim["profile"], sim["balance"]
+    t = tr["traction_filtered"]
+    return {
+        "success": bool(res.success), "message": res.message, "wall_time_s": wall,
+        "cells": sim["mono"].n_cells, "triangles": sim["mono"].n_tri, "nodes": sim["mono"].n_nodes,
+        "outer_steps": int(res.n_outer), "newton_steps": int(res.nit), "hvps": int(res.nhvp),
+        "peak_push_kPa": float(t.max()), "peak_pull_kPa": float(t.min()),
+        "max_volume_error": float(res.volume_rel_error.max()),
+        "force_balance_relative_residual": float(bal["relative"]),
+        "neumann_margin": float(sim["neumann"]["min_margin"]),
+        "energy_terms": list(res.breakdown),
+        "profile_max_sector_spread_kPa": float(np.nanmax(np.asarray(prof["sector_spread"]))),
+    }
+
+
+def _write(sim, out: Path, summary: dict) -> list[Path]:
+    scene, mono, res, tr, prof, bal = sim["scene"], sim["mono"], sim["result"], sim["traction"], sim["profile"], sim["balance"]
+    topo = {"tri": mono.tri, "tri_face": mono.tri_face, "face_kind": mono.face_kind, "face_cells": mono.face_cells,
+            "face_sign": mono.face_sign, "basal": mono.basal, "apical": mono.apical, "boundary": mono.boundary}
+    solver = {k: v for k, v in res.items() if k in ("success", "message", "n_outer", "nit", "nhvp", "ncg", "nfev",
+                                                    "ngev", "grad_max", "grad_max_full", "step_max", "gtol_abs",
+                                                    "xtol_abs", "wall_time", "options", "history", "quality")}
+    solver["force_balance"] = {k: np.asarray(v.detach().cpu() if hasattr(v, "detach") else v).tolist() for k, v in bal.items()}
+    traction = {"nodes": tr["nodes"], "points": tr["points"], "force_z": tr["force_z"], "area": tr["area"],
+                "traction": tr["traction"], "traction_filtered": tr["traction_filtered"]}
+    profile = {k: prof[k] for k in ("r_centres", "r_edges", "mean", "std", "count", "sector_means")}
+    files = [write_archive(out / "crypt.h5", config=scene.to_dict(), versions=_versions(), units=UNITS, signs=SIGNS,
+                           reference_positions=mono.X, final_positions=res.x, topology=topo,
+                           cell_volumes=res.volumes, volume_rel_error=res.volume_rel_error,
+                           energy_breakdown=res.breakdown, solver_report=solver, traction=traction, profile=profile,
+                           extra={"gamma": sim["gamma"], "summary": {k: v for k, v in summary.items() if k != "energy_terms"}})]
+    if scene.output.vtu:
+        tn = np.zeros(mono.n_nodes)
+        tn[np.asarray(tr["nodes"].cpu())] = np.asarray(tr["traction_filtered"].detach().cpu())
+        files.append(write_vtu(out / "crypt.vtu", mono, res.x, sim["gamma"], point_data={"normal_traction_kPa": tn}))
+    if scene.output.png:
+        from ..plots import have_matplotlib, plot_crypt
+        if have_matplotlib():
+            files.append(plot_crypt(out / "crypt.png", mono, res.x, profile,
+                                    title=f"normal traction (kPa), gamma_max = {scene.tension.gamma_max_mN_per_m:g} mN/m"))
+        else:
+            log.warning("matplotlib is not installed: no PNG (pip install cryptinfer[plot])")
+    return files
+
+
+def run_scene(scene: Scene, out_dir, device=None) -> dict:
+    """Simulate ``scene`` and write ``crypt.h5`` (+ ``crypt.vtu``, ``crypt.png``) into ``out_dir``.
+
+    Returns the summary dict (also stored in the archive under ``/extra/summary``).
+    """
+    out_dir = Path(out_dir)
+    torch.set_num_threads(scene.solver.threads)
+    log.info("resolved scene:\n%s", json.dumps(scene.to_dict(), indent=2))
+    t0 = time.perf_counter()
+
+    def progress(info):
+        log.info("outer %3d: W = %.8g nN um, max|grad W| = %.3e nN, step = %.3e um", info["outer"], info["energy"],
+                 info["grad_max"], info["step_max"])
+
+    sim = simulate(scene, device=device, callback=progress)
+    summary = _summary(sim, time.perf_counter() - t0)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}-", dir=out_dir.parent))
+    try:
+        files = _write(sim, tmp, summary)
+        out_dir.mkdir(exist_ok=True)
+        for f in files:
+            os.replace(f, out_dir / f.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    summary["files"] = [str(out_dir / f.name) for f in files]
+    return summary

@@ -1,0 +1,116 @@
+"""The crypt on a rigid substrate: tractions, symmetry, balance, volumes, refinement,
+effects that are built only when asked for, bad scenes, and the archive."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cryptinfer.archive import read_archive
+from cryptinfer.cli import main as cli_main
+from cryptinfer.scene import default_scene
+from cryptinfer.scene.run import simulate
+
+SMOKE = {"tissue.rings": 4, "tissue.refinement": 1}
+
+
+@pytest.fixture(scope="module")
+def crypt():
+    return simulate(default_scene().updated(SMOKE))
+
+
+def test_centre_pushes_ring_pulls_axisymmetric_balanced(crypt):
+    r = crypt["result"]
+    assert r.success, r.message
+    prof = crypt["profile"]
+    mean = np.asarray(prof["mean"])
+    rc = np.asarray(prof["r_centres"]) / 6.0  # cell widths
+    ok = np.isfinite(mean)
+    assert mean[ok][0] > 0, "the crypt centre must push into the substrate"
+    ring = ok & (rc > 2.0) & (rc < 4.0)
+    assert mean[ring].min() < 0, "the transit-amplifying ring must pull"
+    peak = np.nanmax(np.abs(mean))
+    spread = np.asarray(prof["sector_spread"])
+    assert np.nanmax(spread[ok & (rc < 3.0)]) < 0.1 * peak, "profile not axisymmetric"
+    assert float(crypt["balance"]["relative"]) < 1e-3
+    assert float(r.volume_rel_error.max()) < 1e-3
+    assert r.quality["n_flipped"] == 0
+
+
+def test_traction_profile_converges_under_refinement():
+    """The default 127-cell crypt at refinements 1, 2, 3 (the pattern needs the full patch:
+    on smaller patches the transit-amplifying ring sits against the fixed rim)."""
+    profiles = []
+    for n in (1, 2, 3):
+        sim = simulate(default_scene().updated({"tissue.refinement": n, "output.profile_bins": 8}))
+        assert sim["result"].success, sim["result"].message
+        profiles.append(np.asarray(sim["profile"]["mean"]))
+    d1 = np.nanmax(np.abs(profiles[1] - profiles[0]))
+    d2 = np.nanmax(np.abs(profiles[2] - profiles[1]))
+    assert d2 < 0.5 * d1, (d1, d2)
+
+
+def test_only_the_effects_asked_for_are_built(crypt):
+    assert list(crypt["result"].breakdown) == ["surface_tension", "volume"]
+    assert "substrate" not in crypt and crypt["model"].energy.names == ("surface_tension", "volume")
+    on = simulate(default_scene().updated(dict(SMOKE, **{"effects.line_tension": True, "solver.max_outer": 3})))
+    assert "line_tension" in on["result"].breakdown and on["result"].breakdown["line_tension"] > 0
+
+
+@pytest.mark.parametrize("text,key", [
+    ("[tissue]\nwidth = 3\n", "width"),
+    ("[tissue]\ncell_width_um = -2\n", "cell_width_um"),
+    ("[tissue]\nrings = 'six'\n", "rings"),
+    ("[bogus]\nx = 1\n", "bogus"),
+])
+def test_malformed_scene_fails_with_named_field_and_writes_nothing(tmp_path, text, key):
+    scene = tmp_path / "bad.toml"
+    scene.write_text(text)
+    out = tmp_path / "out"
+    rc = cli_main(["run", str(scene), "--out", str(out)])
+    assert rc == 2 and not out.exists()
+    proc = subprocess.run([sys.executable, "-m", "cryptinfer", "run", str(scene), "--out", str(out)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2 and "bad.toml" in proc.stderr and key in proc.stderr
+    assert not out.exists() and not list(tmp_path.glob(".out-*"))
+
+
+def test_profile_file_with_nan_fails_cleanly(tmp_path):
+    csv = tmp_path / "p.csv"
+    csv.write_text("radius,apical,basal\n0,1,0.3\n1,nan,0.4\n2,0.5,0.5\n")
+    scene = tmp_path / "s.toml"
+    scene.write_text('[tension]\nsource = "profile"\nprofile_file = "p.csv"\n')
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "cryptinfer", "run", str(scene), "--out", str(out)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2 and "p.csv" in proc.stderr and "apical" in proc.stderr
+    assert not out.exists()
+
+
+def test_main_job_end_to_end_and_archive_reads_back(tmp_path):
+    scene = tmp_path / "smoke.toml"
+    scene.write_text("[tissue]\nrings = 3\nrefinement = 1\n")
+    out = tmp_path / "run"
+    rc = cli_main(["run", str(scene), "--out", str(out)])
+    assert rc == 0
+    a = read_archive(out / "crypt.h5")
+    assert a["config"]["tissue"]["rings"] == 3 and a["config"]["tension"]["gamma_max_mN_per_m"] == 4.6
+    for key in ("reference_positions", "final_positions", "topology", "cell_volumes", "volume_rel_error",
+                "energy_breakdown", "solver_report", "traction", "profile", "versions", "units", "signs"):
+        assert key in a, key
+    assert a["units"]["traction"] == "kPa" and "positive" in a["signs"]["normal_traction"]
+    assert a["final_positions"].shape == a["reference_positions"].shape
+    assert a["solver_report"]["success"] is True
+    assert (out / "crypt.vtu").exists()
+    assert np.isfinite(a["traction"]["traction_filtered"]).all()
+
+
+def test_experiment_smoke(tmp_path):
+    import importlib.util
+    from pathlib import Path
+    spec = importlib.util.spec_from_file_location("crypt_rigid", Path(__file__).parents[1] / "experiments" / "crypt_rigid.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    s = mod.main(tmp_path / "e", smoke=True, overrides={"tissue.rings": 3})
+    assert s["success"] and s["peak_push_kPa"] > 0 > s["peak_pull_kPa"]
+    assert (tmp_path / "e" / "summary.json").exists()
