@@ -43,7 +43,7 @@ class VertexModel:
     # -- positions and parameters ----------------------------------------------------------
     def x0(self) -> torch.Tensor:
         """(N, 3) reference positions as a tensor of the model's dtype/device."""
-        return torch.as_tensor(self.mono.X, dtype=self.dtype, device=self.device)
+        return torch.tensor(np.array(self.mono.X), dtype=self.dtype, device=self.device)
 
     def volumes(self, x: torch.Tensor) -> torch.Tensor:
         """(C,) cell volumes (um^3)."""
@@ -108,7 +108,7 @@ def mesh_quality(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor, area_to
     that own a triangle with area ratio below ``area_tol`` or an edge with length ratio below
     ``edge_tol`` (collapsed).
     """
-    tri = torch.as_tensor(mono.tri, device=x.device)
+    tri = torch.tensor(np.array(mono.tri), device=x.device)
     with torch.no_grad():
         ar = (triangle_areas(x, tri) / triangle_areas(x_init, tri)).cpu().numpy()
         e = torch.cat([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])

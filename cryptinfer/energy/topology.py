@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from ..mesh import Monolayer
@@ -27,7 +28,7 @@ class Topology:
 
     @classmethod
     def from_monolayer(cls, mono: Monolayer, device=None) -> "Topology":
-        t = lambda a: torch.as_tensor(a, dtype=torch.int64, device=device)
+        t = lambda a: torch.tensor(np.asarray(a), dtype=torch.int64, device=device)  # copy: topology is read-only
         return cls(t(mono.tri), t(mono.tri_face), t(mono.tri_cells), t(mono.tri_sign),
                    t(mono.face_cells), t(mono.edges), t(mono.edge_cells),
                    mono.n_nodes, mono.n_cells, mono.n_faces)

@@ -45,8 +45,8 @@ class LinearDofs:
         coo = self.B.tocoo()
         idx = torch.as_tensor(np.vstack([coo.row, coo.col]), dtype=torch.int64, device=device)
         vals = torch.as_tensor(coo.data, dtype=dtype, device=device)
-        self._B = torch.sparse_coo_tensor(idx, vals, self.B.shape).coalesce()
-        self._Bt = torch.sparse_coo_tensor(idx.flip(0), vals, (self.B.shape[1], self.B.shape[0])).coalesce()
+        self._B = torch.sparse_coo_tensor(idx, vals, self.B.shape, check_invariants=False).coalesce()
+        self._Bt = torch.sparse_coo_tensor(idx.flip(0), vals, (self.B.shape[1], self.B.shape[0]), check_invariants=False).coalesce()
 
     @property
     def n_free(self) -> int:
@@ -72,140 +72,119 @@ def _unit(v):
     return v / np.maximum(n, 1e-300)
 
 
+def _offset_basis(X, unit, start, nfaces, corner, bt, w, fixed, pinned):
+    """(N, 2, 3) offset directions and (N, 2) validity of every non-vertex node."""
+    N = len(X)
+    V = np.zeros((N, 2, 3))
+    ok = np.zeros((N, 2), bool)
+    one = (nfaces == 1) & ~corner
+    V[one, 0] = unit[start[one]]
+    ok[one, 0] = True
+    junc = (nfaces >= 2) & ~corner
+    j = np.nonzero(junc)[0]
+    if len(j):
+        hosts = np.where(w[j, :, None] > 1e-12, bt[j][:, :, None], -1)[:, :, 0]
+        h = np.sort(hosts, axis=1)[:, 1:]  # the two nonzero-weight hosts (a junction node lies on a base edge)
+        if (h < 0).any():
+            raise RuntimeError("junction node with fewer than two host vertices")
+        # sign of t is irrelevant; keep the base-triangle order of the hosts for reproducibility
+        order = np.argsort(np.where(hosts >= 0, np.arange(3)[None, :], 9), axis=1)[:, :2]
+        h = np.take_along_axis(bt[j], order, axis=1)
+        t = _unit(X[h[:, 1]] - X[h[:, 0]])
+        e = np.eye(3)[np.argmin(np.abs(t), axis=1)]
+        u1 = _unit(np.cross(t, e))
+        V[j, 0], V[j, 1] = u1, np.cross(t, u1)
+        ok[j] = True
+    ok[fixed] = False
+    p = np.nonzero(pinned & ~fixed & ok[:, 0])[0]
+    if len(p):
+        a = V[p, 0] * np.array([1.0, 1.0, 0.0])
+        b = V[p, 1] * np.array([1.0, 1.0, 0.0])
+        na = np.linalg.norm(a, axis=1)
+        ka = na > 1e-6
+        a = np.where(ka[:, None], a / np.maximum(na, 1e-300)[:, None], 0.0)
+        b = b - a * (a * b).sum(1, keepdims=True)
+        nb = np.linalg.norm(b, axis=1)
+        kb = (nb > 1e-6) & ok[p, 1]
+        b = np.where(kb[:, None], b / np.maximum(nb, 1e-300)[:, None], 0.0)
+        V[p, 0], V[p, 1] = a, b
+        ok[p, 0], ok[p, 1] = ka, kb
+    return V, ok
+
+
 def slaved_dofs(mono: Monolayer, x: torch.Tensor, fixed=None, pinned_z=None) -> LinearDofs:
     """The slaved parametrisation around positions ``x`` (N, 3); see the module docstring.
 
     ``fixed`` (N,) bool: nodes held in place; ``pinned_z`` (N,) bool: nodes held at their z.
+    Built with sparse algebra: ``B = (W kron I3) D + D + O`` with ``D`` the displacement of
+    the base nodes (vertices: their own coordinates; face centres: the mean of their
+    polygon's vertices plus a normal offset), ``W`` the lattice interpolation weights of every
+    other node on its base triangle's corners, and ``O`` the nodes' own offsets.
     """
     N, n = mono.n_nodes, mono.n
     X = x.detach().cpu().numpy().astype(np.float64)
     fixed = np.zeros(N, bool) if fixed is None else np.asarray(fixed, bool)
     pinned = np.zeros(N, bool) if pinned_z is None else np.asarray(pinned_z, bool)
-    # faces per node and per-(node, face) normals
-    tri, tf = mono.tri, mono.tri_face
+    tri, tf, F = mono.tri, mono.tri_face, mono.n_faces
     cr = np.cross(X[tri[:, 1]] - X[tri[:, 0]], X[tri[:, 2]] - X[tri[:, 0]])
-    F = mono.n_faces
-    key = (tri * F + tf[:, None]).ravel()
-    uk, inv = np.unique(key, return_inverse=True)
+    uk, inv = np.unique((tri * F + tf[:, None]).ravel(), return_inverse=True)
     acc = np.zeros((len(uk), 3))
     np.add.at(acc, inv, np.repeat(cr, 3, axis=0))
     node_of = uk // F
     nfaces = np.bincount(node_of, minlength=N)
     start = np.searchsorted(node_of, np.arange(N))
     unit = _unit(acc)
-    base_nodes = np.unique(mono.base_tri)
     is_base = np.zeros(N, bool)
-    is_base[base_nodes] = True
+    is_base[mono.base_tri] = True
     corner = is_base & (nfaces >= 2)
     centre = is_base & (nfaces == 1)
-    # host weights from the lattice: first base triangle holding each node
+    # host base triangle and lattice weights of every node (first base triangle holding it)
     L = mono.lattice
-    T0 = L.shape[0]
     ii, jj = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
-    ok = (ii + jj) <= n
-    nodes_l = L[:, ok]  # (T0, P)
-    a = np.broadcast_to((ii / n)[ok], nodes_l.shape)
-    b = np.broadcast_to((jj / n)[ok], nodes_l.shape)
-    tt = np.broadcast_to(np.arange(T0)[:, None], nodes_l.shape)
-    flat = nodes_l.ravel()
-    _, first = np.unique(flat, return_index=True)
-    host_t, host_a, host_b = tt.ravel()[first], a.ravel()[first], b.ravel()[first]
-    bt = mono.base_tri[host_t]  # (N, 3) corners of the host base triangle
-    w = np.stack([1 - host_a - host_b, host_a, host_b], 1)
-
-    cols = {}
-    rows_B, cols_B, vals_B = [], [], []
-
-    def new_col():
-        c = len(cols)
-        cols[c] = c
-        return c
-
-    # 1. corners: own free coordinates
-    corner_cols = -np.ones((N, 3), dtype=np.int64)
-    for i in np.nonzero(corner & ~fixed)[0]:
-        for d in range(3):
-            if d == 2 and pinned[i]:
-                continue
-            corner_cols[i, d] = new_col()
-
-    def offsets(i, basis):
-        if fixed[i]:
-            return []
-        if pinned[i]:
-            basis = [v * np.array([1.0, 1.0, 0.0]) for v in basis]
-            out = []
-            for v in basis:
-                for u in out:
-                    v = v - u * (u @ v)
-                if np.linalg.norm(v) > 1e-6:
-                    out.append(v / np.linalg.norm(v))
-            basis = out
-        return basis
-
-    # 2. face centres: mean of polygon vertices + normal offset
-    centre_rows = {}  # node -> list of (col, 3-vector) describing its displacement
-    polygon = {}
-    for t in range(T0):
-        c0, c1, c2 = mono.base_tri[t]
-        if centre[c0]:
-            polygon.setdefault(c0, set()).update([c1, c2])
-    def disp_of_corner(j):
-        return [(corner_cols[j, d], np.eye(3)[d]) for d in range(3) if corner_cols[j, d] >= 0]
-
-    for c, verts in polygon.items():
-        entries = []
-        if not fixed[c]:
-            verts = sorted(verts)
-            for j in verts:
-                entries += [(col, vec / len(verts)) for col, vec in disp_of_corner(j)]
-            nrm = unit[start[c]]
-            for v in offsets(c, [nrm]):
-                entries.append((new_col(), v))
-        centre_rows[c] = entries
-
-    def disp_of_base(j):
-        return disp_of_corner(j) if corner[j] else centre_rows.get(j, [])
-
-    # 3. other nodes: interpolated host displacement + offsets
-    node_rows = {}
-    for i in range(N):
-        if corner[i]:
-            node_rows[i] = disp_of_corner(i)
-            continue
-        if centre[i]:
-            node_rows[i] = centre_rows[i]
-            continue
-        if fixed[i]:
-            node_rows[i] = []
-            continue
-        entries = []
-        for k in range(3):
-            if w[i, k] > 1e-12:
-                entries += [(col, vec * w[i, k]) for col, vec in disp_of_base(bt[i, k])]
-        normals = unit[start[i]:start[i] + nfaces[i]]
-        if nfaces[i] == 1:
-            basis = [normals[0]]
-        else:
-            hosts = bt[i][w[i] > 1e-12]
-            t = _unit(X[hosts[1]] - X[hosts[0]]) if len(hosts) == 2 else None
-            if t is None:
-                crs = np.cross(normals[:, None], normals[None])
-                k = np.argmax(np.linalg.norm(crs, axis=-1))
-                t = _unit(crs.reshape(-1, 3)[k])
-            e = np.eye(3)[np.argmin(np.abs(t))]
-            u1 = _unit(np.cross(t, e))
-            basis = [u1, np.cross(t, u1)]
-        for v in offsets(i, basis):
-            entries.append((new_col(), v))
-        node_rows[i] = entries
-    for i, entries in node_rows.items():
-        for col, vec in entries:
-            for d in range(3):
-                if abs(vec[d]) > 0:
-                    rows_B.append(3 * i + d)
-                    cols_B.append(col)
-                    vals_B.append(vec[d])
-    B = sp.csr_matrix((vals_B, (rows_B, cols_B)), shape=(3 * N, len(cols)))
-    B.sum_duplicates()
+    okl = (ii + jj) <= n
+    nodes_l = L[:, okl]
+    _, first = np.unique(nodes_l.ravel(), return_index=True)
+    a = np.broadcast_to((ii / n)[okl], nodes_l.shape).ravel()[first]
+    b = np.broadcast_to((jj / n)[okl], nodes_l.shape).ravel()[first]
+    ht = np.broadcast_to(np.arange(L.shape[0])[:, None], nodes_l.shape).ravel()[first]
+    bt = mono.base_tri[ht]
+    w = np.stack([1 - a - b, a, b], 1)
+    # columns: vertex coordinates, then offsets
+    cmask = np.zeros((N, 3), bool)
+    cmask[corner & ~fixed] = True
+    cmask[corner & pinned, 2] = False
+    ccol = -np.ones((N, 3), np.int64)
+    ccol[cmask] = np.arange(cmask.sum())
+    V, ok = _offset_basis(X, unit, start, nfaces, corner, bt, w, fixed, pinned)
+    ocol = -np.ones((N, 2), np.int64)
+    ocol[ok] = cmask.sum() + np.arange(ok.sum())
+    nq = int(cmask.sum() + ok.sum())
+    r, c, v = [], [], []
+    ci, cd = np.nonzero(cmask)  # vertices
+    r.append(3 * ci + cd); c.append(ccol[ci, cd]); v.append(np.ones(len(ci)))
+    # face centres: mean of their polygon's vertices
+    fan = centre[mono.base_tri[:, 0]]
+    pairs = np.unique(np.concatenate([mono.base_tri[fan][:, [0, 1]], mono.base_tri[fan][:, [0, 2]]]), axis=0)
+    pairs = pairs[~fixed[pairs[:, 0]]]
+    cnt = np.bincount(pairs[:, 0], minlength=N)
+    for d in range(3):
+        cols = ccol[pairs[:, 1], d]
+        k = cols >= 0
+        r.append(3 * pairs[k, 0] + d); c.append(cols[k]); v.append(1.0 / cnt[pairs[k, 0]])
+    # own offsets of every non-vertex node
+    oi, ok_k = np.nonzero(ok)
+    for d in range(3):
+        r.append(3 * oi + d); c.append(ocol[oi, ok_k]); v.append(V[oi, ok_k, d])
+    D = sp.csr_matrix((np.concatenate(v), (np.concatenate(r), np.concatenate(c))), shape=(3 * N, nq))
+    # interpolated part of the other (non-base, non-fixed) nodes
+    other = np.nonzero(~is_base & ~fixed)[0]
+    wr, wc, wv = [], [], []
+    for k in range(3):
+        m = w[other, k] > 1e-12
+        wr.append(other[m]); wc.append(bt[other[m], k]); wv.append(w[other[m], k])
+    W = sp.csr_matrix((np.concatenate(wv), (np.concatenate(wr), np.concatenate(wc))), shape=(N, N))
+    base_rows = sp.diags(np.repeat(is_base.astype(float), 3))
+    B = (sp.kron(W, sp.identity(3), format="csr") @ (base_rows @ D)) + D
+    B = B.tocsr()
+    B.eliminate_zeros()
     return LinearDofs(B, N, x.dtype, x.device)
