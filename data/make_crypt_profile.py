@@ -9,9 +9,13 @@ maximum is 1 (= gamma_max).
 
 Profile (r in cell widths, sampled at r = 0, 0.25, ..., 8):
 
-    apical(r)  = I0 * (0.25 + 0.75 * exp(-r^2 / (2 * 2.2^2)))
-    basal(r)   = I0 * (0.25 + 0.30 * exp(-(r - 3)^2 / (2 * 1.0^2)))
-    lateral(r) = I0 * 0.17
+    apical(r)  = I0 * (0.30 + 0.70 * exp(-r^2 / (2 * 3.0^2)))
+    basal(r)   = I0 * (0.30 + 0.15 * exp(-(r - 3)^2 / (2 * 1.5^2)))
+    lateral(r) = I0 * 0.25
+
+(the same shape as the default parametric scene; a stronger, narrower basal ring with a
+weaker lateral signal makes lateral faces in the ring collapse, a T1 transition the fixed
+topology cannot make)
 
 with I0 = 1800 a.u., each sample multiplied by (1 + 0.01 * N(0, 1)) from
 ``numpy.random.default_rng(20240612)`` (1 % multiplicative noise), rounded to 0.1 a.u.
@@ -33,9 +37,9 @@ I0 = 1800.0
 def profile(seed: int = SEED):
     """(r, apical, basal, lateral) arrays; r in cell widths, intensities in a.u."""
     r = np.arange(0.0, 8.0 + 1e-9, 0.25)
-    apical = I0 * (0.25 + 0.75 * np.exp(-r**2 / (2 * 2.2**2)))
-    basal = I0 * (0.25 + 0.30 * np.exp(-((r - 3.0) ** 2) / (2 * 1.0**2)))
-    lateral = np.full_like(r, I0 * 0.17)
+    apical = I0 * (0.30 + 0.70 * np.exp(-r**2 / (2 * 3.0**2)))
+    basal = I0 * (0.30 + 0.15 * np.exp(-((r - 3.0) ** 2) / (2 * 1.5**2)))
+    lateral = np.full_like(r, I0 * 0.25)
     rng = np.random.default_rng(seed)
     noisy = [np.round(v * (1.0 + 0.01 * rng.standard_normal(v.shape)), 1) for v in (apical, basal, lateral)]
     return (r, *noisy)

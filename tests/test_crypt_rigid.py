@@ -114,3 +114,17 @@ def test_experiment_smoke(tmp_path):
     s = mod.main(tmp_path / "e", smoke=True, overrides={"tissue.rings": 3})
     assert s["success"] and s["peak_push_kPa"] > 0 > s["peak_pull_kPa"]
     assert (tmp_path / "e" / "summary.json").exists()
+
+
+def test_shipped_measured_profile_runs(tmp_path):
+    """The synthetic F-actin profile in data/ drives the default crypt to equilibrium."""
+    from pathlib import Path
+    csv = Path(__file__).parents[1] / "data" / "crypt_profile_default.csv"
+    scene = tmp_path / "p.toml"
+    scene.write_text(f'[tissue]\nrefinement = 1\n[tension]\nsource = "profile"\nprofile_file = "{csv}"\n')
+    out = tmp_path / "out"
+    assert cli_main(["run", str(scene), "--out", str(out)]) == 0
+    a = read_archive(out / "crypt.h5")
+    assert a["config"]["tension"]["source"] == "profile"
+    prof = a["profile"]
+    assert np.nanmax(prof["mean"]) > 0 > np.nanmin(prof["mean"])
