@@ -14,6 +14,7 @@ A term whose Hessian has a rank-one part per cell (the volume penalty) reports i
 """
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Callable, Mapping, Sequence
 
@@ -42,13 +43,14 @@ class LowRank:
     n_rows: int
 
 
-class EnergyTerm:
+class EnergyTerm(ABC):
     """Base class: subclasses set ``name`` and implement :meth:`energy`."""
 
     name: str = "term"
 
+    @abstractmethod
     def energy(self, x: torch.Tensor, params: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        raise NotImplementedError
+        """0-d energy of positions ``x`` (N, 3) with parameters ``params``."""
 
     def elements(self, x, params) -> list[Elements]:
         return []
