@@ -70,13 +70,17 @@ def _versions():
             "platform": platform.platform()}
 
 
-def simulate(scene: Scene, device=None, callback=None) -> dict:
-    """Build and relax the scene; returns the in-memory result (no files written)."""
+def simulate(scene: Scene, device=None, callback=None, profile=None) -> dict:
+    """Build and relax the scene; returns the in-memory result (no files written).
+
+    ``profile``: the scene's tension profile if already read (:func:`scene_profile`);
+    default: read it from the scene.
+    """
     dtype = {"float64": torch.float64, "float32": torch.float32}[scene.solver.dtype]
     w, gmax = scene.tissue.cell_width_um, scene.tension.gamma_max_mN_per_m
     mono = build_monolayer_from_scene(scene)
     log.info("%s", mono.summary())
-    gamma = tension_pattern(mono, scene, dtype=dtype, device=device) * gmax
+    gamma = tension_pattern(mono, scene, profile=profile, dtype=dtype, device=device) * gmax
     margin = neumann_margin(mono, gamma / gmax)
     if margin["min_margin"] < 0:
         log.warning("the tension pattern violates the Neumann triangle inequality at %s junction of cells %s "
@@ -148,9 +152,10 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
     return files
 
 
-def run_scene(scene: Scene, out_dir, device=None) -> dict:
+def run_scene(scene: Scene, out_dir, device=None, profile=None) -> dict:
     """Simulate ``scene`` and write ``crypt.h5`` (+ ``crypt.vtu``, ``crypt.png``) into ``out_dir``.
 
+    ``profile``: an already-read tension profile (the CLI validates it first; default: read it).
     Returns the summary dict (also stored in the archive under ``/extra/summary``).
     """
     out_dir = Path(out_dir)
@@ -162,7 +167,7 @@ def run_scene(scene: Scene, out_dir, device=None) -> dict:
         log.info("outer %3d: W = %.8g nN um, max|grad W| = %.3e nN, step = %.3e um", info["outer"], info["energy"],
                  info["grad_max"], info["step_max"])
 
-    sim = simulate(scene, device=device, callback=progress)
+    sim = simulate(scene, device=device, callback=progress, profile=profile)
     summary = _summary(sim, time.perf_counter() - t0)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}-", dir=out_dir.parent))
