@@ -41,6 +41,9 @@ class LowRank:
     vals: torch.Tensor
     weights: torch.Tensor  # (C,)
     n_rows: int
+    #: element-local energies whose PSD Hessian blocks a preconditioner may use instead
+    #: of a Woodbury update (for low-rank parts with very many rows); None: use Woodbury.
+    substitute: tuple | None = None
 
 
 class EnergyTerm(ABC):
@@ -57,6 +60,11 @@ class EnergyTerm(ABC):
 
     def low_rank(self, x, params) -> list[LowRank]:
         return []
+
+    def step_limit(self, x, dx, params) -> float:
+        """Largest ``t`` such that ``x + s dx`` keeps the energy finite for ``s < t``, where
+        the term can tell cheaply (inf: no limit known). Line searches start below it."""
+        return float("inf")
 
 
 class Energy:
@@ -96,3 +104,7 @@ class Energy:
 
     def low_rank(self, x, params) -> list[LowRank]:
         return [lr for t in self.terms for lr in t.low_rank(x, params)]
+
+    def step_limit(self, x, dx, params) -> float:
+        """Smallest :meth:`EnergyTerm.step_limit` of the terms."""
+        return min([t.step_limit(x, dx, params) for t in self.terms] + [float("inf")])

@@ -12,7 +12,9 @@ preconditioner):
 3. The step is capped so no node moves more than ``max_step`` (a length), then an
    Armijo backtracking line search; non-finite energies (inverted mesh, ``+inf`` from a
    barrier) are rejected like any failed trial. Close to round-off, where the energy can
-   no longer decrease measurably, a trial whose gradient norm drops is accepted.
+   no longer decrease measurably, a trial whose gradient norm drops is accepted. When the
+   energy knows the first step at which it becomes infinite (inverting tetrahedra,
+   :meth:`~cryptinfer.energy.EnergyTerm.step_limit`) the search starts at 0.9 of it.
 
 Stopping (documented criterion, the same for every method in the benchmarks):
 ``max_i |g_i| <= gtol`` over the free DOFs, ``gtol`` an absolute force in the energy's
@@ -137,7 +139,10 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
             if pm > options.max_step:
                 p = p * (options.max_step / pm)
         gp = float(torch.dot(g, p))
-        t, accepted = 1.0, False
+        # start below the first step at which the energy is known to become +inf
+        # (e.g. a tetrahedron inverting): saves the backtracking through infinite trials
+        t_lim = obj.step_limit(z, p) if hasattr(obj, "step_limit") else math.inf
+        t, accepted = (1.0 if t_lim > 1.0 else 0.9 * t_lim), False
         for _ in range(options.max_backtrack):
             zt = z + t * p
             ft = obj.f(zt)

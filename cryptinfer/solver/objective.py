@@ -33,13 +33,19 @@ class DofMap:
     pinned_z: np.ndarray | None = None
 
     @classmethod
-    def from_masks(cls, n_nodes: int, fixed=None, pinned_z=None, device=None) -> "DofMap":
-        """``fixed`` (N,) bool: all three coordinates held; ``pinned_z`` (N,) bool: z held."""
+    def from_masks(cls, n_nodes: int, fixed=None, pinned_z=None, device=None, held=None) -> "DofMap":
+        """``fixed`` (N,) bool: all three coordinates held; ``pinned_z`` (N,) bool: z held;
+        ``held`` (N, 3) bool: any other coordinates held (e.g. rollers)."""
         keep = np.ones((n_nodes, 3), dtype=bool)
         if fixed is not None:
             keep[np.asarray(fixed, dtype=bool)] = False
         if pinned_z is not None:
             keep[np.asarray(pinned_z, dtype=bool), 2] = False
+        if held is not None:
+            held = np.asarray(held, dtype=bool)
+            if held.shape != (n_nodes, 3):
+                raise ValueError(f"held must have shape ({n_nodes}, 3), got {held.shape}")
+            keep &= ~held
         flat = np.nonzero(keep.reshape(-1))[0]
         d2f = -np.ones(3 * n_nodes, dtype=np.int64)
         d2f[flat] = np.arange(len(flat))
@@ -144,6 +150,16 @@ class Objective:
             return hv.detach()
         _, hv = torch.func.jvp(self._gradfn, (self._z,), (v,))
         return hv.detach()
+
+    def step_limit(self, z: torch.Tensor, p: torch.Tensor) -> float:
+        """Largest ``t`` for which the energy's terms know ``f(z + s p)`` stays finite
+        (``s < t``); ``inf`` when the energy has no such knowledge."""
+        sl = getattr(self.energy, "step_limit", None)
+        if sl is None:
+            return float("inf")
+        x = self.x(z)
+        dx = self.dofs.lift(p).reshape(-1, 3)
+        return sl(x, dx, self.params)
 
     def release(self) -> None:
         self._graph = None

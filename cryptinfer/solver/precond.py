@@ -10,7 +10,9 @@ Woodbury identity -- never assembled dense.
 
 * ``"lu"``: sparse LU (SuperLU, scipy) of ``A + shift I`` with the Woodbury correction.
   Host-side: on a CUDA device each application copies one vector to and from the host.
-  CG iterations stay nearly flat under mesh refinement.
+  CG iterations stay nearly flat under mesh refinement. A low-rank part that names an
+  element-local ``substitute`` (the gel's nodal volumetric term, one row per node) enters
+  through the substitute's blocks instead of Woodbury.
 * ``"jacobi"``: the diagonal of ``A + G^T W G`` (pure torch, stays on the device); cheap
   to build, but CG iterations grow with refinement.
 * ``"none"``: identity.
@@ -24,7 +26,7 @@ import torch
 
 from .objective import DofMap
 
-__all__ = ["element_blocks", "project_psd", "build_preconditioner", "ElementHessian"]
+__all__ = ["element_blocks", "blocks_of", "project_psd", "build_preconditioner", "ElementHessian"]
 
 
 def _merged(elements):
@@ -57,8 +59,13 @@ def element_blocks(energy, x: torch.Tensor, params):
     Terms defined on the same elements (all per-triangle terms) are summed before
     differentiation, so each element gets one block.
     """
+    return blocks_of(energy.elements(x, params), x)
+
+
+def blocks_of(elements, x: torch.Tensor):
+    """Hessian blocks (see :func:`element_blocks`) of a list of :class:`Elements` at ``x``."""
     out = []
-    for idx, fn, args in _merged(energy.elements(x, params)):
+    for idx, fn, args in _merged(elements):
         k = idx.shape[1]
         xe = x.detach()[idx]  # (E, k, 3)
         H = torch.func.vmap(torch.func.hessian(fn, argnums=0))(xe, *args)
@@ -166,8 +173,13 @@ def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift
     if kind not in ("lu", "jacobi"):
         raise ValueError(f"preconditioner must be 'lu', 'jacobi' or 'none', got {kind!r}")
     blocks = element_blocks(energy, x, params) if blocks is None else blocks
-    blocks = [(dof, project_psd(H)) for dof, H in blocks]
     lowrank = energy.low_rank(x, params) if lowrank is None else lowrank
+    if kind == "lu":  # low-rank parts with an element-local substitute (too many rows for Woodbury)
+        sub = [el for lr in lowrank if lr.substitute is not None for el in lr.substitute]
+        if sub:
+            blocks = list(blocks) + blocks_of(sub, x)
+        lowrank = [lr for lr in lowrank if lr.substitute is None]
+    blocks = [(dof, project_psd(H)) for dof, H in blocks]
     n = dofs.n_free
     if kind == "jacobi" and not isinstance(dofs, DofMap):
         A, B = _assemble(blocks, dofs)

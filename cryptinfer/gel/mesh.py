@@ -1,0 +1,190 @@
+"""Tetrahedral gel block extruded from a surface triangulation (DESIGN.md §1.5).
+
+The gel's top surface is exactly a given triangulation of the plane ``z = 0`` (for a crypt:
+the tissue's basal triangles, with the same node numbers), and the block is built by
+extruding it downward in ``layers`` layers whose thicknesses grow geometrically by
+``grading`` from the top (thin near the interface, where the tissue loads it).
+
+Every prism (top triangle times layer) is split into three tetrahedra by the rule of the
+smallest node number: with the prism's top corners sorted by their *column* number
+``v0 < v1 < v2`` (a column is one top node and the nodes below it) the tetrahedra are
+
+    (v0, v1, v2, v2'),  (v0, v1, v1', v2'),  (v0, v0', v1', v2')
+
+(primes: the layer below). A quadrilateral side face shared by two prisms is then cut by
+the diagonal from its lower-numbered top corner to the other column's bottom corner, in
+both prisms, so neighbouring prisms conform whatever the triangulation. Tetrahedra are
+wound to positive volume.
+
+Numbering: the joint position vector holds the ``n_offset`` nodes that already exist (the
+tissue) first; the top layer reuses their indices (``top_nodes``) and the nodes of layer
+``l = 1..layers`` below column ``j`` get index ``n_offset + (l - 1) * n_columns + j``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["GelMesh", "extrude_gel", "layer_depths", "rectangle_triangulation"]
+
+
+def _ro(a):
+    a = np.ascontiguousarray(a)
+    a.setflags(write=False)
+    return a
+
+
+def layer_depths(thickness: float, layers: int, grading: float = 1.0) -> np.ndarray:
+    """(layers + 1,) depths of the layer interfaces below the top, from 0 to ``thickness``.
+
+    Layer ``l`` (0 = top) has thickness ``t0 * grading**l``; ``grading >= 1`` makes the top
+    layer the thinnest. Lengths in the unit of ``thickness`` (um in scenes).
+    """
+    if not (np.isfinite(thickness) and thickness > 0):
+        raise ValueError(f"gel thickness must be positive, got {thickness!r}")
+    if int(layers) != layers or layers < 1:
+        raise ValueError(f"gel layers must be an integer >= 1, got {layers!r}")
+    if not (np.isfinite(grading) and grading >= 1.0):
+        raise ValueError(f"gel grading must be >= 1 (thin layers at the top), got {grading!r}")
+    t = grading ** np.arange(int(layers), dtype=np.float64)
+    return np.concatenate([[0.0], np.cumsum(t) / t.sum() * thickness])
+
+
+@dataclass(frozen=True, eq=False)
+class GelMesh:
+    """Immutable gel mesh in the joint numbering (see the module docstring).
+
+    Attributes (Nc columns, G = layers * Nc new nodes, K tetrahedra)
+    ----------
+    X : (n_offset + G, 3) float64 reference positions of *all* joint nodes (the first
+        ``n_offset`` rows are a copy of the given top positions' owners, unchanged).
+    tets : (K, 4) int64 joint node indices, positive reference volume.
+    tet_layer : (K,) int64 layer of each tetrahedron (0 = top).
+    top_tri : (Tt, 3) int64 the top triangulation (joint indices).
+    top_nodes : (Nc,) int64 joint indices of the columns' top nodes (interface nodes).
+    columns : (n_offset + G,) int64 column of every gel node, -1 for non-gel joint nodes.
+    bottom, side, top : (n_offset + G,) bool node masks (gel bottom face, gel lateral
+        sides including their top and bottom rows, interface nodes).
+    depths : (layers + 1,) depths of the layer interfaces (um).
+    n_offset : int, nodes before the gel's own nodes.
+    """
+
+    X: np.ndarray
+    tets: np.ndarray
+    tet_layer: np.ndarray
+    top_tri: np.ndarray
+    top_nodes: np.ndarray
+    columns: np.ndarray
+    bottom: np.ndarray
+    side: np.ndarray
+    top: np.ndarray
+    depths: np.ndarray
+    n_offset: int
+
+    @property
+    def n_nodes(self) -> int:
+        """Joint node count (tissue + gel)."""
+        return self.X.shape[0]
+
+    @property
+    def n_tets(self) -> int:
+        return self.tets.shape[0]
+
+    @property
+    def layers(self) -> int:
+        return len(self.depths) - 1
+
+    @property
+    def gel_nodes(self) -> np.ndarray:
+        """(Nc * (layers + 1),) joint indices of every gel node (interface included)."""
+        return np.nonzero(self.columns >= 0)[0]
+
+    def summary(self) -> str:
+        return (f"gel: {self.n_tets} tetrahedra, {len(self.gel_nodes)} nodes ({len(self.top_nodes)} on the "
+                f"interface), {self.layers} layers, thickness {self.depths[-1]:g}, top layer {self.depths[1]:.3g}")
+
+
+def extrude_gel(X_top: np.ndarray, top_tri: np.ndarray, thickness: float, layers: int,
+                grading: float = 1.0) -> GelMesh:
+    """Extrude the triangulation ``top_tri`` of the plane ``z = 0`` into a tetrahedral block.
+
+    Parameters
+    ----------
+    X_top : (n_offset, 3) positions of the existing nodes; the rows used by ``top_tri``
+        must lie on ``z = 0`` (um).
+    top_tri : (Tt, 3) int indices into ``X_top`` (any winding).
+    thickness, layers, grading : see :func:`layer_depths`; the block spans
+        ``-thickness <= z <= 0``.
+    """
+    X_top = np.asarray(X_top, dtype=np.float64)
+    top_tri = np.asarray(top_tri, dtype=np.int64)
+    if X_top.ndim != 2 or X_top.shape[1] != 3:
+        raise ValueError(f"X_top must have shape (N, 3), got {X_top.shape}")
+    if top_tri.ndim != 2 or top_tri.shape[1] != 3 or len(top_tri) == 0:
+        raise ValueError(f"top_tri must have shape (T, 3) with T >= 1, got {top_tri.shape}")
+    if top_tri.min() < 0 or top_tri.max() >= len(X_top):
+        raise ValueError("top_tri indexes outside X_top")
+    depths = layer_depths(thickness, layers, grading)
+    n0 = len(X_top)
+    top_nodes = np.unique(top_tri)
+    if np.abs(X_top[top_nodes, 2]).max() > 1e-9 * max(1.0, np.abs(X_top[top_nodes, :2]).max()):
+        raise ValueError("the top triangulation must lie on z = 0")
+    nc, L = len(top_nodes), int(layers)
+    col = -np.ones(n0, np.int64)
+    col[top_nodes] = np.arange(nc)
+    tri_c = np.sort(col[top_tri], axis=1)  # columns, sorted: the splitting rule
+
+    def node(l, c):  # joint index of column c at layer interface l
+        return top_nodes[c] if l == 0 else n0 + (l - 1) * nc + c
+
+    tets, tl = [], []
+    for l in range(L):
+        a, b, c = (node(l, tri_c[:, k]) for k in range(3))
+        a2, b2, c2 = (node(l + 1, tri_c[:, k]) for k in range(3))
+        tets += [np.stack(t, 1) for t in ((a, b, c, c2), (a, b, b2, c2), (a, a2, b2, c2))]
+        tl += [np.full(len(tri_c), l)] * 3
+    tets = np.concatenate(tets)
+    tet_layer = np.concatenate(tl)
+    xy = X_top[top_nodes, :2]
+    X_new = np.concatenate([np.column_stack([xy, np.full(nc, -depths[l])]) for l in range(1, L + 1)])
+    X = np.concatenate([X_top, X_new])
+    e = X[tets[:, 1:]] - X[tets[:, :1]]
+    vol = np.einsum("ij,ij->i", e[:, 0], np.cross(e[:, 1], e[:, 2])) / 6.0
+    neg = vol < 0
+    tets[neg] = tets[neg][:, [0, 2, 1, 3]]
+    if (np.abs(vol) <= 1e-14 * thickness**3).any():
+        raise ValueError("degenerate tetrahedra: the top triangulation has zero-area triangles")
+    columns = -np.ones(len(X), np.int64)
+    columns[top_nodes] = np.arange(nc)
+    columns[n0:] = np.tile(np.arange(nc), L)
+    # side columns: nodes on boundary edges of the top triangulation (edges used once)
+    ed = np.sort(np.concatenate([tri_c[:, [0, 1]], tri_c[:, [1, 2]], tri_c[:, [0, 2]]]), axis=1)
+    ue, cnt = np.unique(ed, axis=0, return_counts=True)
+    side_col = np.zeros(nc, bool)
+    side_col[ue[cnt == 1].ravel()] = True
+    gel = columns >= 0
+    side = gel & side_col[np.where(gel, columns, 0)]
+    bottom = np.zeros(len(X), bool)
+    bottom[n0 + (L - 1) * nc:] = True
+    top = np.zeros(len(X), bool)
+    top[top_nodes] = True
+    return GelMesh(X=_ro(X), tets=_ro(tets), tet_layer=_ro(tet_layer), top_tri=_ro(top_tri.copy()),
+                   top_nodes=_ro(top_nodes), columns=_ro(columns), bottom=_ro(bottom), side=_ro(side),
+                   top=_ro(top), depths=_ro(depths), n_offset=n0)
+
+
+def rectangle_triangulation(nx: int, ny: int, Lx: float, Ly: float):
+    """Structured triangulation of ``[0, Lx] x [0, Ly]`` at ``z = 0``: ``(X (N, 3), tri (2 nx ny, 3))``.
+
+    Nodes are numbered ``i + (nx + 1) j``; each grid cell is cut by its rising diagonal.
+    """
+    if nx < 1 or ny < 1:
+        raise ValueError(f"nx and ny must be >= 1, got {nx}, {ny}")
+    xs, ys = np.linspace(0.0, Lx, nx + 1), np.linspace(0.0, Ly, ny + 1)
+    X = np.column_stack([np.tile(xs, ny + 1), np.repeat(ys, nx + 1), np.zeros((nx + 1) * (ny + 1))])
+    i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="xy")
+    a = (i + (nx + 1) * j).ravel()
+    b, c, d = a + 1, a + nx + 2, a + nx + 1
+    tri = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return X, tri

@@ -1,0 +1,166 @@
+"""The neo-Hookean gel: mesh, energy contract, analytic stress, known-answer convergence, locking."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from cryptinfer.gel import (NeoHookean, extrude_gel, lame, layer_depths, neo_hookean_psi, rectangle_triangulation,
+                            tet_step_limit, tet_volumes)
+from cryptinfer.gel.verify import solve_layer
+from cryptinfer.mesh import BASAL, hex_monolayer, voronoi_monolayer
+
+D = torch.float64
+
+
+def _basal_gel(mono, thickness=10.0, layers=3, grading=1.5):
+    tri = mono.tri[mono.face_kind[mono.tri_face] == BASAL]
+    return extrude_gel(mono.X, tri, thickness, layers, grading)
+
+
+def _faces(tets):
+    f = np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 2, 3]], tets[:, [0, 1, 3]], tets[:, [0, 1, 2]]])
+    return np.unique(np.sort(f, axis=1), axis=0, return_counts=True)
+
+
+@pytest.mark.parametrize("make", [lambda: hex_monolayer(2, width=6.0, height=18.0, n=2),
+                                  lambda: voronoi_monolayer(2, width=6.0, height=18.0, n=1, jitter=0.2, seed=3)],
+                         ids=["hex", "voronoi"])
+def test_extruded_mesh_is_conforming_and_fills_the_block(make):
+    mono = make()
+    g = _basal_gel(mono)
+    X = np.asarray(g.X)
+    vol = tet_volumes(torch.as_tensor(X), torch.as_tensor(np.asarray(g.tets))).numpy()
+    assert (vol > 0).all()
+    # the top surface is the tissue's basal triangulation, node for node
+    assert np.array_equal(np.sort(g.top_nodes), np.nonzero(mono.basal)[0])
+    e = X[g.top_tri[:, 1]] - X[g.top_tri[:, 0]], X[g.top_tri[:, 2]] - X[g.top_tri[:, 0]]
+    area = 0.5 * np.linalg.norm(np.cross(*e), axis=1).sum()
+    assert vol.sum() == pytest.approx(area * 10.0, rel=1e-12)
+    # conforming: every triangular face is shared by two tets or lies on the block's surface,
+    # and the surface faces are exactly 2 x top triangles plus 2 per side edge and layer
+    faces, cnt = _faces(np.asarray(g.tets))
+    assert set(np.unique(cnt)) <= {1, 2}
+    ed = np.sort(np.concatenate([g.top_tri[:, [0, 1]], g.top_tri[:, [1, 2]], g.top_tri[:, [0, 2]]]), axis=1)
+    _, ec = np.unique(ed, axis=0, return_counts=True)
+    assert (cnt == 1).sum() == 2 * len(g.top_tri) + 2 * g.layers * (ec == 1).sum()
+    # graded: the top layer is the thinnest
+    assert np.all(np.diff(np.diff(g.depths)) > 0)
+    assert g.bottom.sum() == len(g.top_nodes) and np.allclose(X[g.bottom, 2], -10.0)
+
+
+def test_layer_depths_validate_their_input():
+    assert layer_depths(6.0, 3, 1.0) == pytest.approx([0, 2, 4, 6])
+    for bad in [dict(thickness=0.0, layers=2), dict(thickness=1.0, layers=0), dict(thickness=1.0, layers=2, grading=0.5)]:
+        with pytest.raises(ValueError, match="gel"):
+            layer_depths(**bad)
+    with pytest.raises(ValueError, match="nu"):
+        lame(1.0, 0.5)
+
+
+def _box(n=2, nu=0.3, volumetric="nodal"):
+    Xt, tri = rectangle_triangulation(n, n, 1.0, 1.0)
+    g = extrude_gel(Xt, tri, 1.0, n)
+    lam, mu = lame(3.0, nu)
+    term = NeoHookean(g.tets, g.X, volumetric=volumetric)
+    return g, term, {"gel_lam": torch.tensor(lam, dtype=D), "gel_mu": torch.tensor(mu, dtype=D)}
+
+
+@pytest.mark.parametrize("volumetric", ["nodal", "element"])
+def test_energy_contract(volumetric):
+    g, term, p = _box(volumetric=volumetric)
+    X = torch.as_tensor(np.asarray(g.X))
+    x = X + 0.05 * torch.randn(X.shape, generator=torch.Generator().manual_seed(0), dtype=D)
+    f = lambda y: term.energy(y, p)
+    xr = x.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(f, (xr,), eps=1e-6, atol=1e-6)
+    assert torch.autograd.gradgradcheck(f, (xr,), eps=1e-6, atol=1e-5)
+    # gradients with respect to the moduli (inference through the gel)
+    lam = p["gel_lam"].clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda q: term.energy(x, dict(p, gel_lam=q)), (lam,), eps=1e-6, atol=1e-6)
+    # rigid motion of the current configuration leaves the energy unchanged
+    q, _ = torch.linalg.qr(torch.randn(3, 3, generator=torch.Generator().manual_seed(1), dtype=D))
+    R = q * torch.sign(torch.det(q))
+    e, e2 = f(x), f(x @ R.T + torch.tensor([1.0, -2.0, 0.5], dtype=D))
+    assert abs(float(e2 - e)) <= 1e-10 * abs(float(e))
+    # zero energy and zero gradient at the reference
+    xr = X.clone().requires_grad_(True)
+    e0 = f(xr)
+    (g0,) = torch.autograd.grad(e0, xr)
+    assert abs(float(e0)) < 1e-14 and float(g0.abs().max()) < 1e-14
+    # the element Hessian blocks + low-rank part are the exact Hessian (as the HVP uses them)
+    from cryptinfer.solver.objective import DofMap, Objective
+    from cryptinfer.energy import Energy
+    dofs = DofMap.from_masks(len(X))
+    v = torch.randn(3 * len(X), generator=torch.Generator().manual_seed(2), dtype=D)
+    ob_e = Objective(Energy([term]), p, dofs, x, hvp_mode="element")
+    ob_r = Objective(Energy([term]), p, dofs, x, hvp_mode="reverse")
+    z = dofs.gather(x)
+    ob_e.set_point(z)
+    ob_r.set_point(z)
+    assert torch.allclose(ob_e.hvp(v), ob_r.hvp(v), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("volumetric", ["nodal", "element"])
+def test_inverted_tetrahedra_give_inf_never_nan(volumetric):
+    g, term, p = _box(volumetric=volumetric)
+    X = torch.as_tensor(np.asarray(g.X)).clone()
+    x = X.clone()
+    x[g.tets[0, 0]] = X[np.asarray(g.tets[0, 1:])].mean(0) * 2 - X[g.tets[0, 0]]  # reflect a corner through its face
+    assert math.isinf(float(term.energy(x, p)))
+    xr = x.clone().requires_grad_(True)
+    e = term.energy(xr, p)
+    (gr,) = torch.autograd.grad(e, xr)
+    assert not torch.isnan(gr).any()
+
+
+def test_step_limit_is_the_first_inversion_along_the_ray():
+    g, term, p = _box()
+    X = torch.as_tensor(np.asarray(g.X))
+    dx = torch.randn(X.shape, generator=torch.Generator().manual_seed(4), dtype=D)
+    t = tet_step_limit(X, dx, torch.as_tensor(np.asarray(g.tets)))
+    v = lambda s: tet_volumes(X + s * dx, torch.as_tensor(np.asarray(g.tets)))
+    assert 0 < t < math.inf
+    assert float(v(0.999 * t).min()) > 0 and float(v(1.001 * t).min()) < 0
+
+
+@pytest.mark.parametrize("volumetric", ["nodal", "element"])
+def test_homogeneous_stretch_reproduces_the_analytic_stress(volumetric):
+    """x = F X on a cube: energy = V psi(F); the force on the face x = 1 is P_xx times its area,
+    with the first Piola-Kirchhoff stress P = mu (F - F^-T) + lam ln J F^-T."""
+    g, term, p = _box(n=3, volumetric=volumetric)
+    X = torch.as_tensor(np.asarray(g.X))
+    X = X - torch.tensor([0.0, 0.0, -1.0], dtype=D)  # block spans z in [0, 1]
+    term = NeoHookean(g.tets, X.numpy(), volumetric=volumetric)
+    F = torch.diag(torch.tensor([1.3, 0.9, 1.1], dtype=D))
+    x = (X @ F.T).requires_grad_(True)
+    e = term.energy(x, p)
+    (grad,) = torch.autograd.grad(e, x)
+    lam, mu = p["gel_lam"], p["gel_mu"]
+    assert float(e) == pytest.approx(float(neo_hookean_psi(F, lam, mu)), rel=1e-12)
+    Finv_T = torch.linalg.inv(F).T
+    P = mu * (F - Finv_T) + lam * torch.log(torch.det(F)) * Finv_T
+    face = np.isclose(X[:, 0].numpy(), 1.0)
+    assert float(grad[face, 0].sum()) == pytest.approx(float(P[0, 0]), rel=1e-10)
+    assert float(grad[np.isclose(X[:, 2].numpy(), 1.0), 2].sum()) == pytest.approx(float(P[2, 2]), rel=1e-10)
+
+
+@pytest.mark.parametrize("nu", [0.3, 0.499])
+def test_layer_converges_to_the_linear_elastic_solution_at_second_order(nu):
+    """Elastic layer on a rigid base under p0 cos(kx) (cryptinfer.gel.analytic): the top
+    displacement error of the nodal-volumetric tetrahedra falls at order ~2 (P1 elements)."""
+    errs = [solve_layer(n, nu)["err"] for n in (8, 16, 32)]
+    orders = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert errs[-1] < 0.015, errs
+    assert orders.min() > 1.6, (errs, orders)
+
+
+def test_standard_tetrahedra_lock_and_the_nodal_formulation_does_not():
+    """At nu = 0.499 the standard element is off by tens of percent (volumetric locking);
+    the nodal-pressure formulation stays within a factor 2 of its nu = 0.3 error."""
+    lock = solve_layer(16, 0.499, "element")
+    free = solve_layer(16, 0.499, "nodal")
+    base = solve_layer(16, 0.3, "nodal")
+    assert lock["res"].success and free["res"].success
+    assert lock["err"] > 0.3
+    assert free["err"] < 2.0 * base["err"] < 0.05
