@@ -19,6 +19,10 @@ Layout
                                    traction, traction_filtered, ...)
     /traction/profile/<name>       arrays of the radial profile (r_edges, r_centres, mean, std,
                                    count, weight, sector_means, sector_spread, ...)
+    /gel/...                       only with a deformable substrate: the gel mesh
+                                   (reference/final positions, tets), interface fields
+                                   (normal/radial tractions, indentation), their profiles
+                                   and the gel's force balance (same tree rules as /extra)
     /extra/...                     optional: nested dicts become groups, arrays become
                                    datasets, str/int/float/bool become attributes
 
@@ -55,10 +59,11 @@ FORMAT = "cryptinfer-archive"
 FORMAT_VERSION = 1
 
 _LENGTH_NAMES = {"points", "indentation", "displacement", "r", "r_centres", "r_edges", "positions",
-                 "reference_positions", "final_positions"}
+                 "reference_positions", "final_positions", "indentation_filtered", "depths"}
 _TRACTION_NAMES = {"traction", "traction_filtered", "mean", "std", "sector_means", "sector_spread",
-                   "normal_traction", "tangential_traction", "measured_mean", "measured_std"}
-_COUNT_NAMES = {"nodes", "count", "index", "cells"}
+                   "normal_traction", "tangential_traction", "measured_mean", "measured_std",
+                   "normal_traction_filtered", "radial_traction", "radial_traction_filtered", "azimuthal_traction"}
+_COUNT_NAMES = {"nodes", "count", "index", "cells", "tets", "tet_layer", "top_nodes", "normal"}
 
 
 def _json_default(o):
@@ -198,6 +203,8 @@ def _write(f: h5py.File, a: dict) -> None:
     for k, v in a["profile"].items():
         _dataset(prof, _check_name(k, "profile"), v, _unit_for(f"/traction/profile/{k}", k, units, table),
                  f"profile/{k}")
+    if a.get("gel") is not None:
+        _write_tree(f.create_group("gel"), a["gel"], units, table, "gel")
     if a["extra"] is not None:
         if not isinstance(a["extra"], Mapping):
             raise TypeError(f"extra must be a dict or None, got {type(a['extra']).__name__}")
@@ -206,7 +213,8 @@ def _write(f: h5py.File, a: dict) -> None:
 
 def write_archive(path, *, config: dict, versions: dict, units: dict, signs: dict, reference_positions,
                   final_positions, topology: dict, cell_volumes, volume_rel_error, energy_breakdown: dict,
-                  solver_report: dict, traction: dict, profile: dict, extra: dict | None = None) -> Path:
+                  solver_report: dict, traction: dict, profile: dict, extra: dict | None = None,
+                  gel: dict | None = None) -> Path:
     """Write a scene's results to one HDF5 archive, atomically (layout: module docstring).
 
     Parameters
@@ -223,6 +231,7 @@ def write_archive(path, *, config: dict, versions: dict, units: dict, signs: dic
     traction : name -> array (see :func:`cryptinfer.traction.normal_traction`).
     profile : name -> array (see :func:`cryptinfer.traction.radial_profile`).
     extra : optional nested dict of arrays and scalars.
+    gel : optional nested dict (deformable substrate only), written under ``/gel``.
 
     Returns the path. Raises ``ValueError`` for wrong shapes or names and ``TypeError`` for
     values that cannot be stored; in either case no file (and no temporary file) remains.
@@ -232,7 +241,7 @@ def write_archive(path, *, config: dict, versions: dict, units: dict, signs: dic
     args = dict(config=config, versions=versions, units=dict(units), signs=signs,
                 reference_positions=reference_positions, final_positions=final_positions, topology=topology,
                 cell_volumes=cell_volumes, volume_rel_error=volume_rel_error, energy_breakdown=energy_breakdown,
-                solver_report=solver_report, traction=traction, profile=profile, extra=extra)
+                solver_report=solver_report, traction=traction, profile=profile, extra=extra, gel=gel)
     with atomic_path(path, ".h5") as tmp, h5py.File(tmp, "w") as f:
         _write(f, args)
     return path
@@ -265,7 +274,7 @@ def read_archive(path) -> dict:
 
     Returns a dict with the keyword names of :func:`write_archive` (``config``,
     ``versions``, ``units``, ``signs``, ``solver_report`` parsed from JSON; arrays as numpy;
-    ``energy_breakdown`` as floats; ``extra`` as a nested dict or None), plus ``created``
+    ``energy_breakdown`` as floats; ``extra`` and ``gel`` as nested dicts or None), plus ``created``
     (UTC timestamp), ``format_version`` and ``dataset_units`` (dataset path -> units).
     """
     path = Path(path)
@@ -294,6 +303,7 @@ def read_archive(path) -> dict:
             "traction": {k: v[()] for k, v in tr.items() if isinstance(v, h5py.Dataset)},
             "profile": {k: v[()] for k, v in tr["profile"].items()},
             "extra": _read_tree(f["extra"]) if "extra" in f else None,
+            "gel": _read_tree(f["gel"]) if "gel" in f else None,
             "dataset_units": units_of,
         }
     return out

@@ -12,7 +12,7 @@ import numpy as np
 
 from .mesh import Monolayer
 
-__all__ = ["write_vtu", "write_json_atomic", "atomic_path"]
+__all__ = ["write_vtu", "write_gel_vtu", "write_json_atomic", "atomic_path"]
 
 
 @contextmanager
@@ -48,6 +48,27 @@ def write_vtu(path, mono: Monolayer, x, gamma=None, point_data=None) -> Path:
     path = Path(path)
     pdata = {k: np.asarray(v, dtype=np.float64) for k, v in (point_data or {}).items()}
     meshio.write(path, meshio.Mesh(x, [("triangle", np.asarray(mono.tri))], cell_data=data, point_data=pdata))
+    return path
+
+
+def write_gel_vtu(path, gel, x, point_data=None) -> Path:
+    """Write the gel block as a VTU of tetrahedra at its *reference* positions with the nodal
+    ``displacement`` (um) as point data: ParaView's "Warp By Vector" shows the deformed gel.
+
+    ``gel`` a :class:`~cryptinfer.gel.GelMesh`, ``x`` (N, 3) joint positions (um).
+    Cell data: ``layer`` (0 = top). ``point_data``: optional dict of (G,) or (G, 3) arrays
+    over the gel's nodes (``gel.gel_nodes`` order).
+    """
+    x = np.asarray(x.detach().cpu() if hasattr(x, "detach") else x, dtype=np.float64)
+    nodes = np.asarray(gel.gel_nodes)
+    local = -np.ones(gel.n_nodes, np.int64)
+    local[nodes] = np.arange(len(nodes))
+    X = np.asarray(gel.X)[nodes]
+    pdata = {"displacement": x[nodes] - X}
+    pdata.update({k: np.asarray(v, dtype=np.float64) for k, v in (point_data or {}).items()})
+    path = Path(path)
+    meshio.write(path, meshio.Mesh(X, [("tetra", local[np.asarray(gel.tets)])],
+                                   cell_data={"layer": [np.asarray(gel.tet_layer)]}, point_data=pdata))
     return path
 
 

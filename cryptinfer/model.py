@@ -41,6 +41,10 @@ class VertexModel:
         self.regulariser = MembraneRegulariser(self.topo)
 
     # -- positions and parameters ----------------------------------------------------------
+    @property
+    def n_nodes(self) -> int:
+        return self.mono.n_nodes
+
     def x0(self) -> torch.Tensor:
         """(N, 3) reference positions as a tensor of the model's dtype/device."""
         return torch.tensor(np.array(self.mono.X), dtype=self.dtype, device=self.device)
@@ -97,6 +101,16 @@ class VertexModel:
         """Basal nodes held at z = 0 (sliding in x, y); outer lateral boundary nodes fixed."""
         fixed = self.mono.boundary if fix_boundary else None
         return DofMap.from_masks(self.mono.n_nodes, fixed=fixed, pinned_z=self.mono.basal, device=self.device)
+
+
+    def reduced_dofs(self, x: torch.Tensor, dofs: DofMap):
+        """The slaved parametrisation around ``x`` under the constraints of ``dofs``."""
+        from .solver.slaved import slaved_dofs
+        return slaved_dofs(self.mono, x, dofs.fixed, dofs.pinned_z)
+
+    def quality(self, x, x_init, area_tol: float = 1e-3, edge_tol: float = 1e-2) -> dict:
+        """Degeneracy report of the tissue mesh (:func:`mesh_quality`)."""
+        return mesh_quality(self.mono, x, x_init, area_tol, edge_tol)
 
 
 def mesh_quality(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor, area_tol: float = 1e-3,

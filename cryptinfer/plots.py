@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["have_matplotlib", "plot_traction_profile", "plot_cross_section", "plot_crypt"]
+__all__ = ["have_matplotlib", "plot_traction_profile", "plot_cross_section", "plot_crypt", "plot_gel_profiles"]
 
 _MISSING = "matplotlib is not installed: pip install cryptinfer[plot]"
 
@@ -47,7 +47,7 @@ def _np(a) -> np.ndarray:
     return np.asarray(a, dtype=np.float64)
 
 
-def _draw_profile(ax, profile: dict, title, r_unit: str, traction_unit: str) -> None:
+def _draw_profile(ax, profile: dict, title, r_unit: str, traction_unit: str, ylabel: str | None = None) -> None:
     for k in ("r_centres", "mean", "std"):
         if k not in profile:
             raise ValueError(f"profile needs key {k!r} (see cryptinfer.traction.radial_profile)")
@@ -58,7 +58,7 @@ def _draw_profile(ax, profile: dict, title, r_unit: str, traction_unit: str) -> 
     ax.plot(r, m, "-o", color="C0", markersize=3, label="mean")
     ax.axhline(0.0, color="k", linewidth=0.8)
     ax.set_xlabel(f"r ({r_unit})")
-    ax.set_ylabel(f"normal traction ({traction_unit}), + into substrate")
+    ax.set_ylabel(ylabel or f"normal traction ({traction_unit}), + into substrate")
     ax.set_xlim(left=0.0)
     ax.legend(loc="best", fontsize="small")
     if title:
@@ -124,6 +124,25 @@ def plot_crypt(path, mono, x, profile: dict, y_band: float | None = None, title:
     a1, a2 = fig.subplots(1, 2, width_ratios=[1.4, 1.0])
     _draw_cross_section(a1, mono, x, y_band, length_unit)
     _draw_profile(a2, profile, title, length_unit, traction_unit)
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def plot_gel_profiles(path, normal: dict, radial: dict, indentation: dict, title: str | None = None, *,
+                      length_unit: str = "um", traction_unit: str = "kPa") -> Path:
+    """PNG with the three radial profiles of a crypt on a gel (each a
+    :func:`cryptinfer.traction.radial_profile` dict): normal traction (+ into the gel),
+    radial traction (+ pulling the gel surface outward) and indentation ``u_z`` (- down)."""
+    fig = _figure(figsize=(13, 3.6), layout="constrained")
+    axes = fig.subplots(1, 3)
+    _draw_profile(axes[0], normal, None, length_unit, traction_unit,
+                  f"normal traction ({traction_unit}), + into gel")
+    _draw_profile(axes[1], radial, None, length_unit, traction_unit,
+                  f"radial traction ({traction_unit}), + outward")
+    _draw_profile(axes[2], indentation, None, length_unit, traction_unit, f"u_z of the gel surface ({length_unit})")
+    if title:
+        fig.suptitle(title)
     path = Path(path)
     fig.savefig(path, dpi=120)
     return path

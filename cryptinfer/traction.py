@@ -113,7 +113,7 @@ def basal_reactions(grad: torch.Tensor, basal_mask) -> torch.Tensor:
 
 
 def normal_traction(grad: torch.Tensor, x: torch.Tensor, mono: Monolayer,
-                    filter_width: float | None = None) -> dict:
+                    filter_width: float | None = None, on_support=None) -> dict:
     """Normal traction on the basal nodes (kPa, positive when the tissue pushes along -z).
 
     Parameters
@@ -123,6 +123,9 @@ def normal_traction(grad: torch.Tensor, x: torch.Tensor, mono: Monolayer,
     mono : the monolayer (``basal`` mask and basal triangles).
     filter_width : if given, also return the Gaussian-filtered traction
         (:func:`gaussian_filter_nodes` with this width, um, area weighted).
+    on_support : (N,) bool, basal nodes also held by another support (the fixed outer
+        boundary): their reaction includes the clamp's, so they get zero ``weight`` in the
+        filter (and should in profiles); their raw traction is kept.
 
     Returns
     -------
@@ -132,6 +135,7 @@ def normal_traction(grad: torch.Tensor, x: torch.Tensor, mono: Monolayer,
         force_z : (N_b,) nN, ``-dW/dz`` (force of the tissue on the substrate, negative down);
         area : (N_b,) um^2, lumped areas;
         traction : (N_b,) kPa, ``-force_z / area`` (positive = pushing into the substrate);
+        weight : (N_b,) um^2, ``area`` with zeros on ``on_support`` nodes;
         traction_filtered : (N_b,) kPa, only if ``filter_width`` is given.
     """
     grad = _as_tensor(grad)
@@ -145,9 +149,13 @@ def normal_traction(grad: torch.Tensor, x: torch.Tensor, mono: Monolayer,
     area = lumped_areas(x, basal_triangles(mono))[nodes]
     if (area <= 0).any():
         raise ValueError("a basal node has zero lumped area (degenerate basal triangulation)")
-    out = {"nodes": nodes, "points": x[nodes, :2], "force_z": fz, "area": area, "traction": -fz / area}
+    wgt = area
+    if on_support is not None:
+        sup = torch.as_tensor(_mask(on_support, mono.n_nodes, "on_support"), device=grad.device)[nodes]
+        wgt = torch.where(sup, torch.zeros_like(area), area)
+    out = {"nodes": nodes, "points": x[nodes, :2], "force_z": fz, "area": area, "traction": -fz / area, "weight": wgt}
     if filter_width is not None:
-        out["traction_filtered"] = gaussian_filter_nodes(out["points"], out["traction"], area, filter_width)
+        out["traction_filtered"] = gaussian_filter_nodes(out["points"], out["traction"], wgt, filter_width)
     return out
 
 

@@ -77,7 +77,10 @@ def test_updated_overrides_validate():
     ("[tissue]\nrefinement = 0\n", "refinement"),                        # zero refinement
     ("[tissue]\ntessellation = \"square\"\n", "tessellation"),           # bad choice
     ("[tension]\napical_width = nan\n", "apical_width"),                 # non-finite
-    ("[substrate]\nkind = \"neo-hookean\"\n", "kind"),                   # not implemented
+    ("[substrate]\nkind = \"gel\"\n", "kind"),                           # unknown substrate
+    ("[substrate]\nkind = \"neo-hookean\"\nnu = 0.5\n", "nu"),            # incompressible: no lam
+    ("[substrate]\nkind = \"neo-hookean\"\ngrading = 0.5\n", "grading"),  # thick layers on top
+    ("[substrate]\nkind = \"neo-hookean\"\nE_kPa = 0\n", "E_kPa"),        # no stiffness
     ("[tension]\nsource = \"profile\"\n", "profile_file"),              # required iff profile
     ("[tension]\nprofile_file = \"x.csv\"\n", "profile_file"),          # ... and only then
     ("tissue = 3\n", "tissue"),                                          # section not a table
@@ -96,8 +99,8 @@ def test_error_message_format(tmp_path):
     with pytest.raises(SceneError) as e:
         load_scene(_write(tmp_path, "[tissue]\ncell_width_um = -2\n"))
     assert "scene.toml: [tissue] cell_width_um must be a positive number, got -2" in str(e.value)
-    with pytest.raises(SceneError, match="not implemented in this version"):
-        load_scene(_write(tmp_path, "[substrate]\nkind = \"neo-hookean\"\n"))
+    sc = load_scene(_write(tmp_path, "[substrate]\nkind = \"neo-hookean\"\nE_kPa = 2.5\n"))
+    assert sc.substrate.kind == "neo-hookean" and sc.substrate.E_kPa == 2.5 and sc.substrate.sides == "rollers"
 
 
 def test_missing_scene_file_is_scene_error(tmp_path):

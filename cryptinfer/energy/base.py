@@ -41,8 +41,8 @@ class LowRank:
     vals: torch.Tensor
     weights: torch.Tensor  # (C,)
     n_rows: int
-    #: element-local energies whose PSD Hessian blocks a preconditioner may use instead
-    #: of a Woodbury update (for low-rank parts with very many rows); None: use Woodbury.
+    #: element-local PSD blocks ``(dof_idx (E, m), H (E, m, m))`` a preconditioner may use
+    #: instead of a Woodbury update (for low-rank parts with very many rows); None: Woodbury.
     substitute: tuple | None = None
 
 

@@ -127,11 +127,6 @@ def _wvol_local(xe, w):
     return w * det3(torch.stack([x1 - x0, x2 - x0, x3 - x0], dim=-1)) / 6.0
 
 
-def _gauss_newton_local(xe, w, g, xe0):
-    # (w/2) (g . (xe - xe0))^2: Hessian exactly w g g^T (element-local rank one)
-    return 0.5 * w * ((g * (xe - xe0)).sum()) ** 2
-
-
 class NeoHookean(EnergyTerm):
     """Neo-Hookean gel on tetrahedra ``tets`` (K, 4) with reference positions ``X_ref``.
 
@@ -249,8 +244,9 @@ class NeoHookean(EnergyTerm):
             rows = self._slot[:, :, None].expand(K, 4, 12).reshape(-1)  # node patch a of each corner
             dofs = dof[:, None, :].expand(K, 4, 12).reshape(-1)
             vals = (g.reshape(K, 1, 12) / 4.0).expand(K, 4, 12).reshape(-1)
-            w_e = (c * self.n_a)[self._slot].sum(1) / 16.0
-            sub = Elements(self.tets, _gauss_newton_local, (w_e, g, x[self.tets]))
+            w_e = ((c * self.n_a)[self._slot].sum(1) / 16.0).clamp_min(0.0)
+            ge = g.reshape(K, 12)
+            sub = (dof, w_e[:, None, None] * ge[:, :, None] * ge[:, None, :])  # w_e g_e g_e^T, PSD
         return [LowRank(rows, dofs, vals, c, len(self.nodes), substitute=(sub,))]
 
     def _volume_gradients(self, x):

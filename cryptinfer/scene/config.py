@@ -154,14 +154,36 @@ class TensionConfig:
 
 @dataclass(frozen=True)
 class SubstrateConfig:
-    """``[substrate]``: only ``kind = "rigid"`` in this version.
+    """``[substrate]``: what the tissue sits on.
 
-    A rigid substrate pins the basal nodes to ``z = 0`` (they slide in x, y) and fixes the
-    outer lateral boundary. ``"neo-hookean"`` (deformable gel, DESIGN.md §1.5) is rejected
-    with a clear error until it is implemented.
+    ``kind = "rigid"`` (default) pins the basal nodes to ``z = 0`` (they slide in x, y) and
+    fixes the outer lateral boundary; no substrate is meshed and the gel keys below are
+    not used. ``kind = "neo-hookean"`` bonds the basal nodes to a compressible neo-Hookean
+    gel block (DESIGN.md §1.5) meshed by extruding the basal triangulation downward.
+
+    Attributes
+    ----------
+    E_kPa : float > 0, the gel's Young's modulus (kPa); ``mu = E / (2 (1 + nu))``.
+    nu : float in (-1, 0.5), Poisson's ratio.
+    thickness_um : float > 0, gel thickness (um).
+    layers : int >= 1, element layers through the thickness.
+    grading : float >= 1, thickness ratio of consecutive layers (thin at the top).
+    sides : ``"rollers"`` (horizontal displacement held, vertical free) or ``"fixed"``.
+    volumetric : ``"nodal"`` (average nodal pressure, locking-free, default) or
+        ``"element"`` (standard linear tetrahedra; lock as ``nu -> 0.5``).
+    start : ``"rigid"`` (relax on the rigid substrate first, then on the gel) or ``"flat"``
+        (start on the gel from the flat monolayer).
     """
 
-    kind: str = _choice("rigid", ("rigid",))
+    kind: str = _choice("rigid", ("rigid", "neo-hookean"))
+    E_kPa: float = _num(1.0, _pos)
+    nu: float = _f(0.45, "float", "a number in (-1, 0.5)", lambda v: -1.0 < v < 0.5)
+    thickness_um: float = _num(30.0, _pos)
+    layers: int = _int(4, 1)
+    grading: float = _f(1.5, "float", "a number >= 1", lambda v: v >= 1.0)
+    sides: str = _choice("rollers", ("rollers", "fixed"))
+    volumetric: str = _choice("nodal", ("nodal", "element"))
+    start: str = _choice("rigid", ("rigid", "flat"))
 
 
 @dataclass(frozen=True)
@@ -324,9 +346,6 @@ def _convert(src: str, section: str, f, v: Any) -> Any:
         if not isinstance(v, str):
             raise bad()
         if v not in m["choices"]:
-            if section == "substrate" and f.name == "kind" and v.lower().replace("_", "-") in ("neo-hookean", "neohookean"):
-                raise SceneError(f"{src}: [substrate] kind = {v!r} (deformable neo-Hookean gel) is not implemented "
-                                 f"in this version; only 'rigid' is supported")
             raise bad()
         return v
     if kind == "path":
@@ -356,8 +375,7 @@ def parse_scene(data: Mapping[str, Any], source: str = "<string>", base_dir: str
     ------
     SceneError
         Unknown section/key, wrong type, out-of-range value, ``profile_file`` missing with
-        ``source = "profile"`` (or given without it) or not an existing file,
-        ``[substrate] kind = "neo-hookean"``.
+        ``source = "profile"`` (or given without it) or not an existing file.
     """
     src = str(source)
     if not isinstance(data, Mapping):

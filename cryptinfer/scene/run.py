@@ -32,10 +32,12 @@ import torch
 
 from .. import __version__
 from ..archive import write_archive
-from ..io import write_vtu
+from ..io import write_gel_vtu, write_vtu
 from ..mesh import hex_monolayer, voronoi_monolayer
 from ..model import VertexModel
 from ..solver import RelaxOptions, relax
+from ..gel import TissueOnGel
+from ..gel.interface import gel_force_balance, interface_tractions
 from ..traction import force_balance, normal_traction, radial_profile
 from .config import Scene
 from .profiles import neumann_margin, tension_pattern
@@ -50,6 +52,10 @@ SIGNS = {
                        "f_z = -dW/dz_i the tissue's force on the substrate at basal node i, A its lumped area",
     "z": "the substrate is the plane z = 0, the tissue lies at z >= 0 (apical side up)",
     "tension": "positive tensions contract surfaces",
+    "gel": "deformable substrate: /traction holds the normal traction on the gel surface (positive when the tissue "
+           "pushes into the gel, t_n = -f.n/A, n the deformed surface normal out of the gel); /gel/interface "
+           "radial_traction is the tangential traction's component along e_r (positive when the tissue pulls the gel "
+           "surface away from the axis); indentation = u_z of the interface nodes (negative = pushed down)",
 }
 
 
@@ -93,23 +99,70 @@ def simulate(scene: Scene, device=None, callback=None, profile=None) -> dict:
     dofs = model.rigid_substrate_dofs(fix_boundary=True)
     opts = RelaxOptions(gtol=scene.solver.gtol, xtol=scene.solver.xtol, max_outer=scene.solver.max_outer,
                         gamma_ref=gmax, width=w)
+    sub = scene.substrate
+    base = {"scene": scene, "mono": mono, "model": model, "gamma": gamma, "neumann": margin, "kappa_phys": kappa}
+    if sub.kind == "neo-hookean":
+        return _simulate_gel(base, params, opts, callback)
     res = relax(model, params, dofs, options=opts, callback=callback)
     xx = res.x.detach().clone().requires_grad_(True)
     (grad,) = torch.autograd.grad(model.energy(xx, res.params), xx)
     fw = scene.output.traction_filter_width_um or w
-    tr = normal_traction(grad, res.x, mono, filter_width=fw)
+    tr = normal_traction(grad, res.x, mono, filter_width=fw, on_support=mono.boundary)
     r_max = float(np.linalg.norm(mono.cell_centres, axis=1).max())
-    prof = radial_profile(tr["points"], tr["traction_filtered"], tr["area"], centre=(0.0, 0.0),
+    prof = radial_profile(tr["points"], tr["traction_filtered"], tr["weight"], centre=(0.0, 0.0),
                           bins=scene.output.profile_bins, r_max=r_max, sectors=scene.output.sectors)
     bal = force_balance(grad, mono, mono.boundary)
-    return {"scene": scene, "mono": mono, "model": model, "gamma": gamma, "result": res, "grad": grad,
-            "traction": tr, "profile": prof, "balance": bal, "neumann": margin, "kappa_phys": kappa}
+    return dict(base, result=res, grad=grad, traction=tr, profile=prof, balance=bal)
+
+
+def _simulate_gel(base: dict, params: dict, opts: RelaxOptions, callback) -> dict:
+    """The tissue on the neo-Hookean gel (DESIGN.md §1.5): optional rigid start, joint relax,
+    interface tractions, indentation, the gel's force balance."""
+    scene, mono, model = base["scene"], base["mono"], base["model"]
+    sub, w = scene.substrate, scene.tissue.cell_width_um
+    rigid, x_start = None, None
+    if sub.start == "rigid":
+        log.info("start: relaxing on the rigid substrate")
+        rigid = relax(model, params, model.rigid_substrate_dofs(fix_boundary=True), options=opts, callback=callback)
+        if rigid.success:
+            x_start, params = rigid.x, rigid.params  # (with converged volume multipliers, if any)
+        else:
+            log.warning("the rigid-substrate start did not converge (%s): the gel starts under the flat monolayer",
+                        rigid.message)
+    coupled = TissueOnGel(model, thickness=sub.thickness_um, layers=sub.layers, grading=sub.grading,
+                          sides=sub.sides, volumetric=sub.volumetric, x_start=x_start)
+    log.info("%s", coupled.gel.summary())
+    gparams = coupled.params(params, sub.E_kPa, sub.nu)
+    x0 = coupled.x0()
+    log.info("relaxing the tissue on the gel (E = %g kPa, nu = %g)", sub.E_kPa, sub.nu)
+    jdofs = coupled.dofs()
+    res = relax(coupled, gparams, jdofs, x0=x0, options=opts, callback=callback)
+    xx = res.x.detach().clone().requires_grad_(True)
+    (grad_t,) = torch.autograd.grad(model.energy(xx, res.params), xx)
+    (grad_g,) = torch.autograd.grad(coupled.gel_term.energy(xx, gparams), xx)
+    fw = scene.output.traction_filter_width_um or w
+    on_support = np.zeros(coupled.n_nodes, bool)
+    on_support[: mono.n_nodes] = mono.boundary
+    itf = interface_tractions(grad_t, res.x, coupled.gel, filter_width=fw, on_support=on_support)
+    r_max = float(np.linalg.norm(mono.cell_centres, axis=1).max())
+    bins, sectors = scene.output.profile_bins, scene.output.sectors
+
+    def prof_of(key):
+        return radial_profile(itf["points"], itf[key], itf["weight"], centre=(0.0, 0.0), bins=bins, r_max=r_max,
+                              sectors=sectors)
+
+    tr = {"nodes": itf["nodes"], "points": itf["points"], "force_z": itf["force"][:, 2], "area": itf["area"],
+          "weight": itf["weight"], "traction": itf["normal_traction"], "traction_filtered": itf["normal_traction_filtered"]}
+    bal = gel_force_balance(grad_t, grad_g, coupled.gel, jdofs)
+    return dict(base, result=res, grad=grad_t, traction=tr, profile=prof_of("normal_traction_filtered"),
+                balance=bal, coupled=coupled, gel_params=gparams, interface=itf, rigid_start=rigid,
+                radial_profile=prof_of("radial_traction_filtered"), indentation_profile=prof_of("indentation"))
 
 
 def _summary(sim, wall):
     res, tr, prof, bal = sim["result"], sim["traction"], sim["profile"], sim["balance"]
     t = tr["traction_filtered"]
-    return {
+    out = {
         "success": bool(res.success), "message": res.message, "wall_time_s": wall,
         "cells": sim["mono"].n_cells, "triangles": sim["mono"].n_tri, "nodes": sim["mono"].n_nodes,
         "outer_steps": int(res.n_outer), "newton_steps": int(res.nit), "hvps": int(res.nhvp),
@@ -120,6 +173,15 @@ def _summary(sim, wall):
         "energy_terms": list(res.breakdown),
         "profile_max_sector_spread_kPa": float(np.nanmax(np.asarray(prof["sector_spread"]))),
     }
+    if "interface" in sim:
+        itf, gel = sim["interface"], sim["coupled"].gel
+        uz = itf["indentation"]
+        out.update({"substrate": "neo-hookean", "gel_tetrahedra": gel.n_tets, "gel_nodes": int(len(gel.gel_nodes)),
+                    "indentation_depth_um": float(-uz.min()), "max_uplift_um": float(uz.max()),
+                    "peak_radial_traction_kPa": float(itf["radial_traction_filtered"].abs().max()),
+                    "gel_min_J": float(res.quality["gel_min_J"]),
+                    "rigid_start_outer_steps": int(sim["rigid_start"].n_outer) if sim["rigid_start"] else 0})
+    return out
 
 
 def _write(sim, out: Path, summary: dict) -> list[Path]:
@@ -131,22 +193,51 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
                                                     "xtol_abs", "wall_time", "options", "history", "quality")}
     solver["force_balance"] = {k: np.asarray(v.detach().cpu() if hasattr(v, "detach") else v).tolist() for k, v in bal.items()}
     traction = {"nodes": tr["nodes"], "points": tr["points"], "force_z": tr["force_z"], "area": tr["area"],
-                "traction": tr["traction"], "traction_filtered": tr["traction_filtered"]}
-    profile = {k: prof[k] for k in ("r_centres", "r_edges", "mean", "std", "count", "sector_means")}
-    files = [write_archive(out / "crypt.h5", config=scene.to_dict(), versions=_versions(), units=UNITS, signs=SIGNS,
-                           reference_positions=mono.X, final_positions=res.x, topology=topo,
+                "weight": tr["weight"], "traction": tr["traction"], "traction_filtered": tr["traction_filtered"]}
+    pkeys = ("r_centres", "r_edges", "mean", "std", "count", "sector_means")
+    profile = {k: prof[k] for k in pkeys}
+    x_t = res.x[: mono.n_nodes]
+    gel_tree = None
+    if "interface" in sim:
+        gel, itf = sim["coupled"].gel, sim["interface"]
+        gel_tree = {
+            "mesh": {"reference_positions": np.asarray(gel.X), "final_positions": res.x, "tets": np.asarray(gel.tets),
+                     "tet_layer": np.asarray(gel.tet_layer), "top_nodes": np.asarray(gel.top_nodes),
+                     "depths": np.asarray(gel.depths)},
+            "interface": {k: v for k, v in itf.items()},
+            "profiles": {"normal_traction": profile,
+                         "radial_traction": {k: sim["radial_profile"][k] for k in pkeys},
+                         "indentation": {k: sim["indentation_profile"][k] for k in pkeys}},
+            "moduli": {"E_kPa": float(scene.substrate.E_kPa), "nu": float(scene.substrate.nu),
+                       "lam_kPa": float(sim["gel_params"]["gel_lam"]), "mu_kPa": float(sim["gel_params"]["gel_mu"])},
+        }
+    units = dict(UNITS)
+    if gel_tree is not None:
+        units.update({"/gel/profiles/indentation/mean": "um", "/gel/profiles/indentation/std": "um",
+                      "/gel/profiles/indentation/sector_means": "um"})
+    files = [write_archive(out / "crypt.h5", config=scene.to_dict(), versions=_versions(), units=units, signs=SIGNS,
+                           reference_positions=mono.X, final_positions=x_t, topology=topo,
                            cell_volumes=res.volumes, volume_rel_error=res.volume_rel_error,
                            energy_breakdown=res.breakdown, solver_report=solver, traction=traction, profile=profile,
-                           extra={"gamma": sim["gamma"], "summary": {k: v for k, v in summary.items() if k != "energy_terms"}})]
+                           extra={"gamma": sim["gamma"], "summary": {k: v for k, v in summary.items() if k != "energy_terms"}},
+                           gel=gel_tree)]
     if scene.output.vtu:
         tn = np.zeros(mono.n_nodes)
         tn[np.asarray(tr["nodes"].cpu())] = np.asarray(tr["traction_filtered"].detach().cpu())
-        files.append(write_vtu(out / "crypt.vtu", mono, res.x, sim["gamma"], point_data={"normal_traction_kPa": tn}))
+        files.append(write_vtu(out / "crypt.vtu", mono, x_t, sim["gamma"], point_data={"normal_traction_kPa": tn}))
+        if gel_tree is not None:
+            files.append(write_gel_vtu(out / "gel.vtu", gel, res.x))
     if scene.output.png:
         from ..plots import have_matplotlib, plot_crypt
         if have_matplotlib():
-            files.append(plot_crypt(out / "crypt.png", mono, res.x, profile,
+            files.append(plot_crypt(out / "crypt.png", mono, x_t, profile,
                                     title=f"normal traction (kPa), gamma_max = {scene.tension.gamma_max_mN_per_m:g} mN/m"))
+            if gel_tree is not None:
+                from ..plots import plot_gel_profiles
+                files.append(plot_gel_profiles(out / "gel_profiles.png", profile, gel_tree["profiles"]["radial_traction"],
+                                               gel_tree["profiles"]["indentation"],
+                                               title=f"crypt on a gel, E = {scene.substrate.E_kPa:g} kPa, "
+                                                     f"nu = {scene.substrate.nu:g}"))
         else:
             log.warning("matplotlib is not installed: no PNG (pip install cryptinfer[plot])")
     return files

@@ -106,11 +106,25 @@ class ElementHessian:
         return self.dofs.restrict(out)
 
 
-def project_psd(H: torch.Tensor) -> torch.Tensor:
-    """Nearest symmetric PSD matrices of a batch (E, m, m) (negative eigenvalues -> 0)."""
+def project_psd(H: torch.Tensor, psd_rtol: float = 1e-10) -> torch.Tensor:
+    """Nearest symmetric PSD matrices of a batch (E, m, m) (negative eigenvalues -> 0).
+
+    Blocks that are already PSD (a Cholesky factorisation of ``H + psd_rtol tr(H)/m I``
+    succeeds; eigenvalues below ``-psd_rtol tr(H)/m`` are not accepted) are returned
+    symmetrised as they are; only the others pay for an eigendecomposition.
+    """
     H = 0.5 * (H + H.transpose(-1, -2))
-    w, Q = torch.linalg.eigh(H)
-    return (Q * w.clamp_min(0.0)[..., None, :]) @ Q.transpose(-1, -2)
+    m = H.shape[-1]
+    tr = torch.diagonal(H, dim1=-2, dim2=-1).sum(-1).abs().clamp_min(torch.finfo(H.dtype).tiny)
+    shift = (psd_rtol * tr / m)[:, None, None] * torch.eye(m, dtype=H.dtype, device=H.device)
+    _, info = torch.linalg.cholesky_ex(H + shift)
+    bad = info != 0
+    if not bool(bad.any()):
+        return H
+    w, Q = torch.linalg.eigh(H[bad])
+    out = H.clone()
+    out[bad] = (Q * w.clamp_min(0.0)[..., None, :]) @ Q.transpose(-1, -2)
+    return out
 
 
 class _Identity:
@@ -174,12 +188,10 @@ def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift
         raise ValueError(f"preconditioner must be 'lu', 'jacobi' or 'none', got {kind!r}")
     blocks = element_blocks(energy, x, params) if blocks is None else blocks
     lowrank = energy.low_rank(x, params) if lowrank is None else lowrank
-    if kind == "lu":  # low-rank parts with an element-local substitute (too many rows for Woodbury)
-        sub = [el for lr in lowrank if lr.substitute is not None for el in lr.substitute]
-        if sub:
-            blocks = list(blocks) + blocks_of(sub, x)
-        lowrank = [lr for lr in lowrank if lr.substitute is None]
     blocks = [(dof, project_psd(H)) for dof, H in blocks]
+    if kind == "lu":  # low-rank parts with an element-local (PSD) substitute: too many rows for Woodbury
+        blocks += [b for lr in lowrank if lr.substitute is not None for b in lr.substitute]
+        lowrank = [lr for lr in lowrank if lr.substitute is None]
     n = dofs.n_free
     if kind == "jacobi" and not isinstance(dofs, DofMap):
         A, B = _assemble(blocks, dofs)

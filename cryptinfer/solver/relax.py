@@ -38,7 +38,6 @@ from ..energy import Energy
 from .newton_cg import NewtonOptions, newton_cg
 from .objective import DofMap, Objective
 from .precond import build_preconditioner
-from .slaved import slaved_dofs
 
 __all__ = ["RelaxOptions", "relax", "METHODS"]
 
@@ -135,7 +134,9 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
 
     Parameters
     ----------
-    model : provides ``energy`` (W), ``regulariser``, ``mono``.
+    model : a :class:`~cryptinfer.model.VertexModel` or a model with the same interface
+        (:class:`~cryptinfer.gel.TissueOnGel`): ``energy`` (W), ``regulariser``, ``mono``,
+        ``n_nodes``, ``x0()``, ``volumes(x)``, ``reduced_dofs(x, dofs)``, ``quality(...)``.
     params : parameter mapping from ``model.params(...)`` (copied; multipliers updated in the copy).
     dofs : the constraints (``model.free_dofs()`` or ``model.rigid_substrate_dofs()``).
     x0 : (N, 3) start positions (default: the reference monolayer). Fixed DOFs keep x0.
@@ -149,13 +150,11 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
     ``breakdown`` (energy per term of W), ``quality`` (degeneracy report), ``history``,
     ``params`` (with final multipliers), ``options`` (resolved) and ``wall_time`` (s).
     """
-    from ..model import mesh_quality
-
     t0 = time.perf_counter()
     W: Energy = model.energy
     x0 = model.x0() if x0 is None else torch.as_tensor(x0, dtype=model.dtype, device=model.device)
-    if x0.shape != (model.mono.n_nodes, 3):
-        raise ValueError(f"x0 must have shape ({model.mono.n_nodes}, 3), got {tuple(x0.shape)}")
+    if x0.shape != (model.n_nodes, 3):
+        raise ValueError(f"x0 must have shape ({model.n_nodes}, 3), got {tuple(x0.shape)}")
     if not torch.isfinite(x0).all():
         raise ValueError("x0 contains NaN or inf positions")
     params = dict(params)
@@ -178,7 +177,7 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
     def reduced(xc):
         if options.parametrisation == "full":
             return dofs
-        return slaved_dofs(model.mono, xc, dofs.fixed, dofs.pinned_z)
+        return model.reduced_dofs(xc, dofs)
 
     def grad_W(xc, dk):
         """W and ``B^T grad W`` on the reduced DOFs, plus the max of the full free gradient."""
@@ -192,7 +191,7 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
     _, gW, gfull = grad_W(x, dk)
     gmax = float(gW.abs().max()) if gW.numel() else 0.0
     step = math.inf
-    quality = mesh_quality(model.mono, x, x_init, options.collapse_area, options.collapse_edge)
+    quality = model.quality(x, x_init, options.collapse_area, options.collapse_edge)
     k = 0
     for k in range(1, options.max_outer + 1):
         inner_gtol = max(0.5 * gtol_abs, options.inner_rtol * gmax)
@@ -231,7 +230,7 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
         dk = reduced(x)
         fW, gW, gfull = grad_W(x, dk)
         gmax = float(gW.abs().max()) if gW.numel() else 0.0
-        quality = mesh_quality(model.mono, x, x_init, options.collapse_area, options.collapse_edge)
+        quality = model.quality(x, x_init, options.collapse_area, options.collapse_edge)
         info = {"outer": k, "energy": fW, "grad_max": gmax, "grad_max_full": gfull, "step_max": step, "newton": int(res.nit),
                 "reg_mu": reg_mu, "min_area_ratio": quality["min_area_ratio"]}
         history.append(info)

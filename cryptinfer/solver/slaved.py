@@ -112,10 +112,13 @@ def _offset_basis(X, unit, start, nfaces, corner, bt, w, fixed, pinned):
     return V, ok
 
 
-def slaved_dofs(mono: Monolayer, x: torch.Tensor, fixed=None, pinned_z=None) -> LinearDofs:
+def slaved_dofs(mono: Monolayer, x: torch.Tensor, fixed=None, pinned_z=None, full=None) -> LinearDofs:
     """The slaved parametrisation around positions ``x`` (N, 3); see the module docstring.
 
-    ``fixed`` (N,) bool: nodes held in place; ``pinned_z`` (N,) bool: nodes held at their z.
+    ``fixed`` (N,) bool: nodes held in place; ``pinned_z`` (N,) bool: nodes held at their z;
+    ``full`` (N,) bool: nodes that keep all three coordinates as unknowns of their own
+    (e.g. basal nodes bonded to a gel, whose elasticity fixes their tangential position).
+    Vertices already have three; for other ``full`` nodes the slaved row is replaced.
     Built with sparse algebra: ``B = (W kron I3) D + D + O`` with ``D`` the displacement of
     the base nodes (vertices: their own coordinates; face centres: the mean of their
     polygon's vertices plus a normal offset), ``W`` the lattice interpolation weights of every
@@ -185,6 +188,20 @@ def slaved_dofs(mono: Monolayer, x: torch.Tensor, fixed=None, pinned_z=None) -> 
     W = sp.csr_matrix((np.concatenate(wv), (np.concatenate(wr), np.concatenate(wc))), shape=(N, N))
     base_rows = sp.diags(np.repeat(is_base.astype(float), 3))
     B = (sp.kron(W, sp.identity(3), format="csr") @ (base_rows @ D)) + D
+    if full is not None:
+        own = np.asarray(full, bool) & ~fixed & ~corner
+        if own.any():
+            # full nodes are never interpolation hosts of other nodes except face centres of
+            # their own (basal) faces, whose nodes are full too: replacing rows is consistent
+            keep = sp.diags(np.repeat((~own).astype(float), 3))
+            m = np.ones((N, 3), bool)
+            m[~own] = False
+            m[own & pinned, 2] = False
+            oi, od = np.nonzero(m)
+            E = sp.csr_matrix((np.ones(len(oi)), (3 * oi + od, np.arange(len(oi)))), shape=(3 * N, len(oi)))
+            B = sp.hstack([keep @ B, E]).tocsc()
+            B.eliminate_zeros()
+            B = B[:, np.nonzero(np.diff(B.indptr) > 0)[0]]  # drop the replaced nodes' offset columns
     B = B.tocsr()
     B.eliminate_zeros()
     return LinearDofs(B, N, x.dtype, x.device)

@@ -1,0 +1,131 @@
+"""The tissue bonded to a neo-Hookean gel: one energy over the tissue and gel nodes together.
+
+Joint positions ``x`` (N_t + G, 3): the tissue's ``N_t`` nodes first (its basal nodes are
+the gel's top surface, node for node), then the gel's own nodes
+(:mod:`cryptinfer.gel.mesh`). The energy is ``W_tissue(x) + W_gel(x)``, both evaluated on the
+same vector, so the coupling is exact (no interpolation, no penalty).
+
+Constraints (:meth:`TissueOnGel.dofs`): the tissue's outer lateral boundary nodes are fixed
+(as on the rigid substrate); the gel's bottom is fixed; the gel's lateral sides are either
+``"fixed"`` or on ``"rollers"`` (horizontal displacement held, free to slide vertically).
+
+Unknowns of the relaxation (:meth:`TissueOnGel.reduced_dofs`): the tissue's slaved
+parametrisation (:mod:`cryptinfer.solver.slaved`) except at the interface, where every
+basal node keeps its three coordinates (the gel's elasticity decides where it sits
+tangentially), and every free gel coordinate.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from ..energy import Energy
+from ..mesh import BASAL
+from ..solver.objective import DofMap
+from ..solver.slaved import LinearDofs, slaved_dofs
+from .energy import NeoHookean, lame
+from .mesh import GelMesh, extrude_gel
+
+__all__ = ["TissueOnGel", "SIDES"]
+
+SIDES = ("rollers", "fixed")
+
+
+class TissueOnGel:
+    """A :class:`~cryptinfer.model.VertexModel` on a gel block extruded from its basal faces.
+
+    Parameters
+    ----------
+    model : the tissue model (its energy terms are reused unchanged).
+    thickness, layers, grading : gel block (um; see :func:`~cryptinfer.gel.mesh.layer_depths`).
+    sides : "rollers" (default) or "fixed".
+    volumetric : "nodal" (default, locking-free) or "element" (:class:`NeoHookean`).
+    x_start : (N_t, 3) tissue positions whose basal nodes (on ``z = 0``) define the gel's
+        stress-free top surface; default: the flat reference monolayer. Passing the
+        rigid-substrate equilibrium makes the gel stress-free in that state, so that as
+        ``E -> inf`` the joint equilibrium tends to the rigid-substrate one (on which the
+        basal nodes slide freely; a gel bonded to the flat reference would instead tend to a
+        no-slip substrate).
+
+    Exposes the interface :func:`~cryptinfer.solver.relax` uses: ``energy`` (tissue + gel),
+    ``regulariser`` (tissue only), ``mono``, ``n_nodes``, ``x0()``, ``volumes(x)``,
+    ``reduced_dofs(x, dofs)``, ``quality(...)``.
+    """
+
+    def __init__(self, model, thickness: float, layers: int, grading: float = 1.5, sides: str = "rollers",
+                 volumetric: str = "nodal", x_start=None):
+        if sides not in SIDES:
+            raise ValueError(f"sides must be one of {SIDES}, got {sides!r}")
+        self.tissue, self.mono = model, model.mono
+        self.device, self.dtype, self.sides = model.device, model.dtype, sides
+        mono = model.mono
+        tri_b = np.asarray(mono.tri)[np.asarray(mono.face_kind)[np.asarray(mono.tri_face)] == BASAL]
+        if x_start is None:
+            X = np.array(mono.X, dtype=np.float64)
+        else:
+            X = (x_start.detach().cpu().numpy() if hasattr(x_start, "detach") else np.asarray(x_start)).astype(np.float64)
+        if X.shape != (mono.n_nodes, 3):
+            raise ValueError(f"x_start must have shape ({mono.n_nodes}, 3), got {X.shape}")
+        self.gel: GelMesh = extrude_gel(X, tri_b, thickness, layers, grading)
+        self.gel_term = NeoHookean(self.gel.tets, self.gel.X, volumetric=volumetric, device=model.device,
+                                   dtype=model.dtype)
+        self.energy = Energy(list(model.energy.terms) + [self.gel_term])
+        self.regulariser = model.regulariser
+        self.volume_mode = model.volume_mode
+
+    # -- sizes, positions, parameters ------------------------------------------------------------
+    @property
+    def n_nodes(self) -> int:
+        return self.gel.n_nodes
+
+    @property
+    def n_tissue(self) -> int:
+        return self.mono.n_nodes
+
+    def x0(self) -> torch.Tensor:
+        """(N_t + G, 3) start positions: the tissue at ``x_start`` on the undeformed gel (um)."""
+        return torch.tensor(np.array(self.gel.X), dtype=self.dtype, device=self.device)
+
+    def params(self, tissue_params: dict, E_kPa: float, nu: float) -> dict:
+        """The tissue's parameters plus the gel's Lamé moduli (kPa) from ``E`` (kPa) and ``nu``."""
+        lam, mu = lame(float(E_kPa), float(nu))
+        t = lambda v: torch.tensor(v, dtype=self.dtype, device=self.device)
+        return dict(tissue_params, gel_lam=t(lam), gel_mu=t(mu))
+
+    def volumes(self, x: torch.Tensor) -> torch.Tensor:
+        return self.tissue.volumes(x)
+
+    # -- constraints -------------------------------------------------------------------------------
+    def dofs(self) -> DofMap:
+        """Tissue boundary fixed, gel bottom fixed, gel sides fixed or on rollers."""
+        g, N = self.gel, self.n_nodes
+        fixed = np.zeros(N, bool)
+        fixed[: self.n_tissue] = self.mono.boundary
+        fixed |= g.bottom
+        held = np.zeros((N, 3), bool)
+        if self.sides == "fixed":
+            fixed |= g.side
+        else:
+            held[g.side, :2] = True
+        return DofMap.from_masks(N, fixed=fixed, held=held, device=self.device)
+
+    def reduced_dofs(self, x: torch.Tensor, dofs: DofMap) -> LinearDofs:
+        """Slaved tissue coordinates with full interface nodes, plus every free gel DOF."""
+        Nt, N = self.n_tissue, self.n_nodes
+        fixed = np.zeros(Nt, bool) if dofs.fixed is None else dofs.fixed[:Nt]
+        Bt = slaved_dofs(self.mono, x[:Nt], fixed=fixed, full=self.mono.basal).B
+        free_g = dofs.dof_to_free[3 * Nt:] >= 0
+        idx = np.nonzero(free_g)[0]
+        Bg = sp.csr_matrix((np.ones(len(idx)), (idx, np.arange(len(idx)))), shape=(3 * (N - Nt), len(idx)))
+        return LinearDofs(sp.block_diag([Bt, Bg], format="csr"), N, x.dtype, x.device)
+
+    def quality(self, x, x_init, area_tol: float = 1e-3, edge_tol: float = 1e-2) -> dict:
+        """Tissue degeneracy report (:func:`~cryptinfer.model.mesh_quality`) plus the gel's
+        smallest ``J`` over its tetrahedra (``gel_min_J``; ``<= 0`` would be inverted)."""
+        from ..model import mesh_quality
+        q = mesh_quality(self.mono, x[: self.n_tissue], x_init[: self.n_tissue], area_tol, edge_tol)
+        with torch.no_grad():
+            Jm1, _ = self.gel_term._jm1(x)
+            q["gel_min_J"] = float(1.0 + Jm1.min())
+        return q

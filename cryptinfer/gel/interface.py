@@ -1,0 +1,122 @@
+"""What the tissue does to the gel: interface tractions, indentation, force balance.
+
+Sign conventions (units: um, nN, kPa)
+-------------------------------------
+``grad_t = dW_tissue/dx`` (N, 3) at the joint equilibrium (the tissue's energy only, without
+the gel and the regulariser). The force the tissue exerts on the gel at interface node
+``i`` is ``f_i = -grad_t[i]`` (nN; at equilibrium it equals the gel's own reaction
+``dW_gel/dx_i`` there). With the lumped area ``A_i`` of the *deformed* interface
+(one third of the adjacent top triangles) and ``n_i`` the area-weighted unit normal of the
+deformed gel surface, pointing out of the gel (``+z`` when flat):
+
+* traction vector ``t_i = f_i / A_i`` (kPa);
+* normal traction ``t_n = -t_i . n_i``, **positive when the tissue pushes into the gel**
+  (the rigid-substrate convention);
+* tangential part ``t_i - (t_i . n_i) n_i``, and its **radial** component
+  ``t_r = (...) . e_r`` with ``e_r`` the horizontal unit vector away from the crypt axis:
+  **positive when the tissue pulls the gel surface outward**;
+* indentation ``u_z = z_i - Z_i`` of the interface nodes, negative where the gel is pushed down;
+  the indentation depth is ``-min u_z``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..traction import gaussian_filter_nodes
+from .mesh import GelMesh
+
+__all__ = ["interface_tractions", "gel_force_balance"]
+
+
+def _t(a, like):
+    return torch.tensor(np.asarray(a), device=like.device)
+
+
+def interface_tractions(grad_t: torch.Tensor, x: torch.Tensor, gel: GelMesh, centre=(0.0, 0.0),
+                        filter_width: float | None = None, on_support=None) -> dict:
+    """Tractions the tissue exerts on the gel at the interface nodes (see the module docstring).
+
+    Parameters
+    ----------
+    grad_t : (N, 3) gradient of the tissue energy at the joint equilibrium (nN).
+    x : (N, 3) joint equilibrium positions (um).
+    gel : the gel mesh (its ``top_nodes``, ``top_tri`` and reference ``X``).
+    centre : (2,) crypt axis in the plane (um).
+    filter_width : Gaussian filter width (um); adds ``*_filtered`` fields.
+    on_support : (N,) bool, interface nodes held by a support (the tissue's fixed boundary):
+        the tissue's force there goes to the support, not the gel, so they get zero weight
+        in the filters and in ``weight`` (use it for profiles); their raw values are kept.
+
+    Returns
+    -------
+    dict of tensors over the interface nodes ``nodes`` (Nc,) in ``gel.top_nodes`` order:
+    ``points`` (Nc, 2) reference in-plane positions, ``area`` (Nc,) um^2, ``normal`` (Nc, 3),
+    ``force`` (Nc, 3) nN, ``traction`` (Nc, 3) kPa, ``normal_traction``, ``radial_traction``,
+    ``azimuthal_traction`` (Nc,) kPa, ``displacement`` (Nc, 3) um, ``indentation`` (Nc,)
+    um (``u_z``), ``weight`` (Nc,) um^2 (``area``, zero on supports), and the filtered
+    normal and radial tractions and indentation if asked.
+    """
+    if grad_t.shape != x.shape or x.shape[0] != gel.n_nodes:
+        raise ValueError(f"grad_t and x must both have shape ({gel.n_nodes}, 3), got "
+                         f"{tuple(grad_t.shape)} and {tuple(x.shape)}")
+    nodes = _t(gel.top_nodes, x).to(torch.int64)
+    tri = _t(gel.top_tri, x).to(torch.int64)
+    X = torch.tensor(np.asarray(gel.X), dtype=x.dtype, device=x.device)
+    with torch.no_grad():
+        x = x.detach()
+        c = torch.linalg.cross(x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]], dim=-1)
+        c = c * torch.sign(c[:, 2:3])  # out of the gel (+z); the winding of top_tri is arbitrary
+        N = x.shape[0]
+        nsum = torch.zeros(N, 3, dtype=x.dtype, device=x.device).index_add(0, tri.reshape(-1), c.repeat_interleave(3, 0))
+        area = 0.5 * torch.zeros(N, dtype=x.dtype, device=x.device).index_add(
+            0, tri.reshape(-1), torch.linalg.vector_norm(c, dim=-1).repeat_interleave(3)) / 3.0
+        n = nsum[nodes] / torch.linalg.vector_norm(nsum[nodes], dim=-1, keepdim=True)
+        A = area[nodes]
+        f = -grad_t.detach()[nodes]
+        t = f / A[:, None]
+        tn = (t * n).sum(-1)
+        tang = t - tn[:, None] * n
+        P = X[nodes, :2] - torch.as_tensor(centre, dtype=x.dtype, device=x.device)
+        r = torch.linalg.vector_norm(P, dim=-1)
+        er = torch.where(r[:, None] > 1e-12 * max(1.0, float(r.max())), P / r.clamp_min(1e-300)[:, None],
+                         torch.zeros_like(P))
+        et = torch.stack([-er[:, 1], er[:, 0]], -1)
+        u = x[nodes] - X[nodes]
+        out = {"nodes": nodes, "points": X[nodes, :2], "area": A, "normal": n, "force": f, "traction": t,
+               "normal_traction": -tn, "radial_traction": (tang[:, :2] * er).sum(-1),
+               "azimuthal_traction": (tang[:, :2] * et).sum(-1), "displacement": u, "indentation": u[:, 2]}
+        wgt = A.clone()
+        if on_support is not None:
+            sup = torch.as_tensor(np.asarray(on_support, dtype=bool), device=x.device)[nodes]
+            wgt = torch.where(sup, torch.zeros_like(A), A)
+        out["weight"] = wgt
+        if filter_width is not None:
+            for k in ("normal_traction", "radial_traction", "indentation"):
+                out[k + "_filtered"] = gaussian_filter_nodes(out["points"], out[k], wgt, filter_width)
+    return out
+
+
+def gel_force_balance(grad_t: torch.Tensor, grad_g: torch.Tensor, gel: GelMesh, dofs) -> dict:
+    """The tissue's load on the gel against the reactions of the gel's supports (nN).
+
+    ``grad_t``, ``grad_g`` (N, 3): gradients of the tissue and gel energies at equilibrium;
+    ``dofs``: the joint :class:`~cryptinfer.solver.objective.DofMap`. The gel body is loaded
+    by the tissue at the free interface DOFs (``-grad_t``) and by its supports at the held
+    DOFs of gel nodes (reaction ``grad_g``: the force that holds the node against the gel).
+    Returns ``interface`` (3,), ``supports`` (3,), ``residual = interface + supports`` (3,)
+    and ``relative = |residual| / (sum |interface terms| + sum |support terms|)``.
+    """
+    N = gel.n_nodes
+    free = torch.as_tensor(dofs.dof_to_free >= 0, device=grad_t.device).reshape(N, 3)
+    gel_nodes = torch.zeros(N, dtype=torch.bool, device=grad_t.device)
+    gel_nodes[_t(gel.gel_nodes, grad_t)] = True
+    top = torch.zeros_like(gel_nodes)
+    top[_t(gel.top_nodes, grad_t)] = True
+    with torch.no_grad():
+        fi = torch.where(top[:, None] & free, -grad_t, torch.zeros_like(grad_t))
+        fs = torch.where(gel_nodes[:, None] & ~free, grad_g, torch.zeros_like(grad_g))
+        res = fi.sum(0) + fs.sum(0)
+        scale = fi.abs().sum() + fs.abs().sum()
+    return {"interface": fi.sum(0), "supports": fs.sum(0), "residual": res, "scale": scale,
+            "relative": torch.linalg.vector_norm(res) / scale if float(scale) > 0 else torch.zeros_like(scale)}

@@ -1,0 +1,97 @@
+"""The crypt on a deformable neo-Hookean gel: joint solve, hard cases, the rigid limit, force balance, outputs."""
+import math
+
+import meshio
+import numpy as np
+import pytest
+import torch
+
+from cryptinfer.archive import read_archive
+from cryptinfer.scene import default_scene
+from cryptinfer.scene.run import run_scene, simulate
+
+SMALL = {"tissue.rings": 2, "tissue.refinement": 1, "substrate.kind": "neo-hookean", "substrate.thickness_um": 20.0,
+         "substrate.layers": 3, "output.png": False}
+
+
+def _gel(**kw):
+    o = dict(SMALL)
+    o.update({k if "." in k else f"substrate.{k}": v for k, v in kw.items()})
+    return simulate(default_scene().updated(o))
+
+
+def _check_stable(sim):
+    res = sim["result"]
+    assert res.success, res.message
+    x = res.x
+    assert torch.isfinite(x).all()
+    assert res.quality["gel_min_J"] > 0 and res.quality["n_flipped"] == 0
+    assert float(sim["balance"]["relative"]) < 1e-5
+
+
+@pytest.fixture(scope="module")
+def soft_and_rigid():
+    rigid = simulate(default_scene().updated({k: v for k, v in SMALL.items() if not k.startswith("substrate")}))
+    return _gel(E_kPa=1.0), rigid
+
+
+def test_gel_run_converges_and_balances_forces(soft_and_rigid):
+    """The tissue's load on the gel balances the reactions at the gel's fixed bottom and rollers."""
+    gel, rigid = soft_and_rigid
+    _check_stable(gel)
+    bal = gel["balance"]
+    assert float(torch.linalg.vector_norm(bal["interface"])) > 1.0  # a real load (nN), not a trivial zero
+    # the crypt centre is pushed into the gel and the surface moves down there
+    itf = gel["interface"]
+    centre = int(torch.argmin(torch.linalg.vector_norm(itf["points"], dim=1)))
+    assert float(itf["indentation"][centre]) < 0
+    assert "gel" in gel["result"].breakdown and "gel" not in rigid["result"].breakdown
+
+
+def test_stiffer_gel_indents_less_and_approaches_the_rigid_profile(soft_and_rigid):
+    soft, rigid = soft_and_rigid
+    sims = [soft, _gel(E_kPa=10.0), _gel(E_kPa=100.0)]
+    depth = [float(-s["interface"]["indentation"].min()) for s in sims]
+    assert depth[0] > depth[1] > depth[2] > 0
+    ref = rigid["profile"]["mean"].detach().numpy()
+    diffs = [float(np.nanmax(np.abs(s["profile"]["mean"].detach().numpy() - ref))) for s in sims]
+    assert diffs[0] > diffs[1] > diffs[2], diffs
+    assert diffs[2] < 0.1 * np.nanmax(np.abs(ref)), (diffs, np.nanmax(np.abs(ref)))
+
+
+@pytest.mark.parametrize("nu", [0.49, 0.499])
+def test_nearly_incompressible_gels_stay_stable(nu):
+    _check_stable(_gel(E_kPa=1.0, nu=nu))
+
+
+def test_very_soft_gel_with_large_indentation_stays_stable():
+    sim = _gel(E_kPa=0.02, thickness_um=8.0, layers=3)
+    _check_stable(sim)
+    assert float(-sim["interface"]["indentation"].min()) > 0.2 * 8.0
+
+
+def test_float32_gel_run():
+    sim = _gel(E_kPa=1.0, **{"solver.dtype": "float32", "solver.gtol": 1e-4, "solver.xtol": 1e-4,
+                            "effects.volume": "augmented", "effects.kappa": 100.0})
+    res = sim["result"]
+    assert res.success, res.message
+    assert res.x.dtype == torch.float32 and res.quality["gel_min_J"] > 0
+
+
+def test_gel_outputs_are_written_and_rigid_scenes_build_no_gel(tmp_path):
+    out = tmp_path / "gel"
+    summary = run_scene(default_scene().updated(dict(SMALL, **{"substrate.E_kPa": 5.0})), out)
+    assert summary["success"] and summary["gel_tetrahedra"] > 0
+    a = read_archive(out / "crypt.h5")
+    g = a["gel"]
+    assert set(g) >= {"mesh", "interface", "profiles", "moduli"}
+    assert g["moduli"]["mu_kPa"] == pytest.approx(5.0 / (2 * 1.45))
+    assert a["dataset_units"]["/gel/interface/radial_traction"] == "kPa"
+    assert a["dataset_units"]["/gel/interface/indentation"] == "um"
+    m = meshio.read(out / "gel.vtu")
+    assert m.cells[0].type == "tetra" and m.point_data["displacement"].shape == (len(m.points), 3)
+    assert np.abs(m.point_data["displacement"]).max() > 0
+    # rigid scene: no gel mesh, no gel term, no gel file
+    out2 = tmp_path / "rigid"
+    run_scene(default_scene().updated({"tissue.rings": 1, "tissue.refinement": 1, "output.png": False}), out2)
+    assert not (out2 / "gel.vtu").exists() and read_archive(out2 / "crypt.h5")["gel"] is None
