@@ -14,10 +14,10 @@ SMALL = {"tissue.rings": 2, "tissue.refinement": 1, "substrate.kind": "neo-hooke
          "substrate.layers": 3, "output.png": False}
 
 
-def _gel(**kw):
+def _gel(rigid=None, **kw):
     o = dict(SMALL)
     o.update({k if "." in k else f"substrate.{k}": v for k, v in kw.items()})
-    return simulate(default_scene().updated(o))
+    return simulate(default_scene().updated(o), rigid_start=None if rigid is None else rigid["result"])
 
 
 def _check_stable(sim):
@@ -32,7 +32,7 @@ def _check_stable(sim):
 @pytest.fixture(scope="module")
 def soft_and_rigid():
     rigid = simulate(default_scene().updated({k: v for k, v in SMALL.items() if not k.startswith("substrate")}))
-    return _gel(E_kPa=1.0), rigid
+    return _gel(rigid, E_kPa=1.0), rigid
 
 
 def test_gel_run_converges_and_balances_forces(soft_and_rigid):
@@ -50,7 +50,7 @@ def test_gel_run_converges_and_balances_forces(soft_and_rigid):
 
 def test_stiffer_gel_indents_less_and_approaches_the_rigid_profile(soft_and_rigid):
     soft, rigid = soft_and_rigid
-    sims = [soft, _gel(E_kPa=10.0), _gel(E_kPa=100.0)]
+    sims = [soft, _gel(rigid, E_kPa=10.0), _gel(rigid, E_kPa=100.0)]
     depth = [float(-s["interface"]["indentation"].min()) for s in sims]
     assert depth[0] > depth[1] > depth[2] > 0
     ref = rigid["profile"]["mean"].detach().numpy()
@@ -60,8 +60,16 @@ def test_stiffer_gel_indents_less_and_approaches_the_rigid_profile(soft_and_rigi
 
 
 @pytest.mark.parametrize("nu", [0.49, 0.499])
-def test_nearly_incompressible_gels_stay_stable(nu):
-    _check_stable(_gel(E_kPa=1.0, nu=nu))
+def test_nearly_incompressible_gels_stay_stable(nu, soft_and_rigid):
+    _check_stable(_gel(soft_and_rigid[1], E_kPa=1.0, nu=nu))
+
+
+def test_start_from_the_flat_monolayer_reaches_an_equilibrium():
+    """start = "flat": the gel is stress-free under the flat monolayer and the joint solve
+    starts there (no rigid pre-relaxation)."""
+    sim = _gel(E_kPa=1.0, start="flat")
+    _check_stable(sim)
+    assert sim["rigid_start"] is None
 
 
 def test_very_soft_gel_with_large_indentation_stays_stable():

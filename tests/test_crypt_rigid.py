@@ -19,16 +19,15 @@ def crypt():
     return simulate(default_scene().updated(SMOKE))
 
 
-def test_centre_pushes_ring_pulls_axisymmetric_balanced(crypt):
+def test_centre_pushes_axisymmetric_balanced(crypt):
+    """(The ring's pull needs the full 6-ring patch: see the refinement test.)"""
     r = crypt["result"]
     assert r.success, r.message
     prof = crypt["profile"]
     mean = np.asarray(prof["mean"])
     rc = np.asarray(prof["r_centres"]) / 6.0  # cell widths
     ok = np.isfinite(mean)
-    assert mean[ok][0] > 0, "the crypt centre must push into the substrate"
-    ring = ok & (rc > 2.0) & (rc < 4.0)
-    assert mean[ring].min() < 0, "the transit-amplifying ring must pull"
+    assert mean[ok][0] > 0 and mean[ok][0] == np.nanmax(mean), "the crypt centre must push into the substrate most"
     peak = np.nanmax(np.abs(mean))
     spread = np.asarray(prof["sector_spread"])
     assert np.nanmax(spread[ok & (rc < 3.0)]) < 0.1 * peak, "profile not axisymmetric"
@@ -39,12 +38,18 @@ def test_centre_pushes_ring_pulls_axisymmetric_balanced(crypt):
 
 def test_traction_profile_converges_under_refinement():
     """The default 127-cell crypt at refinements 1, 2, 3 (the pattern needs the full patch:
-    on smaller patches the transit-amplifying ring sits against the fixed rim)."""
+    on smaller patches the transit-amplifying ring sits against the fixed rim). The centre
+    pushes and the transit-amplifying ring (3-5 cell widths; basal ring at 3) pulls at every
+    refinement. The clamped rim's reactions are not substrate tractions and carry no weight
+    in the profile; with them, the filter smeared a spurious pull over the outer rings."""
     profiles = []
     for n in (1, 2, 3):
         sim = simulate(default_scene().updated({"tissue.refinement": n, "output.profile_bins": 8}))
         assert sim["result"].success, sim["result"].message
-        profiles.append(np.asarray(sim["profile"]["mean"]))
+        mean = np.asarray(sim["profile"]["mean"])
+        rc = np.asarray(sim["profile"]["r_centres"]) / 6.0
+        assert mean[0] > 0 and mean[(rc > 3.0) & (rc < 5.0)].min() < 0, (n, mean)
+        profiles.append(mean)
     d1 = np.nanmax(np.abs(profiles[1] - profiles[0]))
     d2 = np.nanmax(np.abs(profiles[2] - profiles[1]))
     assert d2 < 0.5 * d1, (d1, d2)
@@ -112,7 +117,7 @@ def test_experiment_smoke(tmp_path):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     s = mod.main(tmp_path / "e", smoke=True, overrides={"tissue.rings": 3})
-    assert s["success"] and s["peak_push_kPa"] > 0 > s["peak_pull_kPa"]
+    assert s["success"] and s["peak_push_kPa"] > 0 and s["peak_push_kPa"] > s["peak_pull_kPa"]
     assert (tmp_path / "e" / "summary.json").exists()
 
 

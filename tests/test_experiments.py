@@ -19,3 +19,20 @@ def test_bench_relax_smoke(tmp_path):
     assert all(r["t_hvp_ms"] > 0 for r in res["hvp"])
     assert {r["method"] for r in res["solvers"]} == {"newton-cg", "trust-krylov", "l-bfgs-b"}
     assert res["machine"]["dtype"] == "torch.float64"
+
+
+def test_bench_gel_smoke(tmp_path):
+    res = _load("bench_gel").main(smoke=True, out=tmp_path / "g.json")
+    assert (tmp_path / "g.json").exists()
+    assert {r["volumetric"] for r in res["locking"]} == {"element", "nodal"}
+    assert all(r["converged"] for r in res["locking"])
+    assert res["scene"][0]["success"] and res["scene"][0]["gel_tets"] > 0
+    assert res["accuracy"][0]["lbfgs_wall_s"] > 0
+
+
+def test_crypt_soft_vs_stiff_smoke(tmp_path):
+    res = _load("crypt_soft_vs_stiff").main(tmp_path / "svs", smoke=True)
+    rows = {r["substrate"]: r for r in res["rows"]}
+    assert rows["soft"]["success"] and rows["stiff"]["success"]
+    assert rows["soft"]["indentation_um"] > rows["stiff"]["indentation_um"] > 0
+    assert (tmp_path / "svs" / "table.md").exists() and (tmp_path / "svs" / "soft" / "gel.vtu").exists()

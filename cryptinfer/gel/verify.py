@@ -26,16 +26,36 @@ from .mesh import extrude_gel, rectangle_triangulation
 __all__ = ["solve_layer"]
 
 
+def _lbfgs(obj, z0, gtol):
+    import scipy.optimize as so
+    from scipy.optimize import OptimizeResult
+    T = lambda a: torch.as_tensor(a, dtype=z0.dtype, device=z0.device)
+
+    def fun(z):
+        f, g = obj.f_and_grad(T(z))
+        return (f, g.cpu().numpy().astype(np.float64)) if math.isfinite(f) else (math.inf, np.zeros_like(z))
+
+    r = so.minimize(fun, z0.cpu().numpy().astype(np.float64), jac=True, method="L-BFGS-B",
+                    options={"maxiter": 20000, "maxfun": 40000, "gtol": gtol, "ftol": 0.0, "maxcor": 20})
+    f, g = obj.f_and_grad(T(r.x))
+    ok = bool(float(g.abs().max()) <= gtol * 1.0000001)
+    return OptimizeResult(x=T(r.x), fun=f, success=ok, message=str(r.message), nit=int(r.nit), nhvp=0, ncg=0,
+                          nfev=obj.nfev, ngev=obj.ngev)
+
+
 def solve_layer(n: int, nu: float, volumetric: str = "nodal", E: float = 1.0, L: float = 1.0, h: float = 0.5,
-                p0_rel: float = 1e-4, dtype=torch.float64, device=None, gtol_rel: float = 1e-8,
-                precond: str = "lu") -> dict:
+                p0_rel: float = 1e-4, dtype=torch.float64, device=None, gtol_rel: float = 1e-7,
+                precond: str = "lu", method: str = "newton-cg") -> dict:
     """Solve the layer problem with ``n`` elements along x (``n/2`` layers, one element in y).
 
     Returns a dict with the relative max error of the top vertical displacement against the
     analytic solution (``err``), its L2 counterpart (``err_l2``), the solver result
     (``res``), counts and wall time. ``p0_rel`` is the load amplitude relative to ``E``
-    (small: the linear limit of the neo-Hookean gel).
+    (small: the linear limit of the neo-Hookean gel). ``method``: "newton-cg" (ours) or
+    "l-bfgs-b" (scipy, the same torch energy and the same gradient tolerance; a peer).
     """
+    if method not in ("newton-cg", "l-bfgs-b"):
+        raise ValueError(f"method must be 'newton-cg' or 'l-bfgs-b', got {method!r}")
     t0 = time.perf_counter()
     k = math.pi / L
     Xt, tri = rectangle_triangulation(n, 1, L, L / n)
@@ -66,9 +86,13 @@ def solve_layer(n: int, nu: float, volumetric: str = "nodal", E: float = 1.0, L:
     obj = Objective(energy, params, dofs, x0, hvp_mode="element")
     opts = NewtonOptions(max_iter=50, precond=precond, precond_refresh=0.0, max_cg=2000)
     force_scale = p0 * L * L / n  # nodal force scale
-    res = newton_cg(obj, dofs.gather(x0), gtol_rel * force_scale, opts,
-                    precond_builder=lambda z, o: build_preconditioner(precond, energy, dofs.scatter(z, x0), params,
-                                                                      dofs, blocks=o.blocks, lowrank=o.lowrank))
+    gtol = gtol_rel * force_scale
+    if method == "newton-cg":
+        res = newton_cg(obj, dofs.gather(x0), gtol, opts,
+                        precond_builder=lambda z, o: build_preconditioner(precond, energy, dofs.scatter(z, x0), params,
+                                                                          dofs, blocks=o.blocks, lowrank=o.lowrank))
+    else:
+        res = _lbfgs(obj, dofs.gather(x0), gtol)
     x = dofs.scatter(res.x, x0).detach().cpu().numpy()
     top = np.asarray(gel.top)
     _, W = layer_harmonic_load(k, h, lam, mu, p0, [0.0])

@@ -76,11 +76,14 @@ def _versions():
             "platform": platform.platform()}
 
 
-def simulate(scene: Scene, device=None, callback=None, profile=None) -> dict:
+def simulate(scene: Scene, device=None, callback=None, profile=None, rigid_start=None) -> dict:
     """Build and relax the scene; returns the in-memory result (no files written).
 
     ``profile``: the scene's tension profile if already read (:func:`scene_profile`);
-    default: read it from the scene.
+    default: read it from the scene. ``rigid_start``: for a gel scene with
+    ``start = "rigid"``, an already converged rigid-substrate result of the same tissue and
+    tensions (the ``result`` of :func:`simulate` on the scene with a rigid substrate),
+    used instead of relaxing it again.
     """
     dtype = {"float64": torch.float64, "float32": torch.float32}[scene.solver.dtype]
     w, gmax = scene.tissue.cell_width_um, scene.tension.gamma_max_mN_per_m
@@ -102,7 +105,7 @@ def simulate(scene: Scene, device=None, callback=None, profile=None) -> dict:
     sub = scene.substrate
     base = {"scene": scene, "mono": mono, "model": model, "gamma": gamma, "neumann": margin, "kappa_phys": kappa}
     if sub.kind == "neo-hookean":
-        return _simulate_gel(base, params, opts, callback)
+        return _simulate_gel(base, params, opts, callback, rigid_start)
     res = relax(model, params, dofs, options=opts, callback=callback)
     xx = res.x.detach().clone().requires_grad_(True)
     (grad,) = torch.autograd.grad(model.energy(xx, res.params), xx)
@@ -115,15 +118,23 @@ def simulate(scene: Scene, device=None, callback=None, profile=None) -> dict:
     return dict(base, result=res, grad=grad, traction=tr, profile=prof, balance=bal)
 
 
-def _simulate_gel(base: dict, params: dict, opts: RelaxOptions, callback) -> dict:
+def _simulate_gel(base: dict, params: dict, opts: RelaxOptions, callback, rigid=None) -> dict:
     """The tissue on the neo-Hookean gel (DESIGN.md §1.5): optional rigid start, joint relax,
     interface tractions, indentation, the gel's force balance."""
     scene, mono, model = base["scene"], base["mono"], base["model"]
     sub, w = scene.substrate, scene.tissue.cell_width_um
-    rigid, x_start = None, None
-    if sub.start == "rigid":
+    x_start = None
+    if sub.start != "rigid":
+        rigid = None
+    elif rigid is not None:
+        if tuple(rigid.x.shape) != (mono.n_nodes, 3):
+            raise ValueError(f"rigid_start has {tuple(rigid.x.shape)} positions, the scene's tissue has "
+                             f"({mono.n_nodes}, 3): it is not a result of this scene's tissue")
+        log.info("start: the given rigid-substrate equilibrium")
+    else:
         log.info("start: relaxing on the rigid substrate")
         rigid = relax(model, params, model.rigid_substrate_dofs(fix_boundary=True), options=opts, callback=callback)
+    if rigid is not None:
         if rigid.success:
             x_start, params = rigid.x, rigid.params  # (with converged volume multipliers, if any)
         else:
@@ -243,10 +254,11 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
     return files
 
 
-def run_scene(scene: Scene, out_dir, device=None, profile=None) -> dict:
+def run_scene(scene: Scene, out_dir, device=None, profile=None, rigid_start=None) -> dict:
     """Simulate ``scene`` and write ``crypt.h5`` (+ ``crypt.vtu``, ``crypt.png``) into ``out_dir``.
 
     ``profile``: an already-read tension profile (the CLI validates it first; default: read it).
+    ``rigid_start``: see :func:`simulate`.
     Returns the summary dict (also stored in the archive under ``/extra/summary``).
     """
     out_dir = Path(out_dir)
@@ -258,7 +270,7 @@ def run_scene(scene: Scene, out_dir, device=None, profile=None) -> dict:
         log.info("outer %3d: W = %.8g nN um, max|grad W| = %.3e nN, step = %.3e um", info["outer"], info["energy"],
                  info["grad_max"], info["step_max"])
 
-    sim = simulate(scene, device=device, callback=progress, profile=profile)
+    sim = simulate(scene, device=device, callback=progress, profile=profile, rigid_start=rigid_start)
     summary = _summary(sim, time.perf_counter() - t0)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}-", dir=out_dir.parent))

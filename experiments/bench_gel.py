@@ -1,0 +1,147 @@
+"""Benchmark of the neo-Hookean gel: locking, accuracy against time, solver against a peer,
+and the soft-gel crypt scene under gel refinement.
+
+Reproduce (writes experiments/results/bench_gel.json and prints markdown tables)::
+
+    OMP_NUM_THREADS=1 python experiments/bench_gel.py            # ~10-20 min on 2 cores
+    OMP_NUM_THREADS=1 python experiments/bench_gel.py --smoke    # tiny sizes (the tests run this)
+
+Tables:
+
+1. Locking on the known-answer problem (elastic layer on a rigid base under a harmonic
+   load, :mod:`cryptinfer.gel.analytic`): relative max error of the top displacement for
+   standard tetrahedra ("element") and the nodal-pressure formulation ("nodal") at
+   nu = 0.3, 0.45, 0.49, 0.499.
+2. Accuracy against time on the same problem (nodal, nu = 0.45) under refinement, with our
+   Newton-CG (element HVP, sparse-LU preconditioner) and scipy L-BFGS-B on the same torch
+   energy, both to the same gradient tolerance; the ratio of wall times.
+3. The soft-gel crypt scene (default crypt, E = 1 kPa) with the gel refined through its
+   thickness (layers) and with the interface (tissue refinement), each in a fresh process:
+   gel tetrahedra, outer and Newton steps, HVPs, wall time, peak memory (RSS).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import scipy
+import torch
+
+from cryptinfer.gel.verify import solve_layer
+
+warnings.filterwarnings("ignore")
+
+
+def machine():
+    return {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count(),
+            "torch": torch.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
+            "threads": torch.get_num_threads(), "dtype": "float64"}
+
+
+def locking_table(ns, nus):
+    rows = []
+    for vol in ("element", "nodal"):
+        for nu in nus:
+            for n in ns:
+                r = solve_layer(n, nu, vol)
+                rows.append({"volumetric": vol, "nu": nu, "n": n, "tets": r["tets"], "err": r["err"],
+                             "err_l2": r["err_l2"], "newton": r["newton"], "ncg": r["ncg"],
+                             "converged": bool(r["res"].success), "wall_s": r["wall_time"]})
+    return rows
+
+
+def accuracy_table(ns, nu=0.45):
+    rows = []
+    for n in ns:
+        ours, peer = solve_layer(n, nu), solve_layer(n, nu, method="l-bfgs-b")
+        rows.append({"n": n, "tets": ours["tets"], "err": ours["err"], "newton_wall_s": ours["wall_time"],
+                     "newton": ours["newton"], "hvp": ours["nhvp"], "lbfgs_wall_s": peer["wall_time"],
+                     "lbfgs_it": peer["newton"], "lbfgs_reached_tol": bool(peer["res"].success),
+                     "lbfgs_err": peer["err"], "speedup_vs_lbfgs": peer["wall_time"] / ours["wall_time"]})
+    return rows
+
+
+_SCENE_CHILD = r"""
+import json, resource, sys, time, warnings, logging
+warnings.filterwarnings("ignore")
+import torch
+torch.set_num_threads(1)
+from cryptinfer.scene import default_scene
+from cryptinfer.scene.run import simulate
+rings, n, layers = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
+base = default_scene().updated({"tissue.rings": rings, "tissue.refinement": n})
+rigid = simulate(base)
+t0 = time.perf_counter()
+sim = simulate(base.updated({"substrate.kind": "neo-hookean", "substrate.E_kPa": 1.0, "substrate.layers": layers}),
+               rigid_start=rigid["result"])
+wall = time.perf_counter() - t0
+res = sim["result"]
+print(json.dumps({"rings": rings, "n": n, "layers": layers, "gel_tets": sim["coupled"].gel.n_tets,
+                  "gel_nodes": int(len(sim["coupled"].gel.gel_nodes)), "success": bool(res.success),
+                  "outer": int(res.n_outer), "newton": int(res.nit), "hvp": int(res.nhvp), "wall_s": wall,
+                  "rigid_wall_s": float(rigid["result"].wall_time),
+                  "indentation_um": float(-sim["interface"]["indentation"].min()),
+                  "peak_rss_MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+
+def scene_table(cases):
+    rows = []
+    for rings, n, layers in cases:
+        out = subprocess.run([sys.executable, "-c", _SCENE_CHILD, str(rings), str(n), str(layers)],
+                             capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"), check=True)
+        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    return rows
+
+
+def md(rows, cols):
+    def f(v):
+        if isinstance(v, float):
+            return f"{v:.3g}"
+        return str(v)
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(f(r[c]) for c in cols) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def main(smoke: bool = False, out: str | None = None) -> dict:
+    torch.set_num_threads(1)
+    if smoke:
+        lock = locking_table([4], [0.3, 0.499])
+        acc = accuracy_table([4])
+        scenes = scene_table([(1, 1, 2)])
+    else:
+        lock = locking_table([8, 16, 32], [0.3, 0.45, 0.49, 0.499])
+        acc = accuracy_table([8, 16, 32, 48])
+        scenes = scene_table([(6, 1, 2), (6, 1, 4), (6, 1, 8), (6, 2, 4)])
+    result = {"machine": machine(), "locking": lock, "accuracy": acc, "scene": scenes}
+    print("## Locking (layer problem, relative max error of the top displacement)\n")
+    print(md(lock, ["volumetric", "nu", "n", "tets", "err", "newton", "ncg", "converged"]))
+    print("\n## Accuracy against time (nodal, nu = 0.45): Newton-CG vs scipy L-BFGS-B, same energy and tolerance\n")
+    print(md(acc, ["n", "tets", "err", "newton_wall_s", "newton", "hvp", "lbfgs_wall_s", "lbfgs_it",
+                   "lbfgs_reached_tol", "speedup_vs_lbfgs"]))
+    print("\n## Soft-gel crypt scene (E = 1 kPa), fresh process per row\n")
+    print(md(scenes, ["rings", "n", "layers", "gel_tets", "gel_nodes", "success", "outer", "newton", "hvp", "wall_s",
+                      "rigid_wall_s", "indentation_um", "peak_rss_MB"]))
+    if out is None:
+        out = Path(__file__).parent / "results" / ("bench_gel_smoke.json" if smoke else "bench_gel.json")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--smoke", action="store_true")
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    main(a.smoke, a.out)
