@@ -39,6 +39,10 @@ def _run_scene(args) -> int:
         print(f"  {s['message']}")
     print(f"  normal traction (filtered): peak push {1e3 * s['peak_push_kPa']:.1f} Pa, "
           f"peak pull {1e3 * s['peak_pull_kPa']:.1f} Pa (positive = into the substrate)")
+    if s.get("substrate") == "neo-hookean":
+        print(f"  gel ({s['gel_tetrahedra']} tetrahedra, E = {scene.substrate.E_kPa:g} kPa, nu = {scene.substrate.nu:g}): "
+              f"indentation depth {s['indentation_depth_um']:.3f} um, max uplift {s['max_uplift_um']:.3f} um, "
+              f"peak radial traction {1e3 * s['peak_radial_traction_kPa']:.1f} Pa, min J {s['gel_min_J']:.3f}")
     print(f"  max cell volume error {s['max_volume_error']:.1e}; force balance residual "
           f"{s['force_balance_relative_residual']:.1e} (relative); energy terms: {', '.join(s['energy_terms'])}")
     print("  files: " + ", ".join(s["files"]))

@@ -1,5 +1,4 @@
 """The crypt on a deformable neo-Hookean gel: joint solve, hard cases, the rigid limit, force balance, outputs."""
-import math
 
 import meshio
 import numpy as np

@@ -164,3 +164,12 @@ def test_standard_tetrahedra_lock_and_the_nodal_formulation_does_not():
     assert lock["res"].success and free["res"].success
     assert lock["err"] > 0.3
     assert free["err"] < 2.0 * base["err"] < 0.05
+
+
+def test_a_tolerance_below_round_off_ends_as_a_reported_stall():
+    """Asking for a gradient below the round-off floor is not 'converged' and does not spin
+    until max_iter: the solver stops after a few non-progressing steps and says why."""
+    r = solve_layer(4, 0.499, gtol_rel=1e-12)
+    res = r["res"]
+    assert not res.success and res.status == 4 and "stalled" in res.message
+    assert res.nit < 20

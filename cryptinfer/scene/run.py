@@ -6,11 +6,16 @@ Pipeline (each step only if the scene asks for it):
 2. tensions: the scene's profile times ``gamma_max`` (mN/m = nN/um);
 3. model: surface tension + volume (penalty or augmented Lagrangian) + line tension if on;
    a rigid substrate builds no substrate mesh, only constraints (basal z = 0 sliding, outer
-   lateral boundary fixed);
-4. relax (:func:`cryptinfer.solver.relax`), progress logged per outer step;
+   lateral boundary fixed); a ``neo-hookean`` substrate builds the gel block under the
+   basal faces and its energy term (:class:`cryptinfer.gel.TissueOnGel`);
+4. relax (:func:`cryptinfer.solver.relax`), progress logged per outer step; on a gel, first
+   on the rigid substrate (``start = "rigid"``), then tissue and gel jointly;
 5. normal tractions at the basal nodes (reaction / lumped area, kPa, positive when the
-   tissue pushes into the substrate), Gaussian filtered, radial profile around the axis,
-   force balance between basal and boundary reactions;
+   tissue pushes into the substrate), Gaussian filtered (clamped rim nodes carry no
+   weight), radial profile around the axis, force balance between basal and boundary
+   reactions; on a gel, the traction vector on the gel surface split into normal and
+   radial parts, the indentation, and the gel's force balance
+   (:mod:`cryptinfer.gel.interface`);
 6. one HDF5 archive, and viewer files (VTU, PNG) if asked.
 
 All files are written into a temporary directory beside ``out_dir`` and moved into place

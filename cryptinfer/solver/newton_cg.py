@@ -47,6 +47,8 @@ class NewtonOptions:
     max_step : largest node displacement of one step (length; None: no cap).
     c1 : Armijo constant.  max_backtrack : halvings before the line search gives up.
     cg_rtol : largest relative CG residual (forcing term).
+    max_stall : consecutive accepted steps shorter than 1e-6 that do not lower ``max|grad|``
+        after which the solve stops (status 4): the energy can no longer resolve progress.
     precond_refresh : the preconditioner is rebuilt when a CG solve needs more than this
         factor times the iterations of the first solve after the last build (or at least
         8), or meets negative curvature; 0 rebuilds it at every Newton step.
@@ -61,6 +63,7 @@ class NewtonOptions:
     max_backtrack: int = 40
     precond_refresh: float = 2.0
     cg_rtol: float = 0.05
+    max_stall: int = 5
 
 
 def pcg(hvp, b, M, rtol: float, maxiter: int):
@@ -99,7 +102,7 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
     ``precond_builder(z, obj) -> M`` (called after ``obj.set_point(z)``) returns a callable approximating the inverse Hessian (None:
     identity). ``callback(info: dict)`` is called after every accepted step.
     Returns an ``OptimizeResult`` with ``x`` (n_free,), ``fun``, ``jac``, ``success``,
-    ``status`` (0 ok, 1 iteration limit, 2 line search failed, 3 non-finite), ``message``,
+    ``status`` (0 ok, 1 iteration limit, 2 line search failed, 3 non-finite, 4 stalled), ``message``,
     ``nit`` (Newton steps), ``nhvp``, ``ncg`` (CG iterations), ``nfev``, ``ngev``.
     """
     z = z0.detach().clone()
@@ -110,7 +113,7 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
                               nfev=obj.nfev, ngev=obj.ngev, message="energy or gradient not finite at the start point")
     g0 = float(torch.linalg.vector_norm(g))
     ncg = 0
-    M, cg_ref, rebuild = None, None, True
+    M, cg_ref, rebuild, stall = None, None, True, 0
     status, message = 1, f"reached max_iter={options.max_iter} Newton steps"
     k = 0
     for k in range(options.max_iter + 1):
@@ -163,6 +166,12 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
         f, g = obj.f_and_grad(z)
         if not math.isfinite(f) or not torch.isfinite(g).all():
             status, message = 3, f"non-finite energy or gradient after Newton step {k}"
+            break
+        gnew = float(g.abs().max()) if g.numel() else 0.0
+        stall = stall + 1 if (t < 1e-6 and gnew >= 0.999 * gmax) else 0
+        if stall >= options.max_stall:
+            status, message = 4, (f"stalled at Newton step {k + 1}: {stall} steps shorter than 1e-6 without lowering "
+                                  f"max|grad| = {gnew:.3e} (gtol = {gtol:.3e}); round-off floor above the tolerance?")
             break
         if callback is not None:
             callback({"nit": k + 1, "fun": f, "gmax": float(g.abs().max()), "step": t, "cg": it,
