@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from . import fem
+from . import fem, fused
 from .tridiag import tridiag_factor_rows
 
 log = logging.getLogger(__name__)
@@ -43,7 +43,8 @@ class MSMResult:
     r : (M,) node radii, um.          r_mid : (M-1,) element midpoints, um.
     u : (B, M) auxiliary displacement, um (``u[..., 0] = 0``, ``u[..., -1] = U``).
     sigma_rr, sigma_tt : (B, M) radial and hoop tension at nodes, mN/m, including sigma_0.
-    sigma_rr_mid, sigma_tt_mid : (B, M-1) the same at element midpoints, mN/m.
+    sigma_rr_mid, sigma_tt_mid : (B, M-1) the same at element midpoints, mN/m (``None`` if
+        the solve was called with ``midpoints=False``).
     sigma_0 : (B,) uniform tension added, mN/m.
     sigma_0_node : (B,) int64 node index of the minimum radial tension (rule "min"), else -1.
     sigma_rr_sd, sigma_tt_sd : (B, M) or None: standard deviations propagated from ``T_sd``.
@@ -55,8 +56,8 @@ class MSMResult:
     u: torch.Tensor
     sigma_rr: torch.Tensor
     sigma_tt: torch.Tensor
-    sigma_rr_mid: torch.Tensor
-    sigma_tt_mid: torch.Tensor
+    sigma_rr_mid: torch.Tensor | None
+    sigma_tt_mid: torch.Tensor | None
     sigma_0: torch.Tensor
     sigma_0_node: torch.Tensor
     sigma_rr_sd: torch.Tensor | None = None
@@ -94,12 +95,13 @@ def prepare_moduli(lam, mu, n_el: int, dtype, device):
     return lam_t.transpose(0, 1), mu_t.transpose(0, 1)
 
 
-def _as_rows(T, M, dtype, device, name="T_r"):
+def _as_rows(T, M, dtype, device, name="T_r", check_finite=True):
     t = torch.as_tensor(T, dtype=dtype, device=device)
     if t.ndim not in (1, 2) or t.shape[-1] != M:
         raise ValueError(f"{name}: expected shape (M,) or (B, M) with M = {M} matching r, "
                          f"got {tuple(t.shape)}")
-    if not bool(torch.isfinite(t.detach().sum())) and not bool(torch.isfinite(t).all()):
+    if check_finite and not bool(torch.isfinite(t.detach().sum())) \
+            and not bool(torch.isfinite(t).all()):
         raise ValueError(f"{name}: contains NaN or inf")  # (one reduction in the normal case)
     return t
 
@@ -136,6 +138,10 @@ def _finish(g, out, T, U, sigma_0, squeeze, options, T_sd=None, lam_rows=None, m
         sigma_rr_mid=tr(out["sigma_rr_mid"]), sigma_tt_mid=tr(out["sigma_tt_mid"]),
         sigma_0=s0[0] if squeeze else s0, sigma_0_node=node[0] if squeeze else node,
         options=options)
+    return _add_sd(res, g, T, sigma_0, T_sd, lam_rows, mu_rows, jump_rtol)
+
+
+def _add_sd(res, g, T, sigma_0, T_sd, lam_rows, mu_rows, jump_rtol):
     if T_sd is not None:
         from .uncertainty import propagate_sd
         sd = _as_rows(T_sd, g.r.shape[0], T.dtype, T.device, name="T_sd")
@@ -146,8 +152,58 @@ def _finish(g, out, T, U, sigma_0, squeeze, options, T_sd=None, lam_rows=None, m
     return res
 
 
+def _given_sigma0(sigma_0, B, dtype, device):
+    """Validate the ``sigma_0`` argument; ``None`` for the "min" rule, else a (B,) tensor."""
+    if isinstance(sigma_0, str):
+        if sigma_0 != "min":
+            raise ValueError(f"sigma_0: expected 'min' or a value in mN/m, got {sigma_0!r}")
+        return None
+    s0 = torch.as_tensor(sigma_0, dtype=dtype, device=device)
+    s0 = s0.expand(B) if s0.ndim == 0 else s0
+    if tuple(s0.shape) != (B,):
+        raise ValueError(f"sigma_0: expected a scalar or shape {(B,)}, got "
+                         f"{tuple(s0.shape)}")
+    return s0
+
+
+def _shared_fast(g, T, lam_rows, mu_rows, U_t, sigma_0, jumps, squeeze, factor, midpoints,
+                 cache):
+    """Moduli shared by the batch: the fused Function of :mod:`cryptinfer.msm.fused`."""
+    T2 = T.unsqueeze(0) if squeeze else T
+    B = T2.shape[0]
+    s0_given = _given_sigma0(sigma_0, B, T.dtype, T.device)
+    need_graph = torch.is_grad_enabled() and (lam_rows.requires_grad or mu_rows.requires_grad)
+    coefs = cache.get("coefs") if cache is not None and not need_graph else None
+    if coefs is None:
+        coefs = fused.shared_coefficients(g, lam_rows, mu_rows, jumps)
+    solver = cache.get("solver") if cache is not None else None
+    if solver is None:
+        solver = fused.shared_solver(coefs["diag"], coefs["off"], cr=factor)
+    u, srr, stt, srrm, sttm, s0, node = fused.shared_forward(
+        T2, U_t, s0_given, coefs, solver, midpoints)
+    if not bool(torch.isfinite(u[1].detach()).all()):
+        _as_rows(T, g.r.shape[0], T.dtype, T.device)        # raises on NaN/inf in T_r
+        if not bool(torch.isfinite(U_t).all()):
+            raise ValueError("U: contains NaN or inf")
+    if s0_given is not None:
+        s0 = s0_given
+
+    def tr(x):
+        if x is None:
+            return None
+        y = x.transpose(0, 1)
+        return y[0] if squeeze else y
+
+    return MSMResult(
+        r=g.r, r_mid=g.m[:, 0], u=tr(u), sigma_rr=tr(srr), sigma_tt=tr(stt),
+        sigma_rr_mid=tr(srrm) if midpoints else None,
+        sigma_tt_mid=tr(sttm) if midpoints else None,
+        sigma_0=s0[0] if squeeze else s0, sigma_0_node=node[0] if squeeze else node)
+
+
 def msm_solve(r, T_r, lam, mu, U=0.0, sigma_0="min", T_sd=None, *, n_gauss: int = 2,
-              jump_rtol: float = 0.25, factor=None) -> MSMResult:
+              jump_rtol: float = 0.25, factor=None, midpoints: bool = True,
+              _cache: dict | None = None) -> MSMResult:
     """Axisymmetric monolayer stress microscopy for a batch of radial traction profiles.
 
     Parameters
@@ -177,6 +233,9 @@ def msm_solve(r, T_r, lam, mu, U=0.0, sigma_0="min", T_sd=None, *, n_gauss: int 
         treated as a material interface in the nodal stress recovery.
     factor : TridiagFactor, optional
         Cached factorisation of the reduced stiffness (see :class:`MSMLayer`).
+    midpoints : bool
+        Compute ``sigma_rr_mid``, ``sigma_tt_mid`` (default). ``False`` skips them (they are
+        then ``None``; saves two of the five (M, B) outputs with shared moduli).
 
     Returns
     -------
@@ -191,20 +250,25 @@ def msm_solve(r, T_r, lam, mu, U=0.0, sigma_0="min", T_sd=None, *, n_gauss: int 
     r = torch.as_tensor(r, dtype=dtype, device=device)
     g = fem.geometry(r, n_gauss)
     M = r.shape[0]
-    T = _as_rows(T_r, M, dtype, device)
-    squeeze = T.ndim == 1
-    t_rows = T.unsqueeze(1) if squeeze else T.transpose(0, 1).contiguous()
     lam_rows, mu_rows = prepare_moduli(lam, mu, M - 1, dtype, device)
-    if lam_rows.shape[1] > 1 and lam_rows.shape[1] != t_rows.shape[1]:
+    shared = lam_rows.shape[1] == 1
+    # shared moduli: the finiteness of T_r is checked on the solution instead (a non-finite
+    # traction makes its whole column of u non-finite), which saves a pass over T_r
+    T = _as_rows(T_r, M, dtype, device, check_finite=not shared)
+    squeeze = T.ndim == 1
+    n_prof = 1 if squeeze else T.shape[0]
+    if lam_rows.shape[1] > 1 and lam_rows.shape[1] != n_prof:
         raise ValueError(f"lam/mu: per-profile moduli have B = {lam_rows.shape[1]} rows but "
-                         f"T_r has B = {t_rows.shape[1]} profiles")
+                         f"T_r has B = {n_prof} profiles")
     U_t = torch.as_tensor(U, dtype=dtype, device=device)
-    if U_t.ndim > 1 or (U_t.ndim == 1 and U_t.shape[0] not in (1, t_rows.shape[1])):
+    if U_t.ndim > 1 or (U_t.ndim == 1 and U_t.shape[0] not in (1, n_prof)):
         raise ValueError(f"U: expected a scalar or shape (B,), got {tuple(U_t.shape)}")
-    jumps = fem.material_jumps(lam_rows, mu_rows, jump_rtol)
-    jumps = jumps if bool(jumps.any()) else None
-    out = fem.solve_rows(g, t_rows, lam_rows, mu_rows, U_t, jumps, factor)
-    options = {"n_nodes": M, "r_max_um": float(r[-1]), "n_profiles": int(t_rows.shape[1]),
+    if _cache is not None and "jumps" in _cache:
+        jumps = _cache["jumps"]
+    else:
+        jumps = fem.material_jumps(lam_rows, mu_rows, jump_rtol)
+        jumps = jumps if bool(jumps.any()) else None
+    options = {"n_nodes": M, "r_max_um": float(r[-1]), "n_profiles": int(n_prof),
                "U_um": U_t.tolist(), "sigma_0_rule": sigma_0 if isinstance(sigma_0, str)
                else "given", "n_gauss": int(n_gauss), "jump_rtol": float(jump_rtol),
                "material_jump_nodes": [] if jumps is None else
@@ -214,8 +278,18 @@ def msm_solve(r, T_r, lam, mu, U=0.0, sigma_0="min", T_sd=None, *, n_gauss: int 
                "units": {"r": "um", "T_r": "kPa", "sigma": "mN/m", "u": "um",
                          "lam_mu": "mN/m"},
                "sign_convention": SIGN_CONVENTION}
-    return _finish(g, out, T, U_t, sigma_0, squeeze, options, T_sd, lam_rows, mu_rows,
-                   jump_rtol)
+    if shared:
+        res = _shared_fast(g, T, lam_rows, mu_rows, U_t, sigma_0, jumps, squeeze, factor,
+                           midpoints, _cache)
+        res.options = options
+        return _add_sd(res, g, T, sigma_0, T_sd, lam_rows, mu_rows, jump_rtol)
+    t_rows = T.unsqueeze(1) if squeeze else T.transpose(0, 1).contiguous()
+    out = fem.solve_rows(g, t_rows, lam_rows, mu_rows, U_t, jumps, factor)
+    res = _finish(g, out, T, U_t, sigma_0, squeeze, options, T_sd, lam_rows, mu_rows,
+                  jump_rtol)
+    if not midpoints:
+        res.sigma_rr_mid = res.sigma_tt_mid = None
+    return res
 
 
 class MSMLayer(nn.Module):
@@ -269,6 +343,7 @@ class MSMLayer(nn.Module):
         self.jump_rtol = float(jump_rtol)
         self._cache_key = None
         self._factor = None
+        self._shared = None
 
     def _factor_for(self, dtype, device):
         if self.lam.ndim != 1:
@@ -280,25 +355,37 @@ class MSMLayer(nn.Module):
                 g = fem.geometry(self.r.to(dtype=dtype, device=device), self.n_gauss)
                 lam_rows, mu_rows = prepare_moduli(self.lam, self.mu, self.r.shape[0] - 1,
                                                    dtype, device)
-                diag, off, _ = fem.assemble(g, lam_rows, mu_rows)
-                self._factor = tridiag_factor_rows(diag, off)
+                jumps = fem.material_jumps(lam_rows, mu_rows, self.jump_rtol)
+                jumps = jumps if bool(jumps.any()) else None
+                coefs = fused.shared_coefficients(g, lam_rows, mu_rows, jumps)
+                self._factor = tridiag_factor_rows(coefs["diag"].unsqueeze(1),
+                                                   coefs["off"].unsqueeze(1))
+                self._shared = {"coefs": coefs, "jumps": jumps, "solver": fused.shared_solver(
+                    coefs["diag"], coefs["off"], cr=self._factor)}
             self._cache_key = key
             log.debug("MSMLayer: refactorised K (M=%d, %s)", self.r.shape[0], dtype)
         return self._factor
 
-    def forward(self, T_r, U=0.0, sigma_0=None, T_sd=None, lam=None, mu=None) -> MSMResult:
-        """Run :func:`msm_solve` on ``T_r`` (M,) or (B, M) kPa; returns :class:`MSMResult`."""
+    def forward(self, T_r, U=0.0, sigma_0=None, T_sd=None, lam=None, mu=None, *,
+                midpoints: bool = True) -> MSMResult:
+        """Run :func:`msm_solve` on ``T_r`` (M,) or (B, M) kPa; returns :class:`MSMResult`.
+
+        ``midpoints=False`` skips the midpoint tensions (``sigma_*_mid`` are then ``None``).
+        """
         T_r = torch.as_tensor(T_r)
+        cache = None
         if lam is None and mu is None:
             lam_, mu_ = self.lam, self.mu
             factor = self._factor_for(T_r.dtype, T_r.device)
+            cache = self._shared if factor is not None else None
         else:
             lam_ = self.lam if lam is None else lam
             mu_ = self.mu if mu is None else mu
             factor = None
         return msm_solve(self.r, T_r, lam_, mu_, U=U,
                          sigma_0=self.sigma_0 if sigma_0 is None else sigma_0, T_sd=T_sd,
-                         n_gauss=self.n_gauss, jump_rtol=self.jump_rtol, factor=factor)
+                         n_gauss=self.n_gauss, jump_rtol=self.jump_rtol, factor=factor,
+                         midpoints=midpoints, _cache=cache)
 
     def extra_repr(self) -> str:
         return (f"M={self.r.shape[0]}, R_out={float(self.r[-1]):.4g} um, "
