@@ -2,20 +2,29 @@
 
 For B = 1, 100, 10 000 profiles at M = 200 nodes and B = 1 at M = 20 000, in one run:
 
-* ``layer fwd`` / ``layer fwd+bwd``: :class:`cryptinfer.msm.MSMLayer` (shared moduli, cached
-  cyclic-reduction factorisation), forward, and forward + backward of a scalar loss w.r.t.
-  ``T_r``, ``lam``, ``mu`` (learnable).
+* ``layer fwd`` / ``layer fwd+bwd``: :class:`cryptinfer.msm.MSMLayer` (shared moduli: the fused
+  autograd Function of ``cryptinfer.msm.fused`` with the cached factorisation), forward, and
+  forward + backward of a scalar loss w.r.t. ``T_r``, ``lam``, ``mu`` (learnable);
+  ``fwd no-mid``: forward with ``midpoints=False``.
+* ``layer solve`` / ``layer solve fwd+bwd``: the solver the layer uses at that batch size
+  (``fused.SharedSolver``: Thomas sweeps for B >= 1024, else cyclic reduction), solve of a
+  fresh right-hand side, and factorise + solve + adjoint solve + ``dL/d diag`` (the same work
+  as the numpy Thomas fwd+bwd below).
 * ``solve`` / ``solve fwd+bwd``: the tridiagonal solve alone (``n = M - 2``) with
-  (a) cryptinfer cyclic reduction (factorisation cached for solve; refactorised for
-  fwd+bwd, gradients w.r.t. diag, off, rhs), (b) a hand-vectorised numpy Thomas sweep over
-  the batch (the floor; fwd+bwd = factor + 2 solves), (c) a Python loop of
+  (a) cryptinfer cyclic reduction ``tridiag_solve_rows`` (factorisation cached for solve;
+  refactorised for fwd+bwd, gradients w.r.t. diag, off, rhs), (b) a hand-vectorised numpy
+  Thomas sweep over the batch (fwd+bwd = factor + 2 solves), (c) a Python loop of
   ``scipy.linalg.solve_banded`` (fwd+bwd = 2 banded solves per profile), (d) dense batched
   ``torch.linalg.solve`` on per-profile (B, n, n) matrices with autograd; where those would
   exceed ``--dense-max-gb`` (default 2 GB), or B > 500, the dense timing is measured on a
   subsample of 500 profiles and scaled linearly (marked ``~``), or skipped (M = 20 000: 3.2 GB per matrix).
+  The dense baseline always runs on one thread (with two, MKL's batched LU of this torch
+  build errored with "DLASWP parameter 6" and stalled on the project machine).
 
-Prints a markdown table (times in ms, ratios = other / cryptinfer) and writes JSON with the
-machine (platform, CPU count, versions, dtype, torch threads).  Threads are set explicitly
+Prints a markdown table (times in ms; ``(x)`` = other method / the layer's solver for the same
+quantity, and ``scipy / layer`` = scipy loop solve / layer fwd, i.e. the whole layer against
+bare scipy solves) and writes JSON with the machine (platform, CPU count, load average,
+versions, dtype, torch threads).  Threads are set explicitly
 (``--threads 1,2``; each row records its value).
 
 Reproduce:
@@ -38,13 +47,32 @@ import scipy.linalg
 import torch
 
 from cryptinfer.msm import MSMLayer, radial_grid, element_moduli
-from cryptinfer.msm import fem
+from cryptinfer.msm import fem, fused
 from cryptinfer.msm.layer import prepare_moduli
 from cryptinfer.msm.tridiag import tridiag_factor_rows, tridiag_solve_rows
 
 
-def timeit(fn, reps):
-    fn()  # warm-up
+WARMUPS = []   # (calls, total s) of each timeit warm-up, reported in the JSON
+
+
+def timeit(fn, reps, min_warm=3, max_warm_s=15.0):
+    """Median of ``reps`` timed calls after a warm-up.
+
+    The warm-up runs at least ``min_warm`` calls and goes on (up to ``max_warm_s``) until two
+    consecutive calls agree within 1.5x: on the project's VM the first calls that touch fresh
+    memory with 2 threads took 1-2.5 s each (against ~30-50 ms in steady state).
+    """
+    prev, n, t_start = None, 0, time.perf_counter()
+    while True:
+        t = time.perf_counter()
+        fn()
+        dt = time.perf_counter() - t
+        n += 1
+        done = n >= min_warm and prev is not None and max(dt, prev) <= 1.5 * min(dt, prev)
+        prev = dt
+        if done or time.perf_counter() - t_start > max_warm_s:
+            break
+    WARMUPS.append((n, round(time.perf_counter() - t_start, 3)))
     ts = []
     for _ in range(reps):
         t = time.perf_counter()
@@ -92,6 +120,7 @@ def bench_case(B, M, reps, dense_max_gb, dtype=torch.float64):
         (res.sigma_rr.square().sum() + res.sigma_tt.sum()).backward()
         layer.zero_grad(set_to_none=True)
     out["layer_fwd_bwd"] = timeit(fb, reps)
+    out["layer_fwd_nomid"] = timeit(lambda: layer(T, midpoints=False), reps)
     # solve only
     geo = fem.geometry(r)
     lr, mr = prepare_moduli(lam, mu, M - 1, dtype, r.device)
@@ -105,6 +134,23 @@ def bench_case(B, M, reps, dense_max_gb, dtype=torch.float64):
         dd, oo, bb = (x.detach().requires_grad_() for x in (diag, off, brows))
         tridiag_solve_rows(dd, oo, bb).square().sum().backward()
     out["cr_fwd_bwd"] = timeit(cr_fb, reps)
+    sol = fused.shared_solver(diag, off)
+    out["layer_solver"] = "thomas" if sol.use_thomas(B) else "cr"
+
+    def lay_solve(rhs=brows):
+        x = rhs.clone()
+        fused._solve_inplace(sol, x, prescaled=False)
+        return x
+    out["layer_solve"] = timeit(lay_solve, reps)
+
+    def lay_fb():
+        s2 = fused.shared_solver(diag, off)
+        x = brows.clone()
+        fused._solve_inplace(s2, x, prescaled=False)
+        a = 2 * x
+        fused._solve_inplace(s2, a, prescaled=False)
+        return -(a * x).sum(1)
+    out["layer_solve_fwd_bwd"] = timeit(lay_fb, reps)
     dn, en, bn = diag[:, 0].numpy(), off[:, 0].numpy(), brows.numpy()
     cp, inv = thomas_factor(dn, en)
     out["numpy_thomas_solve"] = timeit(lambda: thomas_solve(en, cp, inv, bn), reps)
@@ -141,17 +187,28 @@ def bench_case(B, M, reps, dense_max_gb, dtype=torch.float64):
         Kb = K.expand(Bd, n, n).contiguous()
         bd = brows[:, :Bd].T.unsqueeze(-1).contiguous()
         scale = B / Bd
-        out["dense_solve"] = scale * timeit(lambda: torch.linalg.solve(Kb, bd), max(1, reps // 2))
 
         def d_fb():
             Kg, bg = Kb.detach().requires_grad_(), bd.detach().requires_grad_()
             torch.linalg.solve(Kg, bg).square().sum().backward()
-        out["dense_fwd_bwd"] = scale * timeit(d_fb, max(1, reps // 2))
-        out["dense_note"] = "" if Bd == B else f"~ measured on B={Bd}, scaled x{scale:g}"
+        # the dense baseline always runs on one thread: with 2 threads the batched MKL
+        # getrf of this torch build printed "Parameter 6 was incorrect on entry to DLASWP"
+        # and did not finish within minutes at B = 100 on the project machine
+        nt = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            out["dense_solve"] = scale * timeit(lambda: torch.linalg.solve(Kb, bd),
+                                                max(1, reps // 2))
+            out["dense_fwd_bwd"] = scale * timeit(d_fb, max(1, reps // 2))
+        finally:
+            torch.set_num_threads(nt)
+        out["dense_note"] = "dense on 1 thread" + (
+            "" if Bd == B else f"; ~ measured on B={Bd}, scaled x{scale:g}")
     # accuracy check of the solve against scipy on one profile
+    ref = scipy.linalg.solve_banded((1, 1), ab, bT[0])
     x = tridiag_solve_rows(diag, off, brows, fac)[:, 0].numpy()
-    out["max_abs_diff_vs_scipy"] = float(np.abs(
-        x - scipy.linalg.solve_banded((1, 1), ab, bT[0])).max())
+    out["max_abs_diff_vs_scipy"] = float(np.abs(x - ref).max())
+    out["layer_solve_max_abs_diff_vs_scipy"] = float(np.abs(lay_solve()[:, 0].numpy() - ref).max())
     return out
 
 
@@ -160,20 +217,27 @@ def fmt(v):
 
 
 def table(rows):
-    hdr = ("| threads | B | M | layer fwd | layer fwd+bwd | CR solve | CR solve fwd+bwd | "
-           "numpy Thomas solve (x) | numpy Thomas fwd+bwd (x) | scipy loop solve (x) | "
-           "scipy loop fwd+bwd (x) | dense solve (x) | dense fwd+bwd (x) | note |")
-    lines = [hdr, "|" + "---|" * 14]
+    hdr = ("| threads | B | M | layer fwd | layer fwd+bwd | layer fwd no-mid | scipy loop solve / "
+           "layer fwd | layer solve (solver) | layer solve fwd+bwd | numpy Thomas solve (x) | "
+           "numpy Thomas fwd+bwd (x) | scipy loop solve (x) | scipy loop fwd+bwd (x) | "
+           "CR solve (x) | CR solve fwd+bwd (x) | dense solve (x) | dense fwd+bwd (x) | note |")
+    lines = [hdr, "|" + "---|" * 18]
     for o in rows:
         def rat(k, base):
             v = o[k]
             return "-" if v is None else f"{v:.3g} ({v / o[base]:.2g}x)"
         lines.append(
             f"| {o['threads']} | {o['B']} | {o['M']} | {fmt(o['layer_fwd'])} | "
-            f"{fmt(o['layer_fwd_bwd'])} | {fmt(o['cr_solve'])} | {fmt(o['cr_fwd_bwd'])} | "
-            f"{rat('numpy_thomas_solve', 'cr_solve')} | {rat('numpy_thomas_fwd_bwd', 'cr_fwd_bwd')} | "
-            f"{rat('scipy_loop_solve', 'cr_solve')} | {rat('scipy_loop_fwd_bwd', 'cr_fwd_bwd')} | "
-            f"{rat('dense_solve', 'cr_solve')} | {rat('dense_fwd_bwd', 'cr_fwd_bwd')} | "
+            f"{fmt(o['layer_fwd_bwd'])} | {fmt(o['layer_fwd_nomid'])} | "
+            f"{o['scipy_loop_solve'] / o['layer_fwd']:.2g}x | "
+            f"{fmt(o['layer_solve'])} ({o['layer_solver']}) | {fmt(o['layer_solve_fwd_bwd'])} | "
+            f"{rat('numpy_thomas_solve', 'layer_solve')} | "
+            f"{rat('numpy_thomas_fwd_bwd', 'layer_solve_fwd_bwd')} | "
+            f"{rat('scipy_loop_solve', 'layer_solve')} | "
+            f"{rat('scipy_loop_fwd_bwd', 'layer_solve_fwd_bwd')} | "
+            f"{rat('cr_solve', 'layer_solve')} | {rat('cr_fwd_bwd', 'layer_solve_fwd_bwd')} | "
+            f"{rat('dense_solve', 'layer_solve')} | "
+            f"{rat('dense_fwd_bwd', 'layer_solve_fwd_bwd')} | "
             f"{o.get('dense_note', '')} |")
     return "\n".join(lines)
 
@@ -185,13 +249,16 @@ def main(out="experiments/results/bench_msm.json", smoke=False, threads=(1, 2), 
                                                           (1, 20000)]
     reps = reps or (2 if smoke else 7)
     old = torch.get_num_threads()
+    load_start = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     rows = []
     try:
         for nt in threads:
             torch.set_num_threads(int(nt))
             for B, M in sizes:
+                del WARMUPS[:]
                 o = bench_case(B, M, reps, dense_max_gb)
                 o["threads"] = int(nt)
+                o["warmup_calls_s"] = list(WARMUPS)
                 rows.append(o)
                 if progress is not None:
                     progress(o)
@@ -201,7 +268,11 @@ def main(out="experiments/results/bench_msm.json", smoke=False, threads=(1, 2), 
                "cpu_count": os.cpu_count(), "python": platform.python_version(),
                "torch": torch.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
                "dtype": "float64", "threads": list(threads), "reps": reps,
-               "statistic": "median ms", "dense_max_gb": dense_max_gb}
+               "statistic": "median ms", "dense_max_gb": dense_max_gb,
+               "loadavg_1_5_15_start": load_start,
+               "loadavg_1_5_15_end": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+               "env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "MALLOC_MMAP_THRESHOLD_",
+                                                       "MALLOC_TRIM_THRESHOLD_")}}
     res = {"machine": machine, "rows": rows, "table": table(rows)}
     if out:
         os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)

@@ -38,5 +38,7 @@ def test_bench_smoke(tmp_path):
     assert len(data["rows"]) == 3
     for row in data["rows"]:
         assert row["max_abs_diff_vs_scipy"] < 1e-10
+        assert row["layer_solve_max_abs_diff_vs_scipy"] < 1e-10
+        assert row["layer_solver"] in ("thomas", "cr") and row["layer_fwd_nomid"] > 0
         assert row["layer_fwd"] > 0 and row["scipy_loop_solve"] > 0
     assert "| threads |" in res["table"]
