@@ -126,6 +126,51 @@ def _back_sweep(s: SharedSolver, x: torch.Tensor) -> None:
         x[i].add_(x[i + 1], alpha=-bwd[i])
 
 
+def _adjoint_forward_sweep(s: SharedSolver, gp: torch.Tensor, present, gu, init: bool):
+    """Adjoint right-hand side and Thomas forward substitution in one row loop, in place.
+
+    ``gp`` (M+4, B), node m at row m+2, holds on entry the sparse part of ``dL/du`` (the
+    argmin correction of the "min" rule, or zeros); ``present`` lists ``(G, coef)`` of the
+    stress outputs with a gradient: nodal ``coef`` (M, 5) with ``s_j = sum_o coef[j, o]
+    u_{j+o-2}``, midpoint ``coef`` (M-1, 2) with ``s_e = coef[e, 0] u_e + coef[e, 1] u_{e+1}``;
+    ``gu`` is the gradient of ``u`` itself (or None). On exit the free rows hold
+    ``L^{-1} D'^{-1} dL/du_free``; returns ``dL/du_{M-1}`` (the far node, for ``U``).
+    """
+    M = gp.shape[0] - 4
+    terms = [[] for _ in range(M)]
+    for G, coef in present:
+        cl = coef.tolist()
+        if coef.shape[1] == 5:
+            for j, row in enumerate(cl):
+                for o, c in enumerate(row):
+                    m = j + o - 2
+                    if c != 0.0 and 1 <= m < M:
+                        terms[m].append((G[j], c))
+        else:
+            for e, (cb, ca) in enumerate(cl):
+                if e >= 1:
+                    terms[e].append((G[e], cb))
+                terms[e + 1].append((G[e], ca))
+    if gu is not None:
+        for m in range(1, M):
+            terms[m].append((gu[m], 1.0))
+    g_far = gp[M + 1].clone()
+    for row, c in terms[M - 1]:
+        g_far.add_(row, alpha=c)
+    inv = s.inv[:, 0].tolist()
+    fwd = s.fwd
+    for m in range(1, M - 1):
+        y = gp[m + 2]
+        iv = inv[m - 1]
+        if init:
+            y.mul_(iv)
+        for row, c in terms[m]:
+            y.add_(row, alpha=c * iv)
+        if m > 1:
+            y.add_(gp[m + 1], alpha=-fwd[m - 1])
+    return g_far
+
+
 def _solve_inplace(s: SharedSolver, x: torch.Tensor, prescaled: bool) -> None:
     """In place ``x <- K^{-1} x`` for ``x`` (n, B); ``prescaled``: rows already times 1/d'."""
     if s.use_thomas(x.shape[1]):
@@ -260,18 +305,20 @@ class _SharedMSM(torch.autograd.Function):
         M = Mp4 - 4
         n = M - 2
         need = ctx.needs_input_grad
+        thomas = solver.use_thomas(B)
         gp = up.new_zeros((M + 4, B))
-        if gu is not None:
+        if gu is not None and not thomas:
             gp[2:M + 2].add_(gu)
         d_s0 = gs0.clone() if gs0 is not None else up.new_zeros(B)
         Wn = _windows(up, 0, M, 5)
         Wm = _windows(up, 2, M - 1, 2)
         grads_st = {}
+        present = []
         for name, G, st, W in (("rr_st", grr, rr_st, Wn), ("tt_st", gtt, tt_st, Wn),
                                ("rr_m", grrm, rr_m, Wm), ("tt_m", gttm, tt_m, Wm)):
             if G is None or G.numel() == 0:
                 continue
-            _stencil_adjoint(gp, st, G, _wide_rows(st) if st.shape[1] == 5 else None)
+            present.append((G, st))
             d_s0 += G.sum(0)
             grads_st[name] = torch.bmm(G.unsqueeze(1), W.transpose(1, 2)).squeeze(1)
         if ctx.rule_min:
@@ -283,11 +330,21 @@ class _SharedMSM(torch.autograd.Function):
                 g_rr = grads_st.get("rr_st")
                 g_rr = up.new_zeros((M, 5)) if g_rr is None else g_rr
                 grads_st["rr_st"] = g_rr.index_add_(0, node, vals.t())
-        gU_direct = gp[M + 1].clone()
-        gp[:3].zero_()
-        gp[M + 1:].zero_()
-        a = gp[3:M + 1]
-        _solve_inplace(solver, a, prescaled=False)   # adjoint solve: K symmetric
+        if thomas:
+            # adjoint stencils fused with the scaled forward substitution, row by row
+            gU_direct = _adjoint_forward_sweep(solver, gp, present, gu, ctx.rule_min)
+            gp[:3].zero_()
+            gp[M + 1:].zero_()
+            a = gp[3:M + 1]
+            _back_sweep(solver, a)
+        else:
+            for G, st in present:
+                _stencil_adjoint(gp, st, G, _wide_rows(st) if st.shape[1] == 5 else None)
+            gU_direct = gp[M + 1].clone()
+            gp[:3].zero_()
+            gp[M + 1:].zero_()
+            a = gp[3:M + 1]
+            _solve_inplace(solver, a, prescaled=False)   # adjoint solve: K symmetric
         gT = gU = gdiag = goff = gk = None
         if need[0]:
             gT = torch.bmm(A_.unsqueeze(1), _windows(gp, 1, M, 3)).squeeze(1).t()
