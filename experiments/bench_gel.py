@@ -119,7 +119,7 @@ def main(smoke: bool = False, out: str | None = None) -> dict:
         scenes = scene_table([(1, 1, 2)])
     else:
         lock = locking_table([8, 16, 32], [0.3, 0.45, 0.49, 0.499])
-        acc = accuracy_table([8, 16, 32, 48])
+        acc = accuracy_table([8, 16, 32, 48, 64])
         scenes = scene_table([(6, 1, 2), (6, 1, 4), (6, 1, 8), (6, 2, 4)])
     result = {"machine": machine(), "locking": lock, "accuracy": acc, "scene": scenes}
     print("## Locking (layer problem, relative max error of the top displacement)\n")

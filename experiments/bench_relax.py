@@ -12,8 +12,9 @@ Tables:
    autograd HVP modes (element blocks, double backward, jvp-of-grad), on a monolayer with
    the regulariser on.
 2. Solvers on the same problems and the same stopping rule (max|grad| on free DOFs):
-   our Newton-CG (element HVP, sparse-LU block preconditioner) vs scipy ``trust-krylov``
-   (same torch energy and HVP) vs scipy ``L-BFGS-B``; the outer proximal loop is the same.
+   our Newton-CG (default double-backward HVP, and the element HVP; sparse-LU block
+   preconditioner) vs scipy ``trust-krylov`` (same torch energy, with each HVP mode: its
+   faster run counts) vs scipy ``L-BFGS-B``; the outer proximal loop is the same.
    Sphere and the 37-cell crypt-like monolayer: full relaxation to the same tolerance;
    the speed-up is against the fastest peer that reached it.
 4. The default crypt scene (127 cells) at refinements 1 and 2, each in a fresh process:
@@ -42,6 +43,7 @@ from cryptinfer.mesh import hex_monolayer, single_cell
 from cryptinfer.model import VertexModel
 from cryptinfer.patterns import radial_pattern
 from cryptinfer.solver import Objective, RelaxOptions, relax
+from cryptinfer.solver.newton_cg import NewtonOptions
 
 warnings.filterwarnings("ignore")
 KAPPA = 1e4
@@ -86,9 +88,10 @@ def hvp_table(rings, n, dtype, reps):
     return rows
 
 
-def _solve(vm, p, dofs, method, opts):
-    r = relax(vm, p, dofs, options=RelaxOptions(method=method, **opts))
-    return {"method": method, "success": bool(r.success), "wall_s": r.wall_time, "outer": int(r.n_outer),
+def _solve(vm, p, dofs, method, opts, hvp_mode="reverse"):
+    r = relax(vm, p, dofs, options=RelaxOptions(method=method, newton=NewtonOptions(hvp_mode=hvp_mode), **opts))
+    return {"method": method, "hvp_mode": hvp_mode if method != "l-bfgs-b" else "-", "success": bool(r.success),
+            "wall_s": r.wall_time, "outer": int(r.n_outer),
             "newton_or_iters": int(r.nit), "hvps": int(r.nhvp), "cg": int(r.ncg),
             "cg_per_newton": (r.ncg / r.nit) if (method == "newton-cg" and r.nit) else None,
             "grad_max": r.grad_max, "message": r.message[:80]}
@@ -99,13 +102,16 @@ def solver_table(cases, dtype):
     for name, make, constraint, opts in cases:
         vm, p = make(dtype)
         dofs = vm.free_dofs() if constraint == "free" else vm.rigid_substrate_dofs()
-        res = [dict(case=name, triangles=vm.mono.n_tri, **_solve(vm, p, dofs, meth, opts))
-               for meth in ("newton-cg", "trust-krylov", "l-bfgs-b")]
+        # ours (default HVP mode and the element mode), the trust-krylov peer with both HVP
+        # modes (its best counts), L-BFGS-B (gradients only)
+        runs = [("newton-cg", "reverse"), ("newton-cg", "element"), ("trust-krylov", "reverse"),
+                ("trust-krylov", "element"), ("l-bfgs-b", "reverse")]
+        res = [dict(case=name, triangles=vm.mono.n_tri, **_solve(vm, p, dofs, meth, opts, mode)) for meth, mode in runs]
         # only peers that reached the same tolerance count (L-BFGS-B stops at the first +inf)
-        peers = [r["wall_s"] for r in res[1:] if r["success"]]
+        peers = [r["wall_s"] for r in res if r["method"] != "newton-cg" and r["success"]]
         for r in res:
-            ok = r["method"] == "newton-cg" and res[0]["success"] and peers
-            r["speedup_vs_best_peer"] = min(peers) / res[0]["wall_s"] if ok else None
+            ok = r["method"] == "newton-cg" and r["success"] and peers
+            r["speedup_vs_best_peer"] = min(peers) / r["wall_s"] if ok else None
         rows += res
     return rows
 
@@ -141,7 +147,7 @@ r, m = sim["result"], sim["model"]
 p = dict(r.params, X_ref=r.x, reg_mu=torch.tensor(0.01, dtype=r.x.dtype), reg_lam=torch.tensor(0.01, dtype=r.x.dtype))
 WR = Energy(list(m.energy.terms) + [m.regulariser])
 dofs = m.rigid_substrate_dofs()
-o = Objective(WR, p, dofs, r.x, hvp_mode="element")  # the solver default
+o = Objective(WR, p, dofs, r.x, hvp_mode="element")  # per-product cost of the element HVP
 z = dofs.gather(r.x)
 def timeit(f, k=10):
     f(); t0 = time.perf_counter()
@@ -214,7 +220,7 @@ def main(smoke: bool = False, out: str | None = None, threads: int = 1, dtype=to
               "surface_evolver_reference": [{"facets": 24576, "area_rel_error": 5.8e-5, "wall_s": 1.2},
                                             {"facets": 98304, "area_rel_error": 1.4e-5, "wall_s": 7.7}]}
     print("## HVP cost\n" + md(hv, ["mode", "triangles", "free_dofs", "t_grad_ms", "t_setup_ms", "t_hvp_ms", "hvp_over_grad"]))
-    print("\n## Solvers\n" + md(sol, ["case", "triangles", "method", "success", "wall_s", "outer", "newton_or_iters", "hvps",
+    print("\n## Solvers\n" + md(sol, ["case", "triangles", "method", "hvp_mode", "success", "wall_s", "outer", "newton_or_iters", "hvps",
                                       "cg_per_newton", "speedup_vs_best_peer"]))
     print("\n## Sphere accuracy vs time\n" + md(sph, ["n", "facets", "success", "wall_s", "area_rel_error", "newton"]))
     print("\nSurface Evolver (unit cube -> sphere): 5.8e-5 at 24576 facets in 1.2 s; 1.4e-5 at 98304 facets in 7.7 s")

@@ -26,17 +26,26 @@ from .mesh import extrude_gel, rectangle_triangulation
 __all__ = ["solve_layer"]
 
 
-def _lbfgs(obj, z0, gtol):
+def _lbfgs(obj, z0, gtol, u_scale, f_scale):
+    """scipy L-BFGS-B on ``(f(z0 + u_scale y) - f0) / f_scale`` (a well-scaled problem: its
+    first trial step has the size of the expected displacement, not of the gradient's
+    inverse, which would invert the mesh; scipy then stops at the first +inf)."""
     import scipy.optimize as so
     from scipy.optimize import OptimizeResult
     T = lambda a: torch.as_tensor(a, dtype=z0.dtype, device=z0.device)
+    zb = z0.cpu().numpy().astype(np.float64)
+    f0 = obj.f(z0)
 
-    def fun(z):
-        f, g = obj.f_and_grad(T(z))
-        return (f, g.cpu().numpy().astype(np.float64)) if math.isfinite(f) else (math.inf, np.zeros_like(z))
+    def fun(y):
+        f, g = obj.f_and_grad(T(zb + u_scale * y))
+        if not math.isfinite(f):
+            return math.inf, np.zeros_like(y)
+        return (f - f0) / f_scale, g.cpu().numpy().astype(np.float64) * (u_scale / f_scale)
 
-    r = so.minimize(fun, z0.cpu().numpy().astype(np.float64), jac=True, method="L-BFGS-B",
-                    options={"maxiter": 20000, "maxfun": 40000, "gtol": gtol, "ftol": 0.0, "maxcor": 20})
+    r = so.minimize(fun, np.zeros_like(zb), jac=True, method="L-BFGS-B",
+                    options={"maxiter": 20000, "maxfun": 40000, "gtol": gtol * u_scale / f_scale, "ftol": 0.0,
+                             "maxcor": 20})
+    r.x = zb + u_scale * r.x
     f, g = obj.f_and_grad(T(r.x))
     ok = bool(float(g.abs().max()) <= gtol * 1.0000001)
     return OptimizeResult(x=T(r.x), fun=f, success=ok, message=str(r.message), nit=int(r.nit), nhvp=0, ncg=0,
@@ -92,7 +101,7 @@ def solve_layer(n: int, nu: float, volumetric: str = "nodal", E: float = 1.0, L:
                         precond_builder=lambda z, o: build_preconditioner(precond, energy, dofs.scatter(z, x0), params,
                                                                           dofs, blocks=o.blocks, lowrank=o.lowrank))
     else:
-        res = _lbfgs(obj, dofs.gather(x0), gtol)
+        res = _lbfgs(obj, dofs.gather(x0), gtol, u_scale=p0_rel * L, f_scale=p0 * p0_rel * L ** 3)
     x = dofs.scatter(res.x, x0).detach().cpu().numpy()
     top = np.asarray(gel.top)
     _, W = layer_harmonic_load(k, h, lam, mu, p0, [0.0])

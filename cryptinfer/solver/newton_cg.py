@@ -42,8 +42,14 @@ class NewtonOptions:
     """Options of :func:`newton_cg`.
 
     max_iter : Newton steps.  max_cg : HVPs per Newton step.
-    precond : "lu" | "jacobi" | "none".  hvp_mode : "element" | "reverse" | "forward"
-    (see :class:`~cryptinfer.solver.objective.Objective`; all exact autograd HVPs).
+    precond : "lu" | "jacobi" | "none".  hvp_mode : "reverse" (default) | "element" |
+    "forward" (see :class:`~cryptinfer.solver.objective.Objective`; all exact autograd
+    HVPs). An element HVP is the cheapest product (0.1-0.3 of a gradient against 0.4-2.5
+    for double backward), but it needs the element Hessian blocks at every Newton step,
+    while "reverse" computes blocks only when the preconditioner is rebuilt; with ~5 CG
+    iterations per Newton step "reverse" is faster overall (measured in
+    ``experiments/bench_relax.py``). "forward" does not support the slaved parametrisation
+    (no forward-mode AD through torch sparse products).
     max_step : largest node displacement of one step (length; None: no cap).
     c1 : Armijo constant.  max_backtrack : halvings before the line search gives up.
     cg_rtol : largest relative CG residual (forcing term).
@@ -57,7 +63,7 @@ class NewtonOptions:
     max_iter: int = 200
     max_cg: int = 200
     precond: str = "lu"
-    hvp_mode: str = "element"
+    hvp_mode: str = "reverse"
     max_step: float | None = None
     c1: float = 1e-4
     max_backtrack: int = 40
@@ -103,7 +109,8 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
     identity). ``callback(info: dict)`` is called after every accepted step.
     Returns an ``OptimizeResult`` with ``x`` (n_free,), ``fun``, ``jac``, ``success``,
     ``status`` (0 ok, 1 iteration limit, 2 line search failed, 3 non-finite, 4 stalled), ``message``,
-    ``nit`` (Newton steps), ``nhvp``, ``ncg`` (CG iterations), ``nfev``, ``ngev``.
+    ``nit`` (Newton steps), ``nhvp``, ``ncg`` (CG iterations), ``nfev``, ``ngev``, ``nprecond``
+    (preconditioner builds).
     """
     z = z0.detach().clone()
     f, g = obj.f_and_grad(z)
@@ -113,7 +120,7 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
                               nfev=obj.nfev, ngev=obj.ngev, message="energy or gradient not finite at the start point")
     g0 = float(torch.linalg.vector_norm(g))
     ncg = 0
-    M, cg_ref, rebuild, stall = None, None, True, 0
+    M, cg_ref, rebuild, stall, nbuild = None, None, True, 0, 0
     status, message = 1, f"reached max_iter={options.max_iter} Newton steps"
     k = 0
     for k in range(options.max_iter + 1):
@@ -127,6 +134,7 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
         if rebuild or M is None:
             M = precond_builder(z, obj) if precond_builder is not None else (lambda r: r)
             cg_ref = None
+            nbuild += 1
         gn = float(torch.linalg.vector_norm(g))
         eta = min(options.cg_rtol, gn / max(g0, 1e-300))
         p, it, cg_status = pcg(obj.hvp, -g, M, eta, options.max_cg)
@@ -178,4 +186,5 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
                       "cg_status": cg_status})
         log.debug("newton %d: f=%.10e max|g|=%.3e t=%.3g cg=%d (%s)", k + 1, f, float(g.abs().max()), t, it, cg_status)
     return OptimizeResult(x=z, fun=f, jac=g, success=status == 0, status=status, message=message,
+                          nprecond=nbuild,
                           nit=k, nhvp=obj.nhvp, ncg=ncg, nfev=obj.nfev, ngev=obj.ngev)

@@ -145,7 +145,8 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
     Returns
     -------
     OptimizeResult with ``x`` (N, 3) tensor, ``success``, ``message``, ``n_outer``, ``nit``
-    (Newton steps, all outer steps), ``nhvp``, ``ncg``, ``nfev``, ``ngev``, ``grad_max``
+    (Newton steps, all outer steps), ``nhvp``, ``ncg``, ``nfev``, ``ngev``, ``nprecond``
+    (preconditioner builds), ``grad_max``
     (max|B^T grad W| at the end), ``grad_max_full`` (max|grad W| over all free DOFs), ``step_max``, ``volumes`` (C,), ``volume_rel_error`` (C,),
     ``breakdown`` (energy per term of W), ``quality`` (degeneracy report), ``history``,
     ``params`` (with final multipliers), ``options`` (resolved) and ``wall_time`` (s).
@@ -167,7 +168,7 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
     reg_mu = options.reg_eta * gamma_ref
     x = x0.detach().clone()
     x_init = x.clone()
-    counts = dict(nit=0, nhvp=0, ncg=0, nfev=0, ngev=0)
+    counts = dict(nit=0, nhvp=0, ncg=0, nfev=0, ngev=0, nprecond=0)
     history = []
     success, message = False, f"reached max_outer={options.max_outer} outer steps"
     newton_opts = options.newton
