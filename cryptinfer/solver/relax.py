@@ -235,7 +235,7 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
         info = {"outer": k, "energy": fW, "grad_max": gmax, "grad_max_full": gfull, "step_max": step, "newton": int(res.nit),
                 "reg_mu": reg_mu, "min_area_ratio": quality["min_area_ratio"]}
         history.append(info)
-        log.info("outer %3d: W=%.10g max|grad W|=%.3e step=%.3e newton=%d min area ratio=%.3g",
+        log.debug("outer %3d: W=%.10g max|grad W|=%.3e step=%.3e newton=%d min area ratio=%.3g",
                  k, fW, gmax, step, res.nit, quality["min_area_ratio"])
         if callback is not None:
             callback(info)
