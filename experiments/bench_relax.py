@@ -14,7 +14,9 @@ Tables:
 2. Solvers on the same problems and the same stopping rule (max|grad| on free DOFs):
    our Newton-CG (default double-backward HVP, and the element HVP; sparse-LU block
    preconditioner) vs scipy ``trust-krylov`` (same torch energy, with each HVP mode: its
-   faster run counts) vs scipy ``L-BFGS-B``; the outer proximal loop is the same.
+   faster run counts) vs scipy ``L-BFGS-B``; the outer proximal loop is the same. Then ours
+   and trust-krylov again with coarse-to-fine continuation from n/2
+   (:func:`~cryptinfer.solver.relax_coarse_to_fine`), each compared with its own kind.
    Sphere and the 37-cell crypt-like monolayer: full relaxation to the same tolerance;
    the speed-up is against the fastest peer that reached it.
 4. The default crypt scene (127 cells) at refinements 1 and 2, each in a fresh process:
@@ -42,7 +44,7 @@ from cryptinfer.energy import Energy
 from cryptinfer.mesh import hex_monolayer, single_cell
 from cryptinfer.model import VertexModel
 from cryptinfer.patterns import radial_pattern
-from cryptinfer.solver import Objective, RelaxOptions, relax
+from cryptinfer.solver import Objective, RelaxOptions, relax, relax_coarse_to_fine
 from cryptinfer.solver.newton_cg import NewtonOptions
 
 warnings.filterwarnings("ignore")
@@ -88,9 +90,11 @@ def hvp_table(rings, n, dtype, reps):
     return rows
 
 
-def _solve(vm, p, dofs, method, opts, hvp_mode="reverse"):
-    r = relax(vm, p, dofs, options=RelaxOptions(method=method, newton=NewtonOptions(hvp_mode=hvp_mode), **opts))
-    return {"method": method, "hvp_mode": hvp_mode if method != "l-bfgs-b" else "-", "success": bool(r.success),
+def _solve(vm, p, dofs, method, opts, hvp_mode="reverse", c2f=False, constraint="rigid"):
+    o = RelaxOptions(method=method, newton=NewtonOptions(hvp_mode=hvp_mode), **opts)
+    r = relax_coarse_to_fine(vm, p, constraint, o, levels=1) if c2f else relax(vm, p, dofs, options=o)
+    return {"method": method + (" +c2f" if c2f else ""), "hvp_mode": hvp_mode if method != "l-bfgs-b" else "-",
+            "success": bool(r.success),
             "wall_s": r.wall_time, "outer": int(r.n_outer),
             "newton_or_iters": int(r.nit), "hvps": int(r.nhvp), "cg": int(r.ncg),
             "cg_per_newton": (r.ncg / r.nit) if (method == "newton-cg" and r.nit) else None,
@@ -104,13 +108,22 @@ def solver_table(cases, dtype):
         dofs = vm.free_dofs() if constraint == "free" else vm.rigid_substrate_dofs()
         # ours (default HVP mode and the element mode), the trust-krylov peer with both HVP
         # modes (its best counts), L-BFGS-B (gradients only)
-        runs = [("newton-cg", "reverse"), ("newton-cg", "element"), ("trust-krylov", "reverse"),
-                ("trust-krylov", "element"), ("l-bfgs-b", "reverse")]
-        res = [dict(case=name, triangles=vm.mono.n_tri, **_solve(vm, p, dofs, meth, opts, mode)) for meth, mode in runs]
-        # only peers that reached the same tolerance count (L-BFGS-B stops at the first +inf)
-        peers = [r["wall_s"] for r in res if r["method"] != "newton-cg" and r["success"]]
+        # ours (default HVP mode and the element mode), the trust-krylov peer with both HVP
+        # modes (its best counts), L-BFGS-B (gradients only); then ours and trust-krylov with
+        # coarse-to-fine continuation from n/2 (relax_coarse_to_fine), where n is even
+        runs = [("newton-cg", "reverse", False), ("newton-cg", "element", False), ("trust-krylov", "reverse", False),
+                ("trust-krylov", "element", False), ("l-bfgs-b", "reverse", False)]
+        if vm.mono.n % 2 == 0 and "max_outer" not in opts:
+            runs += [("newton-cg", "reverse", True), ("trust-krylov", "reverse", True), ("trust-krylov", "element", True)]
+        res = [dict(case=name, triangles=vm.mono.n_tri, **_solve(vm, p, dofs, meth, opts, mode, c2f, constraint))
+               for meth, mode, c2f in runs]
+        # only peers that reached the same tolerance count (L-BFGS-B stops at the first +inf);
+        # each of our variants is compared with the best peer run of the same kind (direct or c2f)
         for r in res:
-            ok = r["method"] == "newton-cg" and r["success"] and peers
+            kind = r["method"].endswith("+c2f")
+            peers = [q["wall_s"] for q in res if not q["method"].startswith("newton-cg") and q["success"]
+                     and q["method"].endswith("+c2f") == kind]
+            ok = r["method"].startswith("newton-cg") and r["success"] and peers
             r["speedup_vs_best_peer"] = min(peers) / r["wall_s"] if ok else None
         rows += res
     return rows

@@ -174,3 +174,23 @@ def test_non_convergence_is_reported():
     p = vm.params(vm.uniform_gamma(1.0), kappa=KAPPA)
     r = relax(vm, p, vm.free_dofs(), options=RelaxOptions(max_outer=2))
     assert not r.success and "max_outer" in r.message
+
+
+def test_coarse_to_fine_continuation_reaches_the_same_equilibrium():
+    """Relaxing at n = 1, prolonging and continuing at n = 2 ends at the direct n = 2
+    equilibrium (same energy and volumes to the tolerance) with fewer fine Newton steps."""
+    from cryptinfer.solver import relax_coarse_to_fine
+    m = hex_monolayer(2, n=2)
+    vm = VertexModel(m)
+    g = radial_pattern(m, apical=lambda r: 1 + 4 * np.exp(-r**2 / 8), basal=1.0, lateral=1.0)
+    p = vm.params(g, kappa=1e4)
+    direct = relax(vm, p, vm.rigid_substrate_dofs())
+    cont = relax_coarse_to_fine(vm, p, "rigid", levels=1)
+    assert direct.success and cont.success, (direct.message, cont.message)
+    assert [lv["n"] for lv in cont.levels] == [1, 2]
+    assert cont.levels[1]["newton"] < direct.nit
+    e_d, e_c = direct.breakdown["surface_tension"], cont.breakdown["surface_tension"]
+    assert abs(e_c - e_d) <= 1e-5 * abs(e_d)
+    assert torch.allclose(cont.volumes, direct.volumes, rtol=1e-6)
+    with pytest.raises(ValueError, match="divisible"):
+        relax_coarse_to_fine(VertexModel(hex_monolayer(1, n=3)), p, levels=1)

@@ -3,6 +3,7 @@ from .newton_cg import NewtonOptions, newton_cg, pcg
 from .objective import DofMap, Objective
 from .precond import build_preconditioner, element_blocks, project_psd
 from .relax import METHODS, RelaxOptions, relax
+from .continuation import relax_coarse_to_fine
 
 __all__ = ["NewtonOptions", "newton_cg", "pcg", "DofMap", "Objective", "build_preconditioner",
-           "element_blocks", "project_psd", "METHODS", "RelaxOptions", "relax"]
+           "element_blocks", "project_psd", "METHODS", "RelaxOptions", "relax", "relax_coarse_to_fine"]

@@ -1,0 +1,93 @@
+"""Coarse-to-fine continuation: relax at refinement ``n / 2**levels``, prolong, continue.
+
+The triangulation at ``2n`` is the exact 4-split of the one at ``n``
+(:func:`~cryptinfer.mesh.prolongation`), so a coarse equilibrium prolonged to the fine mesh
+is already the right shape up to the coarse discretisation error, and the fine relaxation
+starts next to its fixed point: fewer outer steps and Newton steps at the expensive level.
+Faces, cells and per-(face, owner) tensions are the same at every refinement, so the
+parameters carry over unchanged (the junction-edge line tension does not, and is refused).
+
+Coarse levels are solved to a loose tolerance (``coarse_tol``, relative like ``gtol``) and
+the fine level starts with a softer regulariser (``fine_reg_eta``): the start is close, so
+large proximal damping would only slow it down. The fine level's stopping rule is the usual
+one, so the result is an equilibrium to the same tolerance as a direct :func:`relax`.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+import numpy as np
+import torch
+
+from ..mesh import build_monolayer, prolongation
+from .relax import RelaxOptions, relax
+
+__all__ = ["relax_coarse_to_fine"]
+
+
+def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options: RelaxOptions = RelaxOptions(),
+                         levels: int = 1, coarse_tol: float = 1e-4, fine_reg_eta: float = 0.01, callback=None):
+    """Relax ``model`` (a :class:`~cryptinfer.model.VertexModel` at refinement ``n``) by
+    continuation from ``n / 2**levels``.
+
+    Parameters
+    ----------
+    model, params : the fine model and its parameters (``model.params(...)``).
+    constraint : "rigid" (:meth:`VertexModel.rigid_substrate_dofs`) or "free".
+    options : :class:`RelaxOptions` of the fine level (coarse levels use them with
+        ``gtol = xtol = coarse_tol``).
+    levels : coarse levels (``n`` must be divisible by ``2**levels``); 0 is a plain relax.
+    coarse_tol, fine_reg_eta : see the module docstring.
+
+    Returns the fine level's ``OptimizeResult`` with ``levels`` (a list of per-level summaries:
+    refinement, success, outer and Newton steps, HVPs, wall time), the counts ``nit``,
+    ``nhvp``, ``ncg`` summed over all levels, and ``wall_time`` of the whole continuation.
+    If a coarse level fails (e.g. a collapse), that level's result is returned with
+    ``success=False`` and a message naming the level (its ``x`` has the coarse shape).
+    """
+    from ..model import VertexModel
+
+    t0 = time.perf_counter()
+    if constraint not in ("rigid", "free"):
+        raise ValueError(f"constraint must be 'rigid' or 'free', got {constraint!r}")
+    if levels < 0 or model.mono.n % (2**levels):
+        raise ValueError(f"levels={levels}: refinement n={model.mono.n} must be divisible by 2**levels")
+    if "line_tension" in params:
+        raise ValueError("coarse-to-fine continuation does not carry junction-edge line tensions across refinements")
+    mono = model.mono
+    chain = [mono]
+    for _ in range(levels):
+        m = chain[-1]
+        chain.append(build_monolayer(m.tessellation, m.height, m.n // 2, m.width))
+    chain = chain[::-1]  # coarse to fine
+    dofs_of = (lambda vm: vm.rigid_substrate_dofs()) if constraint == "rigid" else (lambda vm: vm.free_dofs())
+    x, summary, counts = None, [], dict(nit=0, nhvp=0, ncg=0, nfev=0, ngev=0, nprecond=0)
+    mult = params.get("vol_multiplier")  # per cell: the same at every level
+    for i, m in enumerate(chain):
+        fine = i == len(chain) - 1
+        vm = model if fine else VertexModel(m, volume=model.volume_mode, device=model.device, dtype=model.dtype)
+        pl = dict(params) if fine else vm.params(params["gamma"], kappa=float(params["kappa"]), V0=params["V0"])
+        if mult is not None:
+            pl["vol_multiplier"] = mult.clone()
+        opts = replace(options, reg_eta=fine_reg_eta) if (fine and i > 0) else (
+            options if fine else replace(options, gtol=coarse_tol, xtol=coarse_tol))
+        res = relax(vm, pl, dofs_of(vm), x0=x, options=opts, callback=callback)
+        summary.append({"n": m.n, "success": bool(res.success), "outer": int(res.n_outer), "newton": int(res.nit),
+                        "hvp": int(res.nhvp), "wall_time": float(res.wall_time), "message": res.message})
+        for c in counts:
+            counts[c] += int(res.get(c, 0))
+        mult = res.params.get("vol_multiplier", mult)
+        if not res.success and not fine:
+            break  # a collapsed or failed coarse level: report it, do not prolong garbage
+        if not fine:
+            P = prolongation(m, chain[i + 1])
+            xc = res.x.detach().cpu().numpy().astype(np.float64)
+            x = torch.as_tensor(P @ xc, dtype=model.dtype, device=model.device)
+    res.update(counts)
+    res["levels"] = summary
+    res["wall_time"] = time.perf_counter() - t0
+    if len(summary) < len(chain):
+        res["success"] = False
+        res["message"] = f"coarse level n={summary[-1]['n']} failed: {summary[-1]['message']}"
+    return res
