@@ -37,8 +37,8 @@ def _run_scene(args) -> int:
           f"{s['cells']} cells, {s['triangles']} triangles")
     if not s["success"]:
         print(f"  {s['message']}")
-    print(f"  normal traction (filtered): peak push {1e3 * s['peak_push_kPa']:.1f} Pa, "
-          f"peak pull {1e3 * s['peak_pull_kPa']:.1f} Pa (positive = into the substrate)")
+    print(f"  normal traction (filtered): max {1e3 * s['peak_push_kPa']:.1f} Pa, "
+          f"min {1e3 * s['peak_pull_kPa']:.1f} Pa (positive = pushing into the substrate, negative = pulling)")
     if s.get("substrate") == "neo-hookean":
         print(f"  gel ({s['gel_tetrahedra']} tetrahedra, E = {scene.substrate.E_kPa:g} kPa, nu = {scene.substrate.nu:g}): "
               f"indentation depth {s['indentation_depth_um']:.3f} um, max uplift {s['max_uplift_um']:.3f} um, "

@@ -102,3 +102,14 @@ def test_gel_outputs_are_written_and_rigid_scenes_build_no_gel(tmp_path):
     out2 = tmp_path / "rigid"
     run_scene(default_scene().updated({"tissue.rings": 1, "tissue.refinement": 1, "output.png": False}), out2)
     assert not (out2 / "gel.vtu").exists() and read_archive(out2 / "crypt.h5")["gel"] is None
+
+
+def test_refined_interface_balances_and_reports_the_coupling_residual():
+    """At refinement 2 the basal cell vertices host slaved lateral nodes: the node-wise
+    tissue force differs from the gel's load there by the slaved share (reported), while the
+    gel's load (the traction) balances the supports."""
+    sim = _gel(E_kPa=0.5, **{"tissue.rings": 1, "tissue.refinement": 2})
+    _check_stable(sim)
+    bal = sim["balance"]
+    assert float(bal["relative"]) < 1e-6
+    assert 0 <= float(bal["coupling_residual"]) < 1e-2

@@ -114,6 +114,10 @@ class TissueOnGel:
         """Slaved tissue coordinates with full interface nodes, plus every free gel DOF."""
         Nt, N = self.n_tissue, self.n_nodes
         fixed = np.zeros(Nt, bool) if dofs.fixed is None else dofs.fixed[:Nt]
+        held_t = (dofs.dof_to_free[: 3 * Nt] < 0).reshape(Nt, 3).any(1)
+        if (held_t & ~fixed).any():
+            raise ValueError("reduced_dofs: tissue nodes with some (not all) coordinates held are not supported "
+                             f"(nodes {np.nonzero(held_t & ~fixed)[0][:5].tolist()}...); fix them fully")
         Bt = slaved_dofs(self.mono, x[:Nt], fixed=fixed, full=self.mono.basal).B
         free_g = dofs.dof_to_free[3 * Nt:] >= 0
         idx = np.nonzero(free_g)[0]

@@ -2,12 +2,15 @@
 
 Sign conventions (units: um, nN, kPa)
 -------------------------------------
-``grad_t = dW_tissue/dx`` (N, 3) at the joint equilibrium (the tissue's energy only, without
-the gel and the regulariser). The force the tissue exerts on the gel at interface node
-``i`` is ``f_i = -grad_t[i]`` (nN; at equilibrium it equals the gel's own reaction
-``dW_gel/dx_i`` there). With the lumped area ``A_i`` of the *deformed* interface
-(one third of the adjacent top triangles) and ``n_i`` the area-weighted unit normal of the
-deformed gel surface, pointing out of the gel (``+z`` when flat):
+``grad_g = dW_gel/dx`` (N, 3) at the joint equilibrium. The force the tissue exerts on the
+gel at interface node ``i`` is the load the gel carries there, ``f_i = grad_g[i]`` (nN): the
+gel node is in equilibrium between ``f_i`` and its elastic force ``-grad_g[i]``. (It is not
+``-dW_tissue/dx_i`` node by node: at a basal cell vertex the tissue's slaved lateral nodes
+pass their forces to the vertex through the parametrisation, so only the reduced
+equilibrium ``B^T (grad_t + grad_g) = 0`` holds; :func:`gel_force_balance` reports the
+node-wise difference as ``coupling_residual``.) With the lumped area ``A_i`` of the
+*deformed* interface (one third of the adjacent top triangles) and ``n_i`` the area-weighted
+unit normal of the deformed gel surface, pointing out of the gel (``+z`` when flat):
 
 * traction vector ``t_i = f_i / A_i`` (kPa);
 * normal traction ``t_n = -t_i . n_i``, **positive when the tissue pushes into the gel**
@@ -33,13 +36,13 @@ def _t(a, like):
     return torch.tensor(np.asarray(a), device=like.device)
 
 
-def interface_tractions(grad_t: torch.Tensor, x: torch.Tensor, gel: GelMesh, centre=(0.0, 0.0),
+def interface_tractions(grad_g: torch.Tensor, x: torch.Tensor, gel: GelMesh, centre=(0.0, 0.0),
                         filter_width: float | None = None, on_support=None) -> dict:
     """Tractions the tissue exerts on the gel at the interface nodes (see the module docstring).
 
     Parameters
     ----------
-    grad_t : (N, 3) gradient of the tissue energy at the joint equilibrium (nN).
+    grad_g : (N, 3) gradient of the gel energy at the joint equilibrium (nN).
     x : (N, 3) joint equilibrium positions (um).
     gel : the gel mesh (its ``top_nodes``, ``top_tri`` and reference ``X``).
     centre : (2,) crypt axis in the plane (um).
@@ -57,9 +60,9 @@ def interface_tractions(grad_t: torch.Tensor, x: torch.Tensor, gel: GelMesh, cen
     um (``u_z``), ``weight`` (Nc,) um^2 (``area``, zero on supports), and the filtered
     normal and radial tractions and indentation if asked.
     """
-    if grad_t.shape != x.shape or x.shape[0] != gel.n_nodes:
-        raise ValueError(f"grad_t and x must both have shape ({gel.n_nodes}, 3), got "
-                         f"{tuple(grad_t.shape)} and {tuple(x.shape)}")
+    if grad_g.shape != x.shape or x.shape[0] != gel.n_nodes:
+        raise ValueError(f"grad_g and x must both have shape ({gel.n_nodes}, 3), got "
+                         f"{tuple(grad_g.shape)} and {tuple(x.shape)}")
     nodes = _t(gel.top_nodes, x).to(torch.int64)
     tri = _t(gel.top_tri, x).to(torch.int64)
     X = torch.tensor(np.asarray(gel.X), dtype=x.dtype, device=x.device)
@@ -73,7 +76,7 @@ def interface_tractions(grad_t: torch.Tensor, x: torch.Tensor, gel: GelMesh, cen
             0, tri.reshape(-1), torch.linalg.vector_norm(c, dim=-1).repeat_interleave(3)) / 3.0
         n = nsum[nodes] / torch.linalg.vector_norm(nsum[nodes], dim=-1, keepdim=True)
         A = area[nodes]
-        f = -grad_t.detach()[nodes]
+        f = grad_g.detach()[nodes]
         t = f / A[:, None]
         tn = (t * n).sum(-1)
         tang = t - tn[:, None] * n
@@ -97,26 +100,36 @@ def interface_tractions(grad_t: torch.Tensor, x: torch.Tensor, gel: GelMesh, cen
     return out
 
 
-def gel_force_balance(grad_t: torch.Tensor, grad_g: torch.Tensor, gel: GelMesh, dofs) -> dict:
+def gel_force_balance(grad_g: torch.Tensor, gel: GelMesh, dofs, grad_t: torch.Tensor | None = None) -> dict:
     """The tissue's load on the gel against the reactions of the gel's supports (nN).
 
-    ``grad_t``, ``grad_g`` (N, 3): gradients of the tissue and gel energies at equilibrium;
-    ``dofs``: the joint :class:`~cryptinfer.solver.objective.DofMap`. The gel body is loaded
-    by the tissue at the free interface DOFs (``-grad_t``) and by its supports at the held
-    DOFs of gel nodes (reaction ``grad_g``: the force that holds the node against the gel).
-    Returns ``interface`` (3,), ``supports`` (3,), ``residual = interface + supports`` (3,)
-    and ``relative = |residual| / (sum |interface terms| + sum |support terms|)``.
+    ``grad_g`` (N, 3): gradient of the gel energy at equilibrium; ``dofs``: the joint
+    :class:`~cryptinfer.solver.objective.DofMap`. The gel body is loaded by the tissue at the
+    free interface DOFs (``f = grad_g``, see the module docstring) and by its supports at the
+    held DOFs of gel nodes (reaction ``grad_g``: the force that holds the node against the
+    gel). Their sum is minus the gel's own unbalanced force on its free interior DOFs.
+    Returns ``interface`` (3,), ``supports`` (3,), ``residual = interface + supports`` (3,),
+    ``relative = |residual| / (sum |interface terms| + sum |support terms|)`` and, with
+    ``grad_t`` (the tissue energy's gradient), ``coupling_residual``: max over free interface
+    DOFs of ``|grad_t + grad_g|`` relative to max ``|grad_g|`` there (zero at nodes with
+    their own coordinates; the slaved nodes' share at cell vertices).
     """
     N = gel.n_nodes
-    free = torch.as_tensor(dofs.dof_to_free >= 0, device=grad_t.device).reshape(N, 3)
-    gel_nodes = torch.zeros(N, dtype=torch.bool, device=grad_t.device)
-    gel_nodes[_t(gel.gel_nodes, grad_t)] = True
+    dev = grad_g.device
+    free = torch.as_tensor(dofs.dof_to_free >= 0, device=dev).reshape(N, 3)
+    gel_nodes = torch.zeros(N, dtype=torch.bool, device=dev)
+    gel_nodes[_t(gel.gel_nodes, grad_g)] = True
     top = torch.zeros_like(gel_nodes)
-    top[_t(gel.top_nodes, grad_t)] = True
+    top[_t(gel.top_nodes, grad_g)] = True
     with torch.no_grad():
-        fi = torch.where(top[:, None] & free, -grad_t, torch.zeros_like(grad_t))
+        m_i = top[:, None] & free
+        fi = torch.where(m_i, grad_g, torch.zeros_like(grad_g))
         fs = torch.where(gel_nodes[:, None] & ~free, grad_g, torch.zeros_like(grad_g))
         res = fi.sum(0) + fs.sum(0)
         scale = fi.abs().sum() + fs.abs().sum()
-    return {"interface": fi.sum(0), "supports": fs.sum(0), "residual": res, "scale": scale,
-            "relative": torch.linalg.vector_norm(res) / scale if float(scale) > 0 else torch.zeros_like(scale)}
+        out = {"interface": fi.sum(0), "supports": fs.sum(0), "residual": res, "scale": scale,
+               "relative": torch.linalg.vector_norm(res) / scale if float(scale) > 0 else torch.zeros_like(scale)}
+        if grad_t is not None:
+            d = torch.where(m_i, grad_t + grad_g, torch.zeros_like(grad_g)).abs().max()
+            out["coupling_residual"] = d / fi.abs().max().clamp_min(torch.finfo(grad_g.dtype).tiny)
+    return out

@@ -91,6 +91,9 @@ def simulate(scene: Scene, device=None, callback=None, profile=None, rigid_start
     used instead of relaxing it again.
     """
     dtype = {"float64": torch.float64, "float32": torch.float32}[scene.solver.dtype]
+    if dtype == torch.float32 and scene.solver.gtol < 1e-5:
+        log.warning("float32 with gtol = %g: the gradient's round-off floor is about 1e-5 of the force scale, "
+                    "expect a stall; use gtol = xtol = 1e-4 and effects.volume = 'augmented'", scene.solver.gtol)
     w, gmax = scene.tissue.cell_width_um, scene.tension.gamma_max_mN_per_m
     mono = build_monolayer_from_scene(scene)
     log.info("%s", mono.summary())
@@ -159,7 +162,7 @@ def _simulate_gel(base: dict, params: dict, opts: RelaxOptions, callback, rigid=
     fw = scene.output.traction_filter_width_um or w
     on_support = np.zeros(coupled.n_nodes, bool)
     on_support[: mono.n_nodes] = mono.boundary
-    itf = interface_tractions(grad_t, res.x, coupled.gel, filter_width=fw, on_support=on_support)
+    itf = interface_tractions(grad_g, res.x, coupled.gel, filter_width=fw, on_support=on_support)
     r_max = float(np.linalg.norm(mono.cell_centres, axis=1).max())
     bins, sectors = scene.output.profile_bins, scene.output.sectors
 
@@ -169,7 +172,7 @@ def _simulate_gel(base: dict, params: dict, opts: RelaxOptions, callback, rigid=
 
     tr = {"nodes": itf["nodes"], "points": itf["points"], "force_z": itf["force"][:, 2], "area": itf["area"],
           "weight": itf["weight"], "traction": itf["normal_traction"], "traction_filtered": itf["normal_traction_filtered"]}
-    bal = gel_force_balance(grad_t, grad_g, coupled.gel, jdofs)
+    bal = gel_force_balance(grad_g, coupled.gel, jdofs, grad_t=grad_t)
     return dict(base, result=res, grad=grad_t, traction=tr, profile=prof_of("normal_traction_filtered"),
                 balance=bal, coupled=coupled, gel_params=gparams, interface=itf, rigid_start=rigid,
                 radial_profile=prof_of("radial_traction_filtered"), indentation_profile=prof_of("indentation"))
@@ -196,6 +199,7 @@ def _summary(sim, wall):
                     "indentation_depth_um": float(-uz.min()), "max_uplift_um": float(uz.max()),
                     "peak_radial_traction_kPa": float(itf["radial_traction_filtered"].abs().max()),
                     "gel_min_J": float(res.quality["gel_min_J"]),
+                    "coupling_residual": float(sim["balance"]["coupling_residual"]),
                     "rigid_start_outer_steps": int(sim["rigid_start"].n_outer) if sim["rigid_start"] else 0})
     return out
 
@@ -224,6 +228,7 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
             "profiles": {"normal_traction": profile,
                          "radial_traction": {k: sim["radial_profile"][k] for k in pkeys},
                          "indentation": {k: sim["indentation_profile"][k] for k in pkeys}},
+            "balance": {k: v for k, v in bal.items()},
             "moduli": {"E_kPa": float(scene.substrate.E_kPa), "nu": float(scene.substrate.nu),
                        "lam_kPa": float(sim["gel_params"]["gel_lam"]), "mu_kPa": float(sim["gel_params"]["gel_mu"])},
         }
@@ -231,6 +236,8 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
     if gel_tree is not None:
         units.update({"/gel/profiles/indentation/mean": "um", "/gel/profiles/indentation/std": "um",
                       "/gel/profiles/indentation/sector_means": "um"})
+        units.update({f"/gel/balance/{k}": "nN" for k in ("interface", "supports", "residual", "scale")})
+        units.update({"/gel/balance/relative": "1", "/gel/balance/coupling_residual": "1"})
     files = [write_archive(out / "crypt.h5", config=scene.to_dict(), versions=_versions(), units=units, signs=SIGNS,
                            reference_positions=mono.X, final_positions=x_t, topology=topo,
                            cell_volumes=res.volumes, volume_rel_error=res.volume_rel_error,
