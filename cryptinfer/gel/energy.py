@@ -262,7 +262,8 @@ class NeoHookean(EnergyTerm):
 class NodalForces(EnergyTerm):
     """Dead load: ``W = -sum_i f_i . (x_i - X_i)`` with forces ``params["nodal_forces"]``
     (N, 3) in nN at reference positions ``X`` (N, 3); the potential of loads that do not
-    follow the deformation (small-strain tests, known-answer problems)."""
+    follow the deformation (small-strain tests, known-answer problems). Linear in ``x``: no
+    elements (its Hessian is zero)."""
 
     name = "load"
 
@@ -271,6 +272,3 @@ class NodalForces(EnergyTerm):
 
     def energy(self, x, params):
         return -(params["nodal_forces"] * (x - self.X)).sum()
-
-    def elements(self, x, params):
-        return []

@@ -26,7 +26,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..traction import gaussian_filter_nodes
+from ..geometry import triangle_cross
+from ..traction import gaussian_filter_nodes, lumped_areas
 from .mesh import GelMesh
 
 __all__ = ["interface_tractions", "gel_force_balance"]
@@ -68,14 +69,11 @@ def interface_tractions(grad_g: torch.Tensor, x: torch.Tensor, gel: GelMesh, cen
     X = torch.tensor(np.asarray(gel.X), dtype=x.dtype, device=x.device)
     with torch.no_grad():
         x = x.detach()
-        c = torch.linalg.cross(x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]], dim=-1)
+        c = triangle_cross(x, tri)
         c = c * torch.sign(c[:, 2:3])  # out of the gel (+z); the winding of top_tri is arbitrary
-        N = x.shape[0]
-        nsum = torch.zeros(N, 3, dtype=x.dtype, device=x.device).index_add(0, tri.reshape(-1), c.repeat_interleave(3, 0))
-        area = 0.5 * torch.zeros(N, dtype=x.dtype, device=x.device).index_add(
-            0, tri.reshape(-1), torch.linalg.vector_norm(c, dim=-1).repeat_interleave(3)) / 3.0
+        nsum = torch.zeros_like(x).index_add(0, tri.reshape(-1), c.repeat_interleave(3, 0))
         n = nsum[nodes] / torch.linalg.vector_norm(nsum[nodes], dim=-1, keepdim=True)
-        A = area[nodes]
+        A = lumped_areas(x, tri)[nodes]
         f = grad_g.detach()[nodes]
         t = f / A[:, None]
         tn = (t * n).sum(-1)

@@ -26,7 +26,7 @@ import torch
 
 from .objective import DofMap
 
-__all__ = ["element_blocks", "blocks_of", "project_psd", "build_preconditioner", "ElementHessian"]
+__all__ = ["element_blocks", "project_psd", "build_preconditioner", "ElementHessian"]
 
 
 def _merged(elements):
@@ -59,13 +59,8 @@ def element_blocks(energy, x: torch.Tensor, params):
     Terms defined on the same elements (all per-triangle terms) are summed before
     differentiation, so each element gets one block.
     """
-    return blocks_of(energy.elements(x, params), x)
-
-
-def blocks_of(elements, x: torch.Tensor):
-    """Hessian blocks (see :func:`element_blocks`) of a list of :class:`Elements` at ``x``."""
     out = []
-    for idx, fn, args in _merged(elements):
+    for idx, fn, args in _merged(energy.elements(x, params)):
         k = idx.shape[1]
         xe = x.detach()[idx]  # (E, k, 3)
         H = torch.func.vmap(torch.func.hessian(fn, argnums=0))(xe, *args)
