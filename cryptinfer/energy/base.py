@@ -6,9 +6,11 @@ parameter mapping (tensors, which may carry gradients) returning a 0-d tensor
 (nN um = 1e-15 J in physical scenes). Forces come from autograd.
 
 For the solver's preconditioner a term may also describe itself as *elements*: a local
-energy ``fn(xe, *args)`` of ``k`` nodes (``xe`` is (k, 3)) applied to every row of ``idx``
-(E, k) with per-element arguments. Its Hessian blocks are taken with
-``torch.func.vmap(torch.func.hessian(fn))`` -- still autograd, never written by hand.
+energy ``fn(xe, *args)`` of ``k`` nodes applied to every row of ``idx`` (E, k) with
+per-element arguments. ``fn`` broadcasts over leading dimensions: ``xe`` (..., k, 3) and
+arguments (..., ...) give energies (...,), so it runs on all elements at once (E, k, 3) -> (E,)
+and equally under ``torch.func.vmap`` on one element. Its Hessian blocks are taken by
+autograd (:func:`cryptinfer.solver.precond.element_blocks`), never written by hand.
 A term whose Hessian has a rank-one part per cell (the volume penalty) reports it via
 ``low_rank`` as a sparse gradient and a weight, never assembled dense.
 """
@@ -25,7 +27,8 @@ __all__ = ["Elements", "LowRank", "EnergyTerm", "Energy"]
 
 @dataclass(frozen=True)
 class Elements:
-    """Local energies ``fn(x[idx[e]], *[a[e] for a in args])`` summed over e."""
+    """Local energies ``fn(x[idx], *args)`` (E,) summed over the elements: ``idx`` (E, k) node
+    indices, ``args`` per-element tensors with leading dimension E."""
 
     idx: torch.Tensor
     fn: Callable
@@ -50,6 +53,10 @@ class EnergyTerm(ABC):
     """Base class: subclasses set ``name`` and implement :meth:`energy`."""
 
     name: str = "term"
+    #: True when :meth:`elements` and :meth:`low_rank` together give this term's whole
+    #: Hessian (so an element-by-element HVP is exact); subclasses that describe
+    #: themselves completely set it (a term with a zero Hessian, too).
+    hessian_from_elements: bool = False
 
     @abstractmethod
     def energy(self, x: torch.Tensor, params: Mapping[str, torch.Tensor]) -> torch.Tensor:
@@ -98,6 +105,11 @@ class Energy:
         """Energy of every term as Python floats, in term order."""
         with torch.no_grad():
             return {t.name: float(t.energy(x, params)) for t in self.terms}
+
+    @property
+    def hessian_from_elements(self) -> bool:
+        """Every term's Hessian is given by its elements and low-rank parts."""
+        return all(t.hessian_from_elements for t in self.terms)
 
     def elements(self, x, params) -> list[Elements]:
         return [e for t in self.terms for e in t.elements(x, params)]

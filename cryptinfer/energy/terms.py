@@ -39,12 +39,14 @@ def triangle_tensions(gamma: torch.Tensor, topo: Topology) -> torch.Tensor:
 
 
 def _area_local(xe, G):
-    x0, x1, x2 = xe.unbind(0)
-    return G * 0.5 * torch.linalg.vector_norm(torch.linalg.cross(x1 - x0, x2 - x0, dim=-1))
+    x0, x1, x2 = xe.unbind(-2)
+    return G * 0.5 * torch.linalg.vector_norm(torch.linalg.cross(x1 - x0, x2 - x0, dim=-1), dim=-1)
 
 
 class SurfaceTension(EnergyTerm):
     """Surface tension times area over all triangles (DESIGN.md §1.2, eq. (2) of the note)."""
+
+    hessian_from_elements = True
 
     name = "surface_tension"
 
@@ -59,11 +61,11 @@ class SurfaceTension(EnergyTerm):
 
 
 def _tetvol_local(xe, w, o):
-    # w (2,) weights per owner, o (2, 3) per-owner origins (the owners' centroids)
+    # w (..., 2) weights per owner, o (..., 2, 3) per-owner origins (the owners' centroids)
     out = 0.0
     for k in range(2):
-        y0, y1, y2 = (xe - o[k]).unbind(0)
-        out = out + w[k] * (y0 * torch.linalg.cross(y1, y2, dim=-1)).sum() / 6.0
+        y0, y1, y2 = (xe - o[..., k:k + 1, :]).unbind(-2)
+        out = out + w[..., k] * (y0 * torch.linalg.cross(y1, y2, dim=-1)).sum(-1) / 6.0
     return out
 
 
@@ -72,6 +74,8 @@ class VolumePenalty(EnergyTerm):
     multiplier is given (augmented Lagrangian; the outer loop updates
     ``lambda <- lambda + kappa (V - V0)``). ``kappa`` in nN/um^5, ``lambda`` in nN/um^2 (a pressure).
     """
+
+    hessian_from_elements = True
 
     name = "volume"
 
@@ -123,12 +127,14 @@ class VolumePenalty(EnergyTerm):
 
 
 def _length_local(xe, lam):
-    x0, x1 = xe.unbind(0)
-    return lam * torch.linalg.vector_norm(x1 - x0)
+    x0, x1 = xe.unbind(-2)
+    return lam * torch.linalg.vector_norm(x1 - x0, dim=-1)
 
 
 class LineTension(EnergyTerm):
     """Line tension on apical/basal junction edges: ``sum_e lambda_e l_e`` (nN)."""
+
+    hessian_from_elements = True
 
     name = "line_tension"
 
@@ -160,8 +166,8 @@ def membrane_psi(d1, d2, D1, D2, mu, lam):
 
 
 def _membrane_local(xe, Xe, mu, lam):
-    x0, x1, x2 = xe.unbind(0)
-    X0, X1, X2 = Xe.unbind(0)
+    x0, x1, x2 = xe.unbind(-2)
+    X0, X1, X2 = Xe.unbind(-2)
     e, _ = membrane_psi(x1 - x0, x2 - x0, X1 - X0, X2 - X0, mu, lam)
     return e
 
@@ -176,6 +182,8 @@ class MembraneRegulariser(EnergyTerm):
     line searches back off instead of inverting the mesh. Moduli ``reg_mu``, ``reg_lam``
     in nN/um (tension units), small compared with the cell tensions.
     """
+
+    hessian_from_elements = True
 
     name = "regulariser"
 

@@ -106,7 +106,7 @@ def strain_measures(H: torch.Tensor):
 
 
 def _H_local(xe, Xe, Dinv):
-    u0, u1, u2, u3 = (xe - Xe).unbind(0)
+    u0, u1, u2, u3 = (xe - Xe).unbind(-2)
     return torch.stack([u1 - u0, u2 - u0, u3 - u0], dim=-1) @ Dinv
 
 
@@ -123,7 +123,7 @@ def _nh_full_local(xe, Xe, Dinv, V, lam, mu):
 
 
 def _wvol_local(xe, w):
-    x0, x1, x2, x3 = xe.unbind(0)
+    x0, x1, x2, x3 = xe.unbind(-2)
     return w * det3(torch.stack([x1 - x0, x2 - x0, x3 - x0], dim=-1)) / 6.0
 
 
@@ -138,6 +138,8 @@ class NeoHookean(EnergyTerm):
     docstring. ``X_ref`` (N, 3) in um; the reference volumes and inverse edge matrices are
     precomputed (the reference must be non-degenerate).
     """
+
+    hessian_from_elements = True
 
     name = "gel"
 
@@ -264,6 +266,8 @@ class NodalForces(EnergyTerm):
     (N, 3) in nN at reference positions ``X`` (N, 3); the potential of loads that do not
     follow the deformation (small-strain tests, known-answer problems). Linear in ``x``: no
     elements (its Hessian is zero)."""
+
+    hessian_from_elements = True
 
     name = "load"
 

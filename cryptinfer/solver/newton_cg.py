@@ -42,14 +42,14 @@ class NewtonOptions:
     """Options of :func:`newton_cg`.
 
     max_iter : Newton steps.  max_cg : HVPs per Newton step.
-    precond : "lu" | "jacobi" | "none".  hvp_mode : "reverse" (default) | "element" |
-    "forward" (see :class:`~cryptinfer.solver.objective.Objective`; all exact autograd
-    HVPs). An element HVP is the cheapest product (0.1-0.3 of a gradient against 0.4-2.5
-    for double backward), but it needs the element Hessian blocks at every Newton step,
-    while "reverse" computes blocks only when the preconditioner is rebuilt; with ~5 CG
-    iterations per Newton step "reverse" is faster overall (measured in
-    ``experiments/bench_relax.py``). "forward" does not support the slaved parametrisation
-    (no forward-mode AD through torch sparse products).
+    precond : "lu" | "jacobi" | "none".  hvp_mode : "auto" (default) | "reverse" |
+    "element" | "forward" (see :class:`~cryptinfer.solver.objective.Objective`; all exact
+    autograd HVPs). An element HVP is the cheapest product (0.1-0.3 of a gradient against
+    about one for double backward), but it needs the element Hessian blocks (10-20
+    gradients) at its Newton step; "auto" uses element products at the Newton steps whose
+    preconditioner is rebuilt (the blocks are computed then anyway) and double backward at
+    the others (measured in ``experiments/bench_relax.py``). "forward" does not support the
+    slaved parametrisation (no forward-mode AD through the sparse basis product).
     max_step : largest node displacement of one step (length; None: no cap).
     c1 : Armijo constant.  max_backtrack : halvings before the line search gives up.
     cg_rtol : largest relative CG residual (forcing term).
@@ -57,13 +57,13 @@ class NewtonOptions:
         after which the solve stops (status 4): the energy can no longer resolve progress.
     precond_refresh : the preconditioner is rebuilt when a CG solve needs more than this
         factor times the iterations of the first solve after the last build (or at least
-        8), or meets negative curvature; 0 rebuilds it at every Newton step.
+        8); 0 rebuilds it at every Newton step.
     """
 
     max_iter: int = 200
     max_cg: int = 200
     precond: str = "lu"
-    hvp_mode: str = "reverse"
+    hvp_mode: str = "auto"
     max_step: float | None = None
     c1: float = 1e-4
     max_backtrack: int = 40
@@ -102,15 +102,20 @@ def pcg(hvp, b, M, rtol: float, maxiter: int):
 
 
 def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOptions = NewtonOptions(),
-              precond_builder=None, callback=None) -> OptimizeResult:
+              precond_builder=None, callback=None, precond=None) -> OptimizeResult:
     """Minimise ``obj`` from ``z0`` (n_free,) until ``max|grad| <= gtol``.
 
-    ``precond_builder(z, obj) -> M`` (called after ``obj.set_point(z)``) returns a callable approximating the inverse Hessian (None:
-    identity). ``callback(info: dict)`` is called after every accepted step.
+    ``precond_builder(z, obj) -> M`` (called after ``obj.set_point(z, blocks=True)``) returns a
+    callable approximating the inverse Hessian (None: identity). ``precond``: a warm start
+    ``(M, cg_ref)`` from an earlier solve of a nearby problem (its ``precond`` field): used
+    until a CG solve needs more than ``precond_refresh * cg_ref`` iterations (or meets
+    negative curvature), then rebuilt as usual. ``callback(info: dict)`` is called after
+    every accepted step.
     Returns an ``OptimizeResult`` with ``x`` (n_free,), ``fun``, ``jac``, ``success``,
     ``status`` (0 ok, 1 iteration limit, 2 line search failed, 3 non-finite, 4 stalled), ``message``,
     ``nit`` (Newton steps), ``nhvp``, ``ncg`` (CG iterations), ``nfev``, ``ngev``, ``nprecond``
-    (preconditioner builds).
+    (preconditioner builds) and ``precond`` (the last preconditioner and its reference CG
+    count, for a warm start; None if none was built or used).
     """
     z = z0.detach().clone()
     f, g = obj.f_and_grad(z)
@@ -121,6 +126,9 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
     g0 = float(torch.linalg.vector_norm(g))
     ncg = 0
     M, cg_ref, rebuild, stall, nbuild = None, None, True, 0, 0
+    if precond is not None:
+        M, cg_ref = precond
+        rebuild = False
     status, message = 1, f"reached max_iter={options.max_iter} Newton steps"
     k = 0
     for k in range(options.max_iter + 1):
@@ -130,8 +138,9 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
             break
         if k == options.max_iter:
             break
-        obj.set_point(z)
-        if rebuild or M is None:
+        build = rebuild or M is None
+        obj.set_point(z, blocks=build and precond_builder is not None)
+        if build:
             M = precond_builder(z, obj) if precond_builder is not None else (lambda r: r)
             cg_ref = None
             nbuild += 1
@@ -141,8 +150,9 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
         obj.release()
         ncg += it
         cg_ref = it if cg_ref is None else cg_ref
-        rebuild = (options.precond_refresh <= 0 or cg_status == "negative_curvature"
-                   or it > max(8, options.precond_refresh * cg_ref))
+        # negative curvature is a property of H, not of M (M is PSD by construction), so it
+        # does not call for a new preconditioner; a CG solve that slows down does
+        rebuild = options.precond_refresh <= 0 or it > max(8, options.precond_refresh * cg_ref)
         if p is None or float(torch.dot(g, p)) >= 0:
             p = -M(g)
         if options.max_step is not None:
@@ -186,5 +196,5 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
                       "cg_status": cg_status})
         log.debug("newton %d: f=%.10e max|g|=%.3e t=%.3g cg=%d (%s)", k + 1, f, float(g.abs().max()), t, it, cg_status)
     return OptimizeResult(x=z, fun=f, jac=g, success=status == 0, status=status, message=message,
-                          nprecond=nbuild,
+                          nprecond=nbuild, precond=None if M is None or cg_ref is None else (M, cg_ref),
                           nit=k, nhvp=obj.nhvp, ncg=ncg, nfev=obj.nfev, ngev=obj.ngev)

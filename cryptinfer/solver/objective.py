@@ -12,7 +12,9 @@ from typing import Callable, Mapping
 import numpy as np
 import torch
 
-__all__ = ["DofMap", "Objective"]
+__all__ = ["DofMap", "Objective", "HVP_MODES"]
+
+HVP_MODES = ("auto", "reverse", "element", "forward")
 
 
 @dataclass(frozen=True)
@@ -84,26 +86,37 @@ class DofMap:
 class Objective:
     """``f(z) = energy(dofs.scatter(z, x_base), params)`` with gradients and HVPs from autograd.
 
-    HVP modes (both exact Hessian-vector products from autograd):
+    HVP modes (all exact Hessian-vector products from autograd):
 
     * ``"reverse"``: the gradient is built once per Newton step with ``create_graph=True``
       and every product is one backward pass through that graph (double backward).
     * ``"forward"``: ``torch.func.jvp`` of ``torch.func.grad`` (forward-over-reverse),
       recomputed per product.
-    * ``"element"``: per-element Hessian blocks (``vmap`` of ``hessian``, autograd) computed
-      once per Newton step, then each product is a batched small mat-vec plus a scatter
+    * ``"element"``: per-element Hessian blocks (reverse-over-reverse autograd,
+      :func:`~cryptinfer.solver.precond.element_blocks`) computed once per Newton step, then
+      each product is a batched small mat-vec plus a scatter
       (:class:`~cryptinfer.solver.precond.ElementHessian`); needs an energy whose terms all
-      describe themselves as elements (every vertex-model term does).
+      describe themselves as elements (every vertex-model and gel term does).
+    * ``"auto"``: element products at the Newton steps whose preconditioner is rebuilt (the
+      blocks are computed then anyway, and shared with the preconditioner), double backward
+      at the others; :meth:`set_point` is told which (``blocks=True``). Element products
+      are used only for an energy whose every term declares ``hessian_from_elements``; any
+      other energy (e.g. a plain callable) gets double backward throughout.
     """
 
     def __init__(self, energy: Callable, params: Mapping, dofs: DofMap, x_base: torch.Tensor,
-                 hvp_mode: str = "reverse"):
-        if hvp_mode not in ("reverse", "forward", "element"):
-            raise ValueError(f"hvp_mode must be 'reverse', 'forward' or 'element', got {hvp_mode!r}")
+                 hvp_mode: str = "auto"):
+        if hvp_mode not in HVP_MODES:
+            raise ValueError(f"hvp_mode must be one of {HVP_MODES}, got {hvp_mode!r}")
         self.energy, self.params, self.dofs, self.x_base = energy, params, dofs, x_base
         self.hvp_mode = hvp_mode
+        self._elements_exact = bool(getattr(energy, "hessian_from_elements", False))
+        if hvp_mode == "element" and not self._elements_exact:
+            raise ValueError("hvp_mode='element' needs an energy whose terms all give their Hessian "
+                             "as elements (hessian_from_elements)")
         self.nfev = self.ngev = self.nhvp = 0
         self._graph = None
+        self.blocks = self.lowrank = None
 
     def x(self, z):
         return self.dofs.scatter(z, self.x_base)
@@ -121,16 +134,19 @@ class Objective:
         (g,) = torch.autograd.grad(e, zz)
         return e.item(), g.detach()
 
-    def set_point(self, z: torch.Tensor) -> None:
-        """Prepare HVPs at ``z`` (builds the differentiable gradient in reverse mode)."""
+    def set_point(self, z: torch.Tensor, blocks: bool = False) -> None:
+        """Prepare HVPs at ``z``: the differentiable gradient (double backward) or the element
+        Hessian blocks (``hvp_mode="element"``, or ``"auto"`` with ``blocks=True``; they stay
+        in ``self.blocks`` / ``self.lowrank`` for a preconditioner until :meth:`release`)."""
         self._z = z.detach()
-        if self.hvp_mode == "element":
+        self.blocks = self.lowrank = None
+        if self.hvp_mode == "element" or (self.hvp_mode == "auto" and blocks and self._elements_exact):
             from .precond import ElementHessian, element_blocks
             x = self.x(self._z)
             self.blocks = element_blocks(self.energy, x, self.params)
             self.lowrank = self.energy.low_rank(x, self.params)
             self._op = ElementHessian(self.blocks, self.lowrank, self.dofs, x.dtype, x.device)
-        elif self.hvp_mode == "reverse":
+        elif self.hvp_mode in ("reverse", "auto"):
             zz = self._z.clone().requires_grad_(True)
             e = self.energy(self.x(zz), self.params)
             (g,) = torch.autograd.grad(e, zz, create_graph=True)
@@ -142,9 +158,9 @@ class Objective:
     def hvp(self, v: torch.Tensor) -> torch.Tensor:
         """Hessian of ``f`` at the point of :meth:`set_point` times ``v`` (n_free,)."""
         self.nhvp += 1
-        if self.hvp_mode == "element":
+        if self.blocks is not None:
             return self._op(v)
-        if self.hvp_mode == "reverse":
+        if self._graph is not None:
             zz, g = self._graph
             (hv,) = torch.autograd.grad(g, zz, v, retain_graph=True)
             return hv.detach()
@@ -164,3 +180,4 @@ class Objective:
     def release(self) -> None:
         self._graph = None
         self._op = None
+        self.blocks = self.lowrank = None

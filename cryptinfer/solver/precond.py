@@ -1,8 +1,8 @@
 """Preconditioners for Newton-CG built from per-element Hessian blocks.
 
 Every energy term describes itself as local element energies
-(:class:`~cryptinfer.energy.Elements`); their Hessian blocks come from
-``torch.func.vmap(torch.func.hessian(fn))`` (autograd). Each block is projected onto the
+(:class:`~cryptinfer.energy.Elements`); their Hessian blocks come from autograd
+(reverse over reverse, batched over the elements; :func:`element_blocks`). Each block is projected onto the
 positive semi-definite cone (negative eigenvalues clamped to zero; area Hessians are
 indefinite), the blocks are assembled into a sparse matrix ``A`` over the free DOFs, and
 the cell-volume rank-one parts ``kappa grad V_c grad V_c^T`` are added exactly through the
@@ -57,15 +57,36 @@ def element_blocks(energy, x: torch.Tensor, params):
     """List of ``(dof_idx (E, 3k) int64, H (E, 3k, 3k))`` exact element Hessian blocks at ``x``.
 
     Terms defined on the same elements (all per-triangle terms) are summed before
-    differentiation, so each element gets one block.
+    differentiation, so each element gets one block. The local energies are evaluated for
+    all elements at once (they broadcast over leading dimensions), and the blocks come from
+    reverse-over-reverse autograd: one gradient with ``create_graph`` gives ``g`` (E, 3k),
+    then row ``j`` of every block is the gradient of ``sum_e g[e, j]`` (elements do not
+    share variables here), i.e. ``3k`` backward passes in all. Against
+    ``vmap(hessian(fn))`` (forward-over-reverse through functorch) this gives the same
+    blocks to round-off at 1.1-5x less time, and it avoids functorch's first-call cost
+    (about 1.6 s of imports and tracing per process; measured in
+    ``experiments/bench_relax.py``).
     """
     out = []
     for idx, fn, args in _merged(energy.elements(x, params)):
-        k = idx.shape[1]
-        xe = x.detach()[idx]  # (E, k, 3)
-        H = torch.func.vmap(torch.func.hessian(fn, argnums=0))(xe, *args)
-        H = H.reshape(len(xe), 3 * k, 3 * k)
-        dof = (3 * idx[:, :, None] + torch.arange(3, device=x.device)).reshape(len(xe), 3 * k)
+        E, k = idx.shape
+        with torch.enable_grad():
+            xe = x.detach()[idx].requires_grad_(True)  # (E, k, 3)
+            e = fn(xe, *args)
+            if e.shape != (E,):
+                raise ValueError(f"element energy returned shape {tuple(e.shape)}, expected ({E},)")
+            g, = torch.autograd.grad(e.sum(), xe, create_graph=True)
+            g = g.reshape(E, 3 * k)
+            rows = []
+            for j in range(3 * k):
+                if not g.requires_grad:  # energy linear in x: zero Hessian
+                    rows.append(torch.zeros_like(g))
+                    continue
+                h, = torch.autograd.grad(g[:, j].sum(), xe, retain_graph=j < 3 * k - 1,
+                                         allow_unused=True)
+                rows.append(torch.zeros_like(g) if h is None else h.reshape(E, 3 * k))
+        H = torch.stack(rows, 1).detach()
+        dof = (3 * idx[:, :, None] + torch.arange(3, device=x.device)).reshape(E, 3 * k)
         out.append((dof, H))
     return out
 

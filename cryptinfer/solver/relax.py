@@ -63,6 +63,9 @@ class RelaxOptions:
         uses ``B^T grad W``); "full": every free coordinate (the discrete tangential
         minimiser can be degenerate on curved heterogeneous faces).
     newton : :class:`NewtonOptions` of the inner Newton-CG.
+    precond_reuse_step : after an outer step that moved no node by more than this (relative
+        to ``width``), the next inner solve starts with the last preconditioner instead of
+        building one (Newton-CG rebuilds it as soon as CG slows down; 0: always build).
     collapse_area, collapse_edge : area and edge-length ratios (current / initial) below
         which a triangle counts as collapsed.
     force_scale, gamma_ref, width : None = derived from params and the mesh.
@@ -72,7 +75,7 @@ class RelaxOptions:
     xtol: float = 1e-8
     max_outer: int = 200
     reg_eta: float = 0.05
-    reg_eta_min: float = 1e-3
+    reg_eta_min: float = 3e-4
     reg_shrink: float = 0.25
     reg_lam_ratio: float = 1.0
     max_retries: int = 6
@@ -80,6 +83,7 @@ class RelaxOptions:
     method: str = "newton-cg"
     parametrisation: str = "slaved"
     newton: NewtonOptions = field(default_factory=NewtonOptions)
+    precond_reuse_step: float = 1e-2
     collapse_area: float = 1e-3
     collapse_edge: float = 1e-2
     force_scale: float | None = None
@@ -194,6 +198,7 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
     step = math.inf
     quality = model.quality(x, x_init, options.collapse_area, options.collapse_edge)
     k = 0
+    warm = None  # (preconditioner, reference CG count, n_free) handed to the next inner solve
     for k in range(1, options.max_outer + 1):
         inner_gtol = max(0.5 * gtol_abs, options.inner_rtol * gmax)
         res = None
@@ -204,11 +209,10 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
             z0 = dk.gather(x)
             if options.method == "newton-cg":
                 def pb(z, o, p=p):
-                    shared = o.hvp_mode == "element"
                     return build_preconditioner(newton_opts.precond, WR, dk.scatter(z, x), p, dk,
-                                                blocks=o.blocks if shared else None,
-                                                lowrank=o.lowrank if shared else None)
-                res = newton_cg(obj, z0, inner_gtol, newton_opts, precond_builder=pb)
+                                                blocks=o.blocks, lowrank=o.lowrank)
+                use = warm[:2] if (warm is not None and attempt == 0 and warm[2] == z0.numel()) else None
+                res = newton_cg(obj, z0, inner_gtol, newton_opts, precond_builder=pb, precond=use)
             else:
                 res = _scipy_inner(options.method, obj, z0, inner_gtol, newton_opts.max_iter)
             for c in counts:
@@ -222,6 +226,8 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
             break
         x_new = dk.scatter(res.x, x).detach()
         step = float((x_new - x).abs().max())
+        pc = res.get("precond")
+        warm = (pc[0], pc[1], res.x.numel()) if (pc is not None and step <= options.precond_reuse_step * width) else None
         x = x_new
         if step < 0.1 * width:
             reg_mu = max(reg_mu * options.reg_shrink, options.reg_eta_min * gamma_ref)

@@ -22,6 +22,8 @@ nodes distributed like the refined reference lattice.
 """
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import scipy.sparse as sp
 import torch
@@ -29,6 +31,29 @@ import torch
 from ..mesh import Monolayer
 
 __all__ = ["LinearDofs", "slaved_dofs"]
+
+
+def _csr(indptr, indices, data, shape, dtype, device):
+    with warnings.catch_warnings():  # "sparse CSR support is in beta": mv is all we use
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(torch.as_tensor(indptr, dtype=torch.int64, device=device),
+                                       torch.as_tensor(indices, dtype=torch.int64, device=device),
+                                       torch.as_tensor(data, dtype=dtype, device=device), shape)
+
+
+class _SparseMV(torch.autograd.Function):
+    """``A v`` for a constant sparse CSR ``A`` (with its transpose ``At``), differentiable in
+    ``v`` to any order (the backward is the same product with ``At``). ``torch.mv`` on CSR
+    is 10-30x faster than ``torch.sparse.mm`` on COO here, but its own backward is not."""
+
+    @staticmethod
+    def forward(ctx, A, At, v):
+        ctx.A, ctx.At = A, At
+        return torch.mv(A, v)
+
+    @staticmethod
+    def backward(ctx, gy):
+        return None, None, _SparseMV.apply(ctx.At, ctx.A, gy)
 
 
 class LinearDofs:
@@ -42,11 +67,11 @@ class LinearDofs:
     def __init__(self, B: sp.csr_matrix, n_nodes: int, dtype, device):
         self.B = B.tocsr()
         self.n_nodes = n_nodes
-        coo = self.B.tocoo()
-        idx = torch.as_tensor(np.vstack([coo.row, coo.col]), dtype=torch.int64, device=device)
-        vals = torch.as_tensor(coo.data, dtype=dtype, device=device)
-        self._B = torch.sparse_coo_tensor(idx, vals, self.B.shape, check_invariants=False).coalesce()
-        self._Bt = torch.sparse_coo_tensor(idx.flip(0), vals, (self.B.shape[1], self.B.shape[0]), check_invariants=False).coalesce()
+        self.B.sort_indices()
+        Bt = self.B.T.tocsr()
+        Bt.sort_indices()
+        self._B = _csr(self.B.indptr, self.B.indices, self.B.data, self.B.shape, dtype, device)
+        self._Bt = _csr(Bt.indptr, Bt.indices, Bt.data, Bt.shape, dtype, device)
 
     @property
     def n_free(self) -> int:
@@ -54,11 +79,11 @@ class LinearDofs:
 
     def lift(self, q: torch.Tensor) -> torch.Tensor:
         """(3N,) displacement of the reduced vector ``q`` (nq,)."""
-        return torch.sparse.mm(self._B, q[:, None])[:, 0]
+        return _SparseMV.apply(self._B, self._Bt, q)
 
     def restrict(self, g: torch.Tensor) -> torch.Tensor:
         """(nq,) ``B^T g`` of a full vector ``g`` (3N,)."""
-        return torch.sparse.mm(self._Bt, g[:, None])[:, 0]
+        return _SparseMV.apply(self._Bt, self._B, g)
 
     def scatter(self, q, x_base):
         return x_base + self.lift(q).reshape(-1, 3)

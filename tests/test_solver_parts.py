@@ -1,0 +1,151 @@
+"""Solver internals that the relaxation's speed rests on, each against an independent reference:
+element Hessian blocks against functorch, the sparse basis product against a dense matrix,
+the "auto" HVP against double backward, and the warm preconditioner against a cold one."""
+import numpy as np
+import pytest
+import torch
+
+from cryptinfer.energy import Energy, LineTension, MembraneRegulariser, SurfaceTension, Topology, VolumePenalty
+from cryptinfer.energy.base import EnergyTerm
+from cryptinfer.gel import NeoHookean, extrude_gel, lame, rectangle_triangulation
+from cryptinfer.mesh import hex_monolayer
+from cryptinfer.model import VertexModel
+from cryptinfer.patterns import radial_pattern
+from cryptinfer.solver import RelaxOptions, relax
+from cryptinfer.solver.newton_cg import NewtonOptions
+from cryptinfer.solver.objective import DofMap, Objective
+from cryptinfer.solver.precond import _merged, element_blocks
+
+D = torch.float64
+
+
+def _vertex_setup(seed=0):
+    mono = hex_monolayer(1, n=2)
+    g = torch.Generator().manual_seed(seed)
+    topo = Topology.from_monolayer(mono)
+    X = torch.as_tensor(np.array(mono.X), dtype=D)
+    x = X + 0.05 * torch.randn(X.shape, generator=g, dtype=D)
+    params = {"gamma": 0.5 + torch.rand(mono.n_faces, 2, generator=g, dtype=D), "kappa": torch.tensor(7.0, dtype=D),
+              "V0": torch.full((mono.n_cells,), 0.8, dtype=D), "line_tension": torch.rand(len(mono.edges), generator=g, dtype=D),
+              "X_ref": X + 0.02 * torch.randn(X.shape, generator=g, dtype=D),
+              "reg_mu": torch.tensor(0.3, dtype=D), "reg_lam": torch.tensor(0.7, dtype=D)}
+    terms = [SurfaceTension(topo), VolumePenalty(topo), LineTension(topo), MembraneRegulariser(topo)]
+    return Energy(terms), x, params
+
+
+def _gel_setup(volumetric):
+    Xt, tri = rectangle_triangulation(2, 2, 1.0, 1.0)
+    gel = extrude_gel(Xt, tri, 1.0, 2)
+    X = torch.as_tensor(np.asarray(gel.X), dtype=D)
+    term = NeoHookean(gel.tets, gel.X, volumetric=volumetric)
+    x = X + 0.05 * torch.randn(X.shape, generator=torch.Generator().manual_seed(1), dtype=D)
+    lam, mu = lame(3.0, 0.45)
+    return Energy([term]), x, {"gel_lam": torch.tensor(lam, dtype=D), "gel_mu": torch.tensor(mu, dtype=D)}
+
+
+def _functorch_blocks(energy, x, params):
+    """The reference: forward-over-reverse Hessians of one element at a time under vmap."""
+    out = []
+    for idx, fn, args in _merged(energy.elements(x, params)):
+        k = idx.shape[1]
+        H = torch.func.vmap(torch.func.hessian(fn))(x.detach()[idx], *args)
+        out.append(H.reshape(len(idx), 3 * k, 3 * k))
+    return out
+
+
+@pytest.mark.parametrize("case", ["vertex", "gel-nodal", "gel-element"])
+def test_element_blocks_equal_functorch_hessians(case):
+    energy, x, params = _vertex_setup() if case == "vertex" else _gel_setup(case.split("-")[1])
+    ours = element_blocks(energy, x, params)
+    ref = _functorch_blocks(energy, x, params)
+    assert len(ours) == len(ref) and len(ours) >= 1
+    for (dof, H), R in zip(ours, ref):
+        assert H.shape == R.shape
+        assert float((H - R).abs().max()) <= 1e-10 * float(R.abs().max())
+        assert torch.allclose(H, H.transpose(1, 2), rtol=0, atol=1e-10 * float(R.abs().max()))
+
+
+def test_slaved_basis_product_matches_dense_and_is_twice_differentiable():
+    mono = hex_monolayer(1, n=2)
+    vm = VertexModel(mono, dtype=D)
+    x = vm.x0()
+    dk = vm.reduced_dofs(x, vm.rigid_substrate_dofs())
+    Bd = torch.as_tensor(dk.B.toarray(), dtype=D)
+    g = torch.Generator().manual_seed(0)
+    q = torch.randn(dk.n_free, generator=g, dtype=D)
+    v = torch.randn(Bd.shape[0], generator=g, dtype=D)
+    assert torch.allclose(dk.lift(q), Bd @ q, rtol=0, atol=1e-13)
+    assert torch.allclose(dk.restrict(v), Bd.T @ v, rtol=0, atol=1e-13)
+    qs = q[:40].clone().requires_grad_(True)
+
+    def f(a):
+        full = torch.cat([a, q[40:]])
+        return torch.sin(dk.lift(full)).sum() + (dk.restrict(torch.cos(dk.lift(full))) ** 2).sum()
+    assert torch.autograd.gradcheck(f, (qs,))
+    assert torch.autograd.gradgradcheck(f, (qs,))
+
+
+def test_auto_hvp_equals_double_backward_with_and_without_blocks():
+    energy, x, params = _vertex_setup(seed=3)
+    dofs = DofMap.from_masks(len(x))
+    z = dofs.gather(x)
+    v = torch.randn(dofs.n_free, generator=torch.Generator().manual_seed(4), dtype=D)
+    ref = Objective(energy, params, dofs, x, hvp_mode="reverse")
+    ref.set_point(z)
+    hv = ref.hvp(v)
+    auto = Objective(energy, params, dofs, x, hvp_mode="auto")
+    auto.set_point(z, blocks=True)
+    assert auto.blocks is not None  # element products at a rebuild ...
+    assert torch.allclose(auto.hvp(v), hv, rtol=1e-11, atol=1e-12)
+    auto.release()
+    auto.set_point(z)
+    assert auto.blocks is None  # ... and double backward otherwise
+    assert torch.allclose(auto.hvp(v), hv, rtol=1e-11, atol=1e-12)
+
+
+class _Quartic(EnergyTerm):
+    """A term that gives no elements: its Hessian cannot come from blocks."""
+
+    name = "quartic"
+
+    def energy(self, x, params):
+        return (x ** 4).sum()
+
+
+def test_auto_hvp_never_drops_a_term_without_elements():
+    energy, x, params = _vertex_setup(seed=5)
+    full = Energy(list(energy.terms) + [_Quartic()])
+    dofs = DofMap.from_masks(len(x))
+    z = dofs.gather(x)
+    v = torch.randn(dofs.n_free, generator=torch.Generator().manual_seed(6), dtype=D)
+    ref = Objective(full, params, dofs, x, hvp_mode="reverse")
+    ref.set_point(z)
+    auto = Objective(full, params, dofs, x, hvp_mode="auto")
+    auto.set_point(z, blocks=True)
+    assert auto.blocks is None
+    assert torch.allclose(auto.hvp(v), ref.hvp(v), rtol=1e-11, atol=1e-12)
+    with pytest.raises(ValueError, match="hessian_from_elements"):
+        Objective(full, params, dofs, x, hvp_mode="element")
+
+
+def _crypt_like(n=2):
+    m = hex_monolayer(2, n=n)
+    vm = VertexModel(m, dtype=D)
+    g = radial_pattern(m, apical=lambda r: 1 + 9 * np.exp(-r**2 / 32), basal=1.0, lateral=1.0, dtype=D)
+    return vm, vm.params(g, kappa=1e4)
+
+
+def test_warm_preconditioner_reaches_the_same_equilibrium_with_fewer_builds():
+    vm, p = _crypt_like()
+    res = {}
+    for reuse in (0.0, 1e-2):
+        for mode in ("reverse", "auto"):
+            o = RelaxOptions(precond_reuse_step=reuse, newton=NewtonOptions(hvp_mode=mode))
+            r = relax(vm, p, vm.rigid_substrate_dofs(), options=o)
+            assert r.success, r.message
+            res[reuse, mode] = r
+    base = res[0.0, "reverse"]
+    for key, r in res.items():
+        assert torch.allclose(r.x, base.x, rtol=0, atol=1e-6), key
+        assert abs(sum(r.breakdown.values()) - sum(base.breakdown.values())) <= 1e-10 * abs(sum(base.breakdown.values()))
+    assert res[1e-2, "auto"].nprecond < res[0.0, "auto"].nprecond
