@@ -34,6 +34,7 @@ import numpy as np
 import scipy
 import torch
 
+from cryptinfer.benchmark import markdown_table
 from cryptinfer.gel.verify import solve_layer
 
 warnings.filterwarnings("ignore")
@@ -69,10 +70,11 @@ def accuracy_table(ns, nu=0.45):
 
 
 _SCENE_CHILD = r"""
-import json, resource, sys, time, warnings, logging
+import json, sys, time, warnings, logging
 warnings.filterwarnings("ignore")
 import torch
 torch.set_num_threads(1)
+from cryptinfer.benchmark import peak_rss_mb
 from cryptinfer.scene import default_scene
 from cryptinfer.scene.run import simulate
 rings, n, layers = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
@@ -88,7 +90,7 @@ print(json.dumps({"rings": rings, "n": n, "layers": layers, "gel_tets": sim["cou
                   "outer": int(res.n_outer), "newton": int(res.nit), "hvp": int(res.nhvp), "wall_s": wall,
                   "rigid_wall_s": float(rigid["result"].wall_time),
                   "indentation_um": float(-sim["interface"]["indentation"].min()),
-                  "peak_rss_MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+                  "peak_rss_MB": peak_rss_mb()}))
 """
 
 
@@ -99,16 +101,6 @@ def scene_table(cases):
                              capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"), check=True)
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
     return rows
-
-
-def md(rows, cols):
-    def f(v):
-        if isinstance(v, float):
-            return f"{v:.3g}"
-        return str(v)
-    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    lines += ["| " + " | ".join(f(r[c]) for c in cols) + " |" for r in rows]
-    return "\n".join(lines)
 
 
 def main(smoke: bool = False, out: str | None = None) -> dict:
@@ -123,12 +115,12 @@ def main(smoke: bool = False, out: str | None = None) -> dict:
         scenes = scene_table([(6, 1, 2), (6, 1, 4), (6, 1, 8), (6, 2, 4)])
     result = {"machine": machine(), "locking": lock, "accuracy": acc, "scene": scenes}
     print("## Locking (layer problem, relative max error of the top displacement)\n")
-    print(md(lock, ["volumetric", "nu", "n", "tets", "err", "newton", "ncg", "converged"]))
+    print(markdown_table(lock, ["volumetric", "nu", "n", "tets", "err", "newton", "ncg", "converged"]))
     print("\n## Accuracy against time (nodal, nu = 0.45): Newton-CG vs scipy L-BFGS-B, same energy and tolerance\n")
-    print(md(acc, ["n", "tets", "err", "newton_wall_s", "newton", "hvp", "lbfgs_wall_s", "lbfgs_it",
+    print(markdown_table(acc, ["n", "tets", "err", "newton_wall_s", "newton", "hvp", "lbfgs_wall_s", "lbfgs_it",
                    "lbfgs_reached_tol", "speedup_vs_lbfgs"]))
     print("\n## Soft-gel crypt scene (E = 1 kPa), fresh process per row\n")
-    print(md(scenes, ["rings", "n", "layers", "gel_tets", "gel_nodes", "success", "outer", "newton", "hvp", "wall_s",
+    print(markdown_table(scenes, ["rings", "n", "layers", "gel_tets", "gel_nodes", "success", "outer", "newton", "hvp", "wall_s",
                       "rigid_wall_s", "indentation_um", "peak_rss_MB"]))
     if out is None:
         out = Path(__file__).parent / "results" / ("bench_gel_smoke.json" if smoke else "bench_gel.json")

@@ -12,18 +12,21 @@ Tables:
    autograd HVP modes (element blocks, double backward, jvp-of-grad), on a monolayer with
    the regulariser on.
 2. Solvers on the same problems and the same stopping rule (max|grad| on free DOFs):
-   our Newton-CG (default double-backward HVP, and the element HVP; sparse-LU block
-   preconditioner) vs scipy ``trust-krylov`` (same torch energy, with each HVP mode: its
-   faster run counts) vs scipy ``L-BFGS-B``; the outer proximal loop is the same. Then ours
+   our Newton-CG (sparse-LU block preconditioner; HVP modes "auto" (the default),
+   "reverse" and "element") vs scipy ``trust-krylov`` (same torch energy, with each HVP
+   mode: its faster run counts) vs scipy ``L-BFGS-B``; the outer proximal loop is the same.
+   Each configuration runs ``--reps`` times (default 2) and its fastest run counts. Then ours
    and trust-krylov again with coarse-to-fine continuation from n/2
    (:func:`~cryptinfer.solver.relax_coarse_to_fine`), each compared with its own kind.
    Sphere and the 37-cell crypt-like monolayer: full relaxation to the same tolerance;
    the speed-up is against the fastest peer that reached it.
-4. The default crypt scene (127 cells) at refinements 1 and 2, each in a fresh process:
-   wall time, Newton steps, HVPs, time per HVP against time per gradient, peak memory (RSS).
 3. Free cell -> sphere: relative area error against the sphere of the same volume and
    wall time, next to Surface Evolver's figures for a unit cube (5.8e-5 at 24 576 facets in
-   1.2 s; 1.4e-5 at 98 304 facets in 7.7 s on this kind of machine).
+   1.2 s; 1.4e-5 at 98 304 facets in 7.7 s on this kind of machine): a direct relax at
+   tolerance 1e-8, and continuation from n = 2 through every doubling (as Surface Evolver
+   refines and iterates) to 1e-8 and to 1e-6 (the area error is the same to 3 digits).
+4. The default crypt scene (127 cells) at refinements 1 and 2, each in a fresh process:
+   wall time, Newton steps, HVPs, time per HVP against time per gradient, peak memory (RSS).
 """
 from __future__ import annotations
 
@@ -40,6 +43,7 @@ import numpy as np
 import scipy
 import torch
 
+from cryptinfer.benchmark import markdown_table
 from cryptinfer.energy import Energy
 from cryptinfer.mesh import hex_monolayer, single_cell
 from cryptinfer.model import VertexModel
@@ -90,32 +94,36 @@ def hvp_table(rings, n, dtype, reps):
     return rows
 
 
-def _solve(vm, p, dofs, method, opts, hvp_mode="reverse", c2f=False, constraint="rigid"):
+def _solve(vm, p, dofs, method, opts, hvp_mode="auto", c2f=False, constraint="rigid", reps=1):
+    """One solver configuration, run ``reps`` times; the fastest run's wall time is reported
+    (the counts are identical between runs: the solvers are deterministic)."""
     o = RelaxOptions(method=method, newton=NewtonOptions(hvp_mode=hvp_mode), **opts)
-    r = relax_coarse_to_fine(vm, p, constraint, o, levels=1) if c2f else relax(vm, p, dofs, options=o)
+    walls = []
+    for _ in range(reps):
+        r = relax_coarse_to_fine(vm, p, constraint, o, levels=1) if c2f else relax(vm, p, dofs, options=o)
+        walls.append(r.wall_time)
     return {"method": method + (" +c2f" if c2f else ""), "hvp_mode": hvp_mode if method != "l-bfgs-b" else "-",
             "success": bool(r.success),
-            "wall_s": r.wall_time, "outer": int(r.n_outer),
+            "wall_s": min(walls), "wall_runs_s": walls, "outer": int(r.n_outer),
             "newton_or_iters": int(r.nit), "hvps": int(r.nhvp), "cg": int(r.ncg),
+            "precond_builds": int(r.get("nprecond", 0)) if method == "newton-cg" else None,
             "cg_per_newton": (r.ncg / r.nit) if (method == "newton-cg" and r.nit) else None,
             "grad_max": r.grad_max, "message": r.message[:80]}
 
 
-def solver_table(cases, dtype):
+def solver_table(cases, dtype, reps=1):
     rows = []
     for name, make, constraint, opts in cases:
         vm, p = make(dtype)
         dofs = vm.free_dofs() if constraint == "free" else vm.rigid_substrate_dofs()
-        # ours (default HVP mode and the element mode), the trust-krylov peer with both HVP
-        # modes (its best counts), L-BFGS-B (gradients only)
-        # ours (default HVP mode and the element mode), the trust-krylov peer with both HVP
-        # modes (its best counts), L-BFGS-B (gradients only); then ours and trust-krylov with
-        # coarse-to-fine continuation from n/2 (relax_coarse_to_fine), where n is even
-        runs = [("newton-cg", "reverse", False), ("newton-cg", "element", False), ("trust-krylov", "reverse", False),
-                ("trust-krylov", "element", False), ("l-bfgs-b", "reverse", False)]
+        # ours with each HVP mode ("auto" is the default), the trust-krylov peer with both
+        # product modes (its best run counts), L-BFGS-B (gradients only); then ours and
+        # trust-krylov with coarse-to-fine continuation from n/2 (relax_coarse_to_fine), where n is even
+        runs = [("newton-cg", "auto", False), ("newton-cg", "reverse", False), ("newton-cg", "element", False),
+                ("trust-krylov", "reverse", False), ("trust-krylov", "element", False), ("l-bfgs-b", "reverse", False)]
         if vm.mono.n % 2 == 0 and "max_outer" not in opts:
-            runs += [("newton-cg", "reverse", True), ("trust-krylov", "reverse", True), ("trust-krylov", "element", True)]
-        res = [dict(case=name, triangles=vm.mono.n_tri, **_solve(vm, p, dofs, meth, opts, mode, c2f, constraint))
+            runs += [("newton-cg", "auto", True), ("trust-krylov", "reverse", True), ("trust-krylov", "element", True)]
+        res = [dict(case=name, triangles=vm.mono.n_tri, **_solve(vm, p, dofs, meth, opts, mode, c2f, constraint, reps))
                for meth, mode, c2f in runs]
         # only peers that reached the same tolerance count (L-BFGS-B stops at the first +inf);
         # each of our variants is compared with the best peer run of the same kind (direct or c2f)
@@ -129,25 +137,47 @@ def solver_table(cases, dtype):
     return rows
 
 
-def sphere_table(ns, dtype):
+def _sphere_error(r):
+    A = float(r.breakdown["surface_tension"])  # uniform tension 1: energy = area
+    V = float(r.volumes[0])
+    return A / (36 * math.pi * V * V) ** (1 / 3) - 1.0
+
+
+def sphere_table(ns, dtype, c2f_ns=(), c2f_tols=(1e-8,)):
+    """Free cell -> sphere: relative area error against the sphere of the same volume.
+
+    ``ns``: a direct :func:`relax` at refinement n (tolerance 1e-8). ``c2f_ns``: continuation
+    from n = 2 through every doubling (Surface Evolver's protocol is the same: refine and
+    iterate), each coarse level to 1e-4, the finest to each tolerance of ``c2f_tols``.
+    """
     rows = []
     for n in ns:
         m = single_cell(n=n)
         vm = VertexModel(m, dtype=dtype)
         p = vm.params(vm.uniform_gamma(1.0), kappa=KAPPA)
         r = relax(vm, p, vm.free_dofs())
-        A = float(r.breakdown["surface_tension"])  # uniform tension 1: energy = area
-        V = float(r.volumes[0])
-        rows.append({"n": n, "facets": m.n_tri, "success": bool(r.success), "wall_s": r.wall_time,
-                     "area_rel_error": A / (36 * math.pi * V * V) ** (1 / 3) - 1.0, "newton": int(r.nit)})
+        rows.append({"n": n, "facets": m.n_tri, "method": "direct", "gtol": 1e-8, "success": bool(r.success),
+                     "wall_s": r.wall_time, "area_rel_error": _sphere_error(r), "newton": int(r.nit),
+                     "outer_fine": int(r.n_outer)})
+    for n in c2f_ns:
+        levels = int(round(math.log2(n // 2)))
+        for tol in c2f_tols:
+            m = single_cell(n=n)
+            vm = VertexModel(m, dtype=dtype)
+            p = vm.params(vm.uniform_gamma(1.0), kappa=KAPPA)
+            r = relax_coarse_to_fine(vm, p, "free", RelaxOptions(gtol=tol, xtol=tol), levels=levels)
+            rows.append({"n": n, "facets": m.n_tri, "method": f"c2f from n=2 ({levels} levels)", "gtol": tol,
+                         "success": bool(r.success), "wall_s": r.wall_time, "area_rel_error": _sphere_error(r),
+                         "newton": int(r.nit), "outer_fine": int(r.n_outer)})
     return rows
 
 
 _CRYPT_CASE = r"""
-import json, resource, sys, time, warnings
+import json, sys, time, warnings
 warnings.filterwarnings("ignore")
 import torch
 torch.set_num_threads(1)
+from cryptinfer.benchmark import peak_rss_mb
 from cryptinfer.scene import default_scene
 from cryptinfer.scene.run import simulate
 from cryptinfer.energy import Energy
@@ -173,7 +203,7 @@ ts = timeit(lambda: o.set_point(z), 3)
 print(json.dumps({"case": f"default crypt n={n}", "cells": sim["mono"].n_cells, "triangles": sim["mono"].n_tri,
                   "success": bool(r.success), "wall_s": wall, "outer": int(r.n_outer), "newton": int(r.nit),
                   "hvps": int(r.nhvp), "t_grad_ms": 1e3 * tg, "t_hvp_ms": 1e3 * th, "t_setup_ms": 1e3 * ts,
-                  "hvp_over_grad": th / tg, "peak_rss_MB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+                  "hvp_over_grad": th / tg, "peak_rss_MB": peak_rss_mb()}))
 """
 
 
@@ -188,18 +218,7 @@ def crypt_table(ns):
     return rows
 
 
-def md(rows, cols):
-    out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for r in rows:
-        cells = []
-        for c in cols:
-            v = r.get(c)
-            cells.append(f"{v:.3g}" if isinstance(v, float) else str(v))
-        out.append("| " + " | ".join(cells) + " |")
-    return "\n".join(out)
-
-
-def main(smoke: bool = False, out: str | None = None, threads: int = 1, dtype=torch.float64) -> dict:
+def main(smoke: bool = False, out: str | None = None, threads: int = 1, dtype=torch.float64, reps: int = 2) -> dict:
     torch.set_num_threads(threads)
 
     def sphere_case(n):
@@ -219,26 +238,28 @@ def main(smoke: bool = False, out: str | None = None, threads: int = 1, dtype=to
     if smoke:
         hv = hvp_table(1, 1, dtype, 3)
         cases = [("sphere n=2", sphere_case(2), "free", {"max_outer": 3})]
-        sph = sphere_table([2], dtype)
+        sph = sphere_table([2], dtype, c2f_ns=[4], c2f_tols=(1e-6,))
         crypt = []
+        reps = 1
     else:
         hv = hvp_table(2, 2, dtype, 20) + hvp_table(2, 4, dtype, 10)
         cases = [("sphere n=4", sphere_case(4), "free", {}), ("sphere n=8", sphere_case(8), "free", {}),
                  ("monolayer 37 cells n=2", mono_case(3, 2), "rigid", {}),
                  ("monolayer 37 cells n=4", mono_case(3, 4), "rigid", {})]
-        sph = sphere_table([4, 8, 16], dtype)
+        sph = sphere_table([4, 8, 16], dtype, c2f_ns=[8, 16, 32, 64], c2f_tols=(1e-8, 1e-6))
         crypt = crypt_table([1, 2])
-    sol = solver_table(cases, dtype)
-    result = {"machine": machine(dtype), "hvp": hv, "solvers": sol, "sphere": sph, "crypt": crypt,
+    sol = solver_table(cases, dtype, reps)
+    result = {"machine": dict(machine(dtype), solver_reps=reps, solver_statistic="min wall over reps"), "hvp": hv, "solvers": sol, "sphere": sph, "crypt": crypt,
               "surface_evolver_reference": [{"facets": 24576, "area_rel_error": 5.8e-5, "wall_s": 1.2},
                                             {"facets": 98304, "area_rel_error": 1.4e-5, "wall_s": 7.7}]}
-    print("## HVP cost\n" + md(hv, ["mode", "triangles", "free_dofs", "t_grad_ms", "t_setup_ms", "t_hvp_ms", "hvp_over_grad"]))
-    print("\n## Solvers\n" + md(sol, ["case", "triangles", "method", "hvp_mode", "success", "wall_s", "outer", "newton_or_iters", "hvps",
-                                      "cg_per_newton", "speedup_vs_best_peer"]))
-    print("\n## Sphere accuracy vs time\n" + md(sph, ["n", "facets", "success", "wall_s", "area_rel_error", "newton"]))
+    print("## HVP cost\n" + markdown_table(hv, ["mode", "triangles", "free_dofs", "t_grad_ms", "t_setup_ms", "t_hvp_ms", "hvp_over_grad"]))
+    print("\n## Solvers\n" + markdown_table(sol, ["case", "triangles", "method", "hvp_mode", "success", "wall_s", "outer", "newton_or_iters", "hvps",
+                                      "precond_builds", "cg_per_newton", "speedup_vs_best_peer"]))
+    print("\n## Sphere accuracy vs time\n" + markdown_table(sph, ["n", "facets", "method", "gtol", "success", "wall_s", "area_rel_error",
+                                                       "newton", "outer_fine"]))
     print("\nSurface Evolver (unit cube -> sphere): 5.8e-5 at 24576 facets in 1.2 s; 1.4e-5 at 98304 facets in 7.7 s")
     if crypt:
-        print("\n## Default crypt (rigid substrate)\n" + md(crypt, ["case", "cells", "triangles", "success", "wall_s", "outer",
+        print("\n## Default crypt (rigid substrate)\n" + markdown_table(crypt, ["case", "cells", "triangles", "success", "wall_s", "outer",
                                                                    "newton", "hvps", "t_grad_ms", "t_hvp_ms", "t_setup_ms",
                                                                    "hvp_over_grad", "peak_rss_MB"]))
     if out is None:
@@ -255,5 +276,6 @@ if __name__ == "__main__":
     ap.add_argument("--out")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--dtype", choices=["float64", "float32"], default="float64")
+    ap.add_argument("--reps", type=int, default=2, help="runs per solver configuration (fastest counts)")
     a = ap.parse_args()
-    main(a.smoke, a.out, a.threads, {"float64": torch.float64, "float32": torch.float32}[a.dtype])
+    main(a.smoke, a.out, a.threads, {"float64": torch.float64, "float32": torch.float32}[a.dtype], a.reps)

@@ -19,6 +19,8 @@ def test_bench_relax_smoke(tmp_path):
     assert all(r["t_hvp_ms"] > 0 for r in res["hvp"])
     assert {r["method"] for r in res["solvers"]} == {"newton-cg", "trust-krylov", "l-bfgs-b"}
     assert res["machine"]["dtype"] == "torch.float64"
+    assert {r["method"].split()[0] for r in res["sphere"]} == {"direct", "c2f"}
+    assert all(r["success"] and 0 < r["area_rel_error"] < 0.1 for r in res["sphere"])
 
 
 def test_bench_gel_smoke(tmp_path):
@@ -36,3 +38,17 @@ def test_crypt_soft_vs_stiff_smoke(tmp_path):
     assert rows["soft"]["success"] and rows["stiff"]["success"]
     assert rows["soft"]["indentation_um"] > rows["stiff"]["indentation_um"] > 0
     assert (tmp_path / "svs" / "table.md").exists() and (tmp_path / "svs" / "soft" / "gel.vtu").exists()
+
+
+def test_benchmark_helpers():
+    import subprocess
+    import sys
+    from cryptinfer.benchmark import markdown_table
+    t = markdown_table([{"a": 1.23456, "b": "x"}, {"a": 2}], ["a", "b"])
+    assert t.splitlines() == ["| a | b |", "|---|---|", "| 1.23 | x |", "| 2 | None |"]
+    # a fresh process: its peak grows by what it touches, and it does not inherit ours
+    code = ("import numpy as np; from cryptinfer.benchmark import peak_rss_mb; a = peak_rss_mb(); "
+            "b = np.ones(200 * 2**20 // 8); print(a, peak_rss_mb())")
+    a, b = map(float, subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                     check=True).stdout.split())
+    assert 0 < a < 400 and 190 < b - a < 260

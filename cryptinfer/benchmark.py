@@ -1,0 +1,37 @@
+"""Small helpers shared by the benchmark scripts in ``experiments/``: a markdown table and the
+peak resident memory of the current process."""
+from __future__ import annotations
+
+import resource
+
+__all__ = ["markdown_table", "peak_rss_mb"]
+
+
+def markdown_table(rows, cols) -> str:
+    """Markdown table of ``rows`` (dicts) with columns ``cols``; floats to 3 significant
+    digits, missing keys as ``None``."""
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        cells = [f"{v:.3g}" if isinstance(v, float) else str(v) for v in (r.get(c) for c in cols)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process in MB.
+
+    On Linux ``VmHWM`` of ``/proc/self/status``: ``getrusage``'s ``ru_maxrss`` survives
+    ``exec``, so a benchmark child started from a large parent would report the parent's
+    peak (measured: 1.3 GB for a 0.7 GB run). Elsewhere ``ru_maxrss`` (kB on Linux/BSD,
+    bytes on macOS).
+    """
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import sys
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return r / 2**20 if sys.platform == "darwin" else r / 1024.0
