@@ -55,6 +55,21 @@ def test_traction_profile_converges_under_refinement():
     assert d2 < 0.5 * d1, (d1, d2)
 
 
+def test_continuation_reaches_the_direct_equilibrium():
+    """``[solver] continuation = 1`` (relax at n = 1, prolong, finish at n = 2) ends at the same
+    equilibrium as a direct relax at n = 2, to well under the profile's refinement change."""
+    base = default_scene().updated({"tissue.rings": 4, "tissue.refinement": 2, "output.profile_bins": 8})
+    direct = simulate(base)
+    c2f = simulate(base.updated({"solver.continuation": 1}))
+    assert direct["result"].success and c2f["result"].success, c2f["result"].message
+    assert [lv["n"] for lv in c2f["result"].levels] == [1, 2]
+    a, b = np.asarray(direct["profile"]["mean"]), np.asarray(c2f["profile"]["mean"])
+    peak = np.nanmax(np.abs(a))
+    assert np.nanmax(np.abs(a - b)) < 2e-3 * peak, (a, b)
+    ea, eb = sum(direct["result"].breakdown.values()), sum(c2f["result"].breakdown.values())
+    assert abs(ea - eb) < 1e-5 * abs(ea)
+
+
 def test_only_the_effects_asked_for_are_built(crypt):
     assert list(crypt["result"].breakdown) == ["surface_tension", "volume"]
     assert "substrate" not in crypt and crypt["model"].energy.names == ("surface_tension", "volume")

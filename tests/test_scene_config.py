@@ -85,6 +85,9 @@ def test_updated_overrides_validate():
     ("[tension]\nprofile_file = \"x.csv\"\n", "profile_file"),          # ... and only then
     ("tissue = 3\n", "tissue"),                                          # section not a table
     ("[tissue\n", "invalid TOML"),                                       # syntax error
+    ("[tissue]\nrefinement = 3\n[solver]\ncontinuation = 1\n", "continuation"),  # 3 not divisible by 2
+    ("[effects]\nline_tension = true\n[solver]\ncontinuation = 1\n", "line_tension"),
+    ("[solver]\ncontinuation = -1\n", "continuation"),
 ])
 def test_scene_errors_name_file_and_key(tmp_path, text, key):
     p = _write(tmp_path, text, name="my_scene.toml")

@@ -219,6 +219,10 @@ class SolverConfig:
     max_outer : int >= 1, maximum proximal (outer) steps.
     dtype : ``"float64"`` (default) or ``"float32"``.
     threads : int >= 1, torch intra-op threads (1 is usually fastest on 2-core machines).
+    continuation : int >= 0, coarse-to-fine levels: relax first at refinement
+        ``n / 2**continuation`` (to 1e-4), prolong exactly, and so on up to ``n`` (to
+        ``gtol``; :func:`~cryptinfer.solver.relax_coarse_to_fine`). 0 = a direct relax.
+        ``[tissue] refinement`` must be divisible by ``2**continuation``; not with line tension.
     """
 
     gtol: float = _num(1e-8, _pos)
@@ -226,6 +230,7 @@ class SolverConfig:
     max_outer: int = _int(200, 1)
     dtype: str = _choice("float64", ("float64", "float32"))
     threads: int = _int(1, 1)
+    continuation: int = _int(0, 0)
 
 
 @dataclass(frozen=True)
@@ -416,6 +421,13 @@ def parse_scene(data: Mapping[str, Any], source: str = "<string>", base_dir: str
             raise SceneError(f"{src}: [tension] profile_file {pf!r} does not exist (resolved to {str(p)!r})")
         ten["profile_file"] = str(p)
     tissue = TissueConfig(**parts["tissue"])
+    levels = parts["solver"].get("continuation", 0)
+    if levels and tissue.refinement % 2**levels:
+        raise SceneError(f"{src}: [solver] continuation = {levels} needs [tissue] refinement divisible by "
+                         f"2**{levels} = {2**levels}, got refinement = {tissue.refinement}")
+    if levels and parts["effects"].get("line_tension", False):
+        raise SceneError(f"{src}: [solver] continuation = {levels} cannot carry [effects] line_tension across "
+                         f"refinements; set continuation = 0 or line_tension = false")
     out = parts["output"]
     if out.get("traction_filter_width_um") is None:
         out["traction_filter_width_um"] = tissue.cell_width_um

@@ -40,7 +40,7 @@ from ..archive import write_archive
 from ..io import write_gel_vtu, write_vtu
 from ..mesh import hex_monolayer, voronoi_monolayer
 from ..model import VertexModel
-from ..solver import RelaxOptions, relax
+from ..solver import RelaxOptions, relax, relax_coarse_to_fine
 from ..gel import TissueOnGel
 from ..gel.interface import gel_force_balance, interface_tractions
 from ..traction import force_balance, normal_traction, radial_profile
@@ -107,14 +107,13 @@ def simulate(scene: Scene, device=None, callback=None, profile=None, rigid_start
     model = VertexModel(mono, line_tension=eff.line_tension, volume=eff.volume, device=device, dtype=dtype)
     kappa = eff.kappa * gmax / w**4
     params = model.params(gamma, kappa=kappa, line_tension=eff.line_tension_value * gmax * w if eff.line_tension else None)
-    dofs = model.rigid_substrate_dofs(fix_boundary=True)
     opts = RelaxOptions(gtol=scene.solver.gtol, xtol=scene.solver.xtol, max_outer=scene.solver.max_outer,
                         gamma_ref=gmax, width=w)
     sub = scene.substrate
     base = {"scene": scene, "mono": mono, "model": model, "gamma": gamma, "neumann": margin, "kappa_phys": kappa}
     if sub.kind == "neo-hookean":
         return _simulate_gel(base, params, opts, callback, rigid_start)
-    res = relax(model, params, dofs, options=opts, callback=callback)
+    res = _relax_rigid(model, params, opts, scene.solver.continuation, callback)
     xx = res.x.detach().clone().requires_grad_(True)
     (grad,) = torch.autograd.grad(model.energy(xx, res.params), xx)
     fw = scene.output.traction_filter_width_um or w
@@ -124,6 +123,14 @@ def simulate(scene: Scene, device=None, callback=None, profile=None, rigid_start
                           bins=scene.output.profile_bins, r_max=r_max, sectors=scene.output.sectors)
     bal = force_balance(grad, mono, mono.boundary)
     return dict(base, result=res, grad=grad, traction=tr, profile=prof, balance=bal)
+
+
+def _relax_rigid(model, params, opts: RelaxOptions, levels: int, callback):
+    """The tissue on the rigid substrate (basal z = 0, sliding; outer rim fixed): a direct
+    relax, or continuation over ``levels`` coarser refinements."""
+    if levels:
+        return relax_coarse_to_fine(model, params, "rigid", opts, levels=levels, callback=callback)
+    return relax(model, params, model.rigid_substrate_dofs(fix_boundary=True), options=opts, callback=callback)
 
 
 def _simulate_gel(base: dict, params: dict, opts: RelaxOptions, callback, rigid=None) -> dict:
@@ -141,7 +148,7 @@ def _simulate_gel(base: dict, params: dict, opts: RelaxOptions, callback, rigid=
         log.info("start: the given rigid-substrate equilibrium")
     else:
         log.info("start: relaxing on the rigid substrate")
-        rigid = relax(model, params, model.rigid_substrate_dofs(fix_boundary=True), options=opts, callback=callback)
+        rigid = _relax_rigid(model, params, opts, scene.solver.continuation, callback)
     if rigid is not None:
         if rigid.success:
             x_start, params = rigid.x, rigid.params  # (with converged volume multipliers, if any)
@@ -210,7 +217,8 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
             "face_sign": mono.face_sign, "basal": mono.basal, "apical": mono.apical, "boundary": mono.boundary}
     solver = {k: v for k, v in res.items() if k in ("success", "message", "n_outer", "nit", "nhvp", "ncg", "nfev",
                                                     "ngev", "grad_max", "grad_max_full", "step_max", "gtol_abs",
-                                                    "xtol_abs", "wall_time", "options", "history", "quality")}
+                                                    "xtol_abs", "wall_time", "options", "history", "quality",
+                                                    "nprecond", "levels")}
     solver["force_balance"] = {k: np.asarray(v.detach().cpu() if hasattr(v, "detach") else v).tolist() for k, v in bal.items()}
     traction = {"nodes": tr["nodes"], "points": tr["points"], "force_z": tr["force_z"], "area": tr["area"],
                 "weight": tr["weight"], "traction": tr["traction"], "traction_filtered": tr["traction_filtered"]}

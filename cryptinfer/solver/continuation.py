@@ -14,6 +14,7 @@ one, so the result is an equilibrium to the same tolerance as a direct :func:`re
 """
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import replace
 
@@ -24,6 +25,8 @@ from ..mesh import build_monolayer, prolongation
 from .relax import RelaxOptions, relax
 
 __all__ = ["relax_coarse_to_fine"]
+
+log = logging.getLogger(__name__)
 
 
 def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options: RelaxOptions = RelaxOptions(),
@@ -72,6 +75,8 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
             pl["vol_multiplier"] = mult.clone()
         opts = replace(options, reg_eta=fine_reg_eta) if (fine and i > 0) else (
             options if fine else replace(options, gtol=coarse_tol, xtol=coarse_tol))
+        log.info("continuation level %d/%d: refinement n = %d (%d triangles), tolerance %.1e",
+                 i + 1, len(chain), m.n, m.n_tri, opts.gtol)
         res = relax(vm, pl, dofs_of(vm), x0=x, options=opts, callback=callback)
         summary.append({"n": m.n, "success": bool(res.success), "outer": int(res.n_outer), "newton": int(res.nit),
                         "hvp": int(res.nhvp), "wall_time": float(res.wall_time), "message": res.message})
