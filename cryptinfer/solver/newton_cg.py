@@ -108,8 +108,8 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
     ``precond_builder(z, obj) -> M`` (called after ``obj.set_point(z, blocks=True)``) returns a
     callable approximating the inverse Hessian (None: identity). ``precond``: a warm start
     ``(M, cg_ref)`` from an earlier solve of a nearby problem (its ``precond`` field): used
-    until a CG solve needs more than ``precond_refresh * cg_ref`` iterations (or meets
-    negative curvature), then rebuilt as usual. ``callback(info: dict)`` is called after
+    until a CG solve needs more than ``precond_refresh * cg_ref`` iterations, then rebuilt
+    as usual. ``callback(info: dict)`` is called after
     every accepted step.
     Returns an ``OptimizeResult`` with ``x`` (n_free,), ``fun``, ``jac``, ``success``,
     ``status`` (0 ok, 1 iteration limit, 2 line search failed, 3 non-finite, 4 stalled), ``message``,
