@@ -70,6 +70,25 @@ def test_continuation_reaches_the_direct_equilibrium():
     assert abs(ea - eb) < 1e-5 * abs(ea)
 
 
+def test_continuation_reports_a_collapse_at_a_coarse_level(tmp_path):
+    """A pattern without equilibrium collapses already at the coarse level: the run ends with
+    the collapse named (not a crash), the positions prolonged to the scene's mesh, and the
+    main job writes its outputs and exits 1 (not converged), as without continuation."""
+    bad = {"tissue.rings": 3, "tissue.refinement": 2, "tension.lateral": 0.02, "tension.apical_width": 1.0,
+           "solver.max_outer": 40}
+    for levels in (0, 1):
+        sim = simulate(default_scene().updated(dict(bad, **{"solver.continuation": levels})))
+        r = sim["result"]
+        assert not r.success and "collapsed" in r.message and "cells [0" in r.message, r.message
+        assert tuple(r.x.shape) == (sim["mono"].n_nodes, 3)
+    assert "coarse level n=1 failed" in r.message and tuple(r.x_coarse.shape)[0] < sim["mono"].n_nodes
+    scene = tmp_path / "bad.toml"
+    scene.write_text("[tissue]\nrings = 3\nrefinement = 2\n[tension]\nlateral = 0.02\napical_width = 1.0\n"
+                     "[solver]\nmax_outer = 40\ncontinuation = 1\n[output]\nvtu = false\npng = false\n")
+    assert cli_main(["run", str(scene), "--out", str(tmp_path / "out")]) == 1
+    assert (tmp_path / "out" / "crypt.h5").exists()
+
+
 def test_only_the_effects_asked_for_are_built(crypt):
     assert list(crypt["result"].breakdown) == ["surface_tension", "volume"]
     assert "substrate" not in crypt and crypt["model"].energy.names == ("surface_tension", "volume")

@@ -149,3 +149,52 @@ def test_warm_preconditioner_reaches_the_same_equilibrium_with_fewer_builds():
         assert torch.allclose(r.x, base.x, rtol=0, atol=1e-6), key
         assert abs(sum(r.breakdown.values()) - sum(base.breakdown.values())) <= 1e-10 * abs(sum(base.breakdown.values()))
     assert res[1e-2, "auto"].nprecond < res[0.0, "auto"].nprecond
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_auto_hvp_on_the_tissue_on_gel_in_slaved_coordinates(dtype):
+    """The joint tissue + gel energy (surface tension, volume, regulariser, nodal neo-Hookean)
+    on the reduced coordinates the relaxation uses: element products equal double backward;
+    a second set_point without release drops the blocks."""
+    from cryptinfer.gel import TissueOnGel
+    m = hex_monolayer(1, n=2)
+    vm = VertexModel(m, dtype=dtype)
+    tg = TissueOnGel(vm, thickness=10.0, layers=2)
+    g = torch.Generator().manual_seed(7)
+    p = tg.params(vm.params(0.5 + torch.rand(m.n_faces, 2, generator=g, dtype=dtype), kappa=10.0), 1.0, 0.45)
+    x0 = tg.x0()
+    x = x0 + 0.02 * torch.randn(x0.shape, generator=g, dtype=dtype)
+    p = dict(p, X_ref=x0, reg_mu=torch.tensor(0.05, dtype=dtype), reg_lam=torch.tensor(0.05, dtype=dtype))
+    energy = Energy(list(tg.energy.terms) + [tg.regulariser])
+    dk = tg.reduced_dofs(x, tg.dofs())
+    z = torch.zeros(dk.n_free, dtype=dtype)
+    v = torch.randn(dk.n_free, generator=g, dtype=dtype)
+    ref = Objective(energy, p, dk, x, hvp_mode="reverse")
+    ref.set_point(z)
+    hv = ref.hvp(v)
+    auto = Objective(energy, p, dk, x, hvp_mode="auto")
+    auto.set_point(z, blocks=True)
+    assert auto.blocks is not None
+    tol = 1e-10 if dtype == torch.float64 else 1e-4
+    assert float((auto.hvp(v) - hv).abs().max()) <= tol * float(hv.abs().max())
+    auto.set_point(z)  # no release in between
+    assert auto.blocks is None
+    assert float((auto.hvp(v) - hv).abs().max()) <= tol * float(hv.abs().max())
+
+
+def test_element_blocks_of_an_energy_independent_of_x_are_zero():
+    from cryptinfer.energy.base import Elements
+
+    class _Const(EnergyTerm):
+        name = "const"
+        hessian_from_elements = True
+
+        def energy(self, x, params):
+            return params["c"].sum()
+
+        def elements(self, x, params):
+            return [Elements(torch.tensor([[0, 1]]), lambda xe, c: c + 0.0 * xe.sum((-1, -2)).detach(), (params["c"],))]
+
+    x = torch.randn(3, 3, dtype=D)
+    (dof, H), = element_blocks(Energy([_Const()]), x, {"c": torch.ones(1, dtype=D)})
+    assert H.shape == (1, 6, 6) and float(H.abs().max()) == 0.0 and dof.tolist() == [[0, 1, 2, 3, 4, 5]]

@@ -55,7 +55,9 @@ class EnergyTerm(ABC):
     name: str = "term"
     #: True when :meth:`elements` and :meth:`low_rank` together give this term's whole
     #: Hessian (so an element-by-element HVP is exact); subclasses that describe
-    #: themselves completely set it (a term with a zero Hessian, too).
+    #: themselves completely set it (a term with a zero Hessian, too). A subclass that
+    #: overrides ``energy`` inherits the flag: it must reset it unless it also overrides
+    #: ``elements``/``low_rank`` consistently.
     hessian_from_elements: bool = False
 
     @abstractmethod

@@ -47,7 +47,10 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
     refinement, success, outer and Newton steps, HVPs, wall time), the counts ``nit``,
     ``nhvp``, ``ncg`` summed over all levels, and ``wall_time`` of the whole continuation.
     If a coarse level fails (e.g. a collapse), that level's result is returned with
-    ``success=False`` and a message naming the level (its ``x`` has the coarse shape).
+    ``success=False`` and a message naming the level; its ``x`` is prolonged to the fine
+    mesh (so it has the fine model's shape, like every other result), and the coarse
+    positions are kept as ``x_coarse``. Collapse reports name cells and faces, which are the
+    same at every refinement.
     """
     from ..model import VertexModel
 
@@ -95,4 +98,10 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
     if len(summary) < len(chain):
         res["success"] = False
         res["message"] = f"coarse level n={summary[-1]['n']} failed: {summary[-1]['message']}"
+        xc = res.x.detach()
+        res["x_coarse"] = xc
+        xf = xc.cpu().numpy().astype(np.float64)
+        for a, b in zip(chain[len(summary) - 1:], chain[len(summary):]):
+            xf = prolongation(a, b) @ xf
+        res["x"] = torch.as_tensor(xf, dtype=model.dtype, device=model.device)
     return res

@@ -3,7 +3,8 @@
 Algorithm (Nocedal & Wright, *Numerical Optimization*, 2nd ed., Alg. 7.1 with a
 preconditioner):
 
-1. At ``z_k`` build the preconditioner ``M`` (see :mod:`.precond`) and prepare HVPs.
+1. At ``z_k`` prepare HVPs; build the preconditioner ``M`` (see :mod:`.precond`) at the first
+   step (unless a warm one is given) and again only after a CG solve that slowed down.
 2. Preconditioned CG on ``H p = -g`` to the relative residual
    ``eta_k = min(cg_rtol, ||g_k|| / ||g_0||)`` (superlinear forcing), at most
    ``max_cg`` products. If a direction of non-positive curvature ``d^T H d <= 0`` appears,
@@ -44,8 +45,8 @@ class NewtonOptions:
     max_iter : Newton steps.  max_cg : HVPs per Newton step.
     precond : "lu" | "jacobi" | "none".  hvp_mode : "auto" (default) | "reverse" |
     "element" | "forward" (see :class:`~cryptinfer.solver.objective.Objective`; all exact
-    autograd HVPs). An element HVP is the cheapest product (0.1-0.3 of a gradient against
-    about one for double backward), but it needs the element Hessian blocks (10-20
+    autograd HVPs). An element HVP is the cheapest product (0.1-0.2 of a gradient against
+    0.4-0.9 for double backward), but it needs the element Hessian blocks (6-11
     gradients) at its Newton step; "auto" uses element products at the Newton steps whose
     preconditioner is rebuilt (the blocks are computed then anyway) and double backward at
     the others (measured in ``experiments/bench_relax.py``). "forward" does not support the

@@ -76,6 +76,10 @@ def element_blocks(energy, x: torch.Tensor, params):
             e = fn(xe, *args)
             if e.shape != (E,):
                 raise ValueError(f"element energy returned shape {tuple(e.shape)}, expected ({E},)")
+            if not e.requires_grad:  # independent of x: zero Hessian
+                out.append(((3 * idx[:, :, None] + torch.arange(3, device=x.device)).reshape(E, 3 * k),
+                            x.new_zeros((E, 3 * k, 3 * k))))
+                continue
             g, = torch.autograd.grad(e.sum(), xe, create_graph=True)
             g = g.reshape(E, 3 * k)
             rows = []

@@ -212,7 +212,8 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
                     return build_preconditioner(newton_opts.precond, WR, dk.scatter(z, x), p, dk,
                                                 blocks=o.blocks, lowrank=o.lowrank)
                 use = warm[:2] if (warm is not None and attempt == 0 and warm[2] == z0.numel()) else None
-                res = newton_cg(obj, z0, inner_gtol, newton_opts, precond_builder=pb, precond=use)
+                res = newton_cg(obj, z0, inner_gtol, newton_opts, precond=use,
+                                precond_builder=None if newton_opts.precond == "none" else pb)
             else:
                 res = _scipy_inner(options.method, obj, z0, inner_gtol, newton_opts.max_iter)
             for c in counts:
