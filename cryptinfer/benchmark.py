@@ -1,10 +1,12 @@
-"""Small helpers shared by the benchmark scripts in ``experiments/``: a markdown table and the
-peak resident memory of the current process."""
+"""Small helpers shared by the benchmark scripts in ``experiments/``: a markdown table, the
+peak resident memory of the current process, and the JSON record."""
 from __future__ import annotations
 
+import json
 import resource
+from pathlib import Path
 
-__all__ = ["markdown_table", "peak_rss_mb"]
+__all__ = ["markdown_table", "peak_rss_mb", "write_json"]
 
 
 def markdown_table(rows, cols) -> str:
@@ -35,3 +37,11 @@ def peak_rss_mb() -> float:
     import sys
     r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return r / 2**20 if sys.platform == "darwin" else r / 1024.0
+
+
+def write_json(result: dict, path) -> Path:
+    """Write ``result`` as indented JSON to ``path`` (parent folders created); returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=2))
+    return path

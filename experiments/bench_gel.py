@@ -34,7 +34,7 @@ import numpy as np
 import scipy
 import torch
 
-from cryptinfer.benchmark import markdown_table
+from cryptinfer.benchmark import markdown_table, write_json
 from cryptinfer.gel.verify import solve_layer
 
 warnings.filterwarnings("ignore")
@@ -124,9 +124,7 @@ def main(smoke: bool = False, out: str | None = None) -> dict:
                       "rigid_wall_s", "indentation_um", "peak_rss_MB"]))
     if out is None:
         out = Path(__file__).parent / "results" / ("bench_gel_smoke.json" if smoke else "bench_gel.json")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2))
+    write_json(result, out)
     return result
 
 

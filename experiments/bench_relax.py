@@ -43,7 +43,7 @@ import numpy as np
 import scipy
 import torch
 
-from cryptinfer.benchmark import markdown_table
+from cryptinfer.benchmark import markdown_table, write_json
 from cryptinfer.energy import Energy
 from cryptinfer.mesh import hex_monolayer, single_cell
 from cryptinfer.model import VertexModel
@@ -264,9 +264,7 @@ def main(smoke: bool = False, out: str | None = None, threads: int = 1, dtype=to
                                                                    "hvp_over_grad", "peak_rss_MB"]))
     if out is None:
         out = Path(__file__).parent / "results" / ("bench_relax_smoke.json" if smoke else "bench_relax.json")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2))
+    write_json(result, out)
     return result
 
 
