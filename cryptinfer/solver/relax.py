@@ -75,7 +75,7 @@ class RelaxOptions:
     xtol: float = 1e-8
     max_outer: int = 200
     reg_eta: float = 0.05
-    reg_eta_min: float = 3e-4
+    reg_eta_min: float = 1e-5
     reg_shrink: float = 0.25
     reg_lam_ratio: float = 1.0
     max_retries: int = 6
