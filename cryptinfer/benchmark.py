@@ -39,8 +39,15 @@ def peak_rss_mb() -> float:
     return r / 2**20 if sys.platform == "darwin" else r / 1024.0
 
 
-def write_json(result: dict, path) -> Path:
-    """Write ``result`` as indented JSON to ``path`` (parent folders created); returns the path."""
+def write_json(result: dict, path, script: str | None = None, name: str | None = None,
+               smoke: bool = False) -> Path:
+    """Write ``result`` as indented JSON to ``path`` (parent folders created); returns the path.
+
+    ``path`` None: ``results/<name>.json`` (``<name>_smoke.json`` for a smoke run) next to
+    the benchmark ``script`` (its ``__file__``).
+    """
+    if path is None:
+        path = Path(script).parent / "results" / f"{name}{'_smoke' if smoke else ''}.json"
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(result, indent=2))

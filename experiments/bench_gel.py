@@ -28,7 +28,6 @@ import platform
 import subprocess
 import sys
 import warnings
-from pathlib import Path
 
 import numpy as np
 import scipy
@@ -122,9 +121,7 @@ def main(smoke: bool = False, out: str | None = None) -> dict:
     print("\n## Soft-gel crypt scene (E = 1 kPa), fresh process per row\n")
     print(markdown_table(scenes, ["rings", "n", "layers", "gel_tets", "gel_nodes", "success", "outer", "newton", "hvp", "wall_s",
                       "rigid_wall_s", "indentation_um", "peak_rss_MB"]))
-    if out is None:
-        out = Path(__file__).parent / "results" / ("bench_gel_smoke.json" if smoke else "bench_gel.json")
-    write_json(result, out)
+    write_json(result, out, __file__, "bench_gel", smoke)
     return result
 
 

@@ -37,7 +37,6 @@ import os
 import platform
 import time
 import warnings
-from pathlib import Path
 
 import numpy as np
 import scipy
@@ -262,9 +261,7 @@ def main(smoke: bool = False, out: str | None = None, threads: int = 1, dtype=to
         print("\n## Default crypt (rigid substrate)\n" + markdown_table(crypt, ["case", "cells", "triangles", "success", "wall_s", "outer",
                                                                    "newton", "hvps", "t_grad_ms", "t_hvp_ms", "t_setup_ms",
                                                                    "hvp_over_grad", "peak_rss_MB"]))
-    if out is None:
-        out = Path(__file__).parent / "results" / ("bench_relax_smoke.json" if smoke else "bench_relax.json")
-    write_json(result, out)
+    write_json(result, out, __file__, "bench_relax", smoke)
     return result
 
 
