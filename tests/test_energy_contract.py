@@ -121,6 +121,49 @@ def test_regulariser_vanishes_at_reference():
     assert float(reg.energy(x + 0.01 * torch.randn_like(x), p)) > 0
 
 
+def test_shared_geometry_sum_equals_the_terms_alone():
+    """``Energy`` shares one TriangleGeometry between its terms: the same total, gradient
+    and Hessian-vector product as the terms evaluated on their own."""
+    from cryptinfer.energy import Energy
+    mono = hex_monolayer(1, n=2)
+    topo, x, params = _setup(mono)
+    terms = [T(topo) for T in TERMS]
+    E = Energy(terms)
+    v = torch.randn_like(x)
+
+    def derivs(f):
+        xr = x.clone().requires_grad_(True)
+        e = f(xr)
+        (g,) = torch.autograd.grad(e, xr, create_graph=True)
+        (hv,) = torch.autograd.grad((g * v).sum(), xr)
+        return e.detach(), g.detach(), hv
+
+    e1, g1, h1 = derivs(lambda y: E(y, params))
+    e2, g2, h2 = derivs(lambda y: sum(t.energy(y, params) for t in terms))
+    assert torch.allclose(e1, e2, rtol=1e-13, atol=0)
+    assert torch.allclose(g1, g2, rtol=1e-12, atol=1e-12)
+    assert torch.allclose(h1, h2, rtol=1e-12, atol=1e-11)
+    assert sum(E.breakdown(x, params).values()) == pytest.approx(float(e1), rel=1e-13)
+
+
+def test_regulariser_reference_memo_follows_x_ref():
+    """The reference metric kept between calls is recomputed for a new or modified X_ref,
+    and never kept for an X_ref that requires grad."""
+    mono = single_cell(n=1)
+    topo, x, params = _setup(mono)
+    reg = MembraneRegulariser(topo)
+    X = params["X_ref"].clone()
+    e0 = float(reg.energy(x, dict(params, X_ref=X)))
+    X.add_(0.01)                                     # in place: version changes
+    X[0, 0] += 0.05
+    fresh = float(MembraneRegulariser(topo).energy(x, dict(params, X_ref=X)))
+    assert float(reg.energy(x, dict(params, X_ref=X))) == pytest.approx(fresh, rel=1e-14)
+    assert fresh != pytest.approx(e0, rel=1e-6)
+    Xg = X.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda q: reg.energy(x, dict(params, X_ref=q)), (Xg,), eps=1e-6, atol=1e-6)
+    assert reg._ref is None or reg._ref[0] is not Xg
+
+
 def test_regulariser_is_infinite_on_inverted_triangle():
     mono = single_cell(n=1)
     topo, _, params = _setup(mono)

@@ -22,6 +22,8 @@ from typing import Callable, Mapping, Sequence
 
 import torch
 
+from ..geometry import TriangleGeometry
+
 __all__ = ["Elements", "LowRank", "EnergyTerm", "Energy"]
 
 
@@ -59,6 +61,10 @@ class EnergyTerm(ABC):
     #: overrides ``energy`` inherits the flag: it must reset it unless it also overrides
     #: ``elements``/``low_rank`` consistently.
     hessian_from_elements: bool = False
+    #: True when :meth:`energy` takes a keyword ``geo``: a
+    #: :class:`~cryptinfer.geometry.TriangleGeometry` of ``x`` that :class:`Energy` shares
+    #: between the terms of one evaluation (``None``: the term makes its own).
+    shares_geometry: bool = False
 
     @abstractmethod
     def energy(self, x: torch.Tensor, params: Mapping[str, torch.Tensor]) -> torch.Tensor:
@@ -90,9 +96,11 @@ class Energy:
         self.terms = tuple(terms)
 
     def __call__(self, x: torch.Tensor, params: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        total = self.terms[0].energy(x, params)
-        for t in self.terms[1:]:
-            total = total + t.energy(x, params)
+        geo = TriangleGeometry(x)
+        total = None
+        for t in self.terms:
+            e = t.energy(x, params, geo=geo) if t.shares_geometry else t.energy(x, params)
+            total = e if total is None else total + e
         return total
 
     def without(self, *names: str) -> "Energy":
@@ -106,7 +114,9 @@ class Energy:
     def breakdown(self, x, params) -> dict[str, float]:
         """Energy of every term as Python floats, in term order."""
         with torch.no_grad():
-            return {t.name: float(t.energy(x, params)) for t in self.terms}
+            geo = TriangleGeometry(x)
+            return {t.name: float(t.energy(x, params, geo=geo) if t.shares_geometry else t.energy(x, params))
+                    for t in self.terms}
 
     @property
     def hessian_from_elements(self) -> bool:

@@ -24,7 +24,7 @@ import math
 
 import torch
 
-from ..geometry import cell_volumes, edge_lengths, triangle_areas, triangle_vectors, volume_gradient_coo
+from ..geometry import TriangleGeometry, cell_volumes, edge_lengths, triangle_vectors, volume_gradient_coo
 from .base import Elements, EnergyTerm, LowRank
 from .topology import Topology
 
@@ -47,14 +47,16 @@ class SurfaceTension(EnergyTerm):
     """Surface tension times area over all triangles (DESIGN.md §1.2, eq. (2) of the note)."""
 
     hessian_from_elements = True
+    shares_geometry = True
 
     name = "surface_tension"
 
     def __init__(self, topo: Topology):
         self.topo = topo
 
-    def energy(self, x, params):
-        return (triangle_tensions(params["gamma"], self.topo) * triangle_areas(x, self.topo.tri)).sum()
+    def energy(self, x, params, geo=None):
+        geo = TriangleGeometry(x) if geo is None else geo
+        return (triangle_tensions(params["gamma"], self.topo) * geo.areas(self.topo.tri)).sum()
 
     def elements(self, x, params):
         return [Elements(self.topo.tri, _area_local, (triangle_tensions(params["gamma"], self.topo),))]
@@ -76,23 +78,24 @@ class VolumePenalty(EnergyTerm):
     """
 
     hessian_from_elements = True
+    shares_geometry = True
 
     name = "volume"
 
     def __init__(self, topo: Topology):
         self.topo = topo
 
-    def volumes(self, x):
+    def volumes(self, x, geo=None):
         t = self.topo
-        return cell_volumes(x, t.tri, t.tri_cells, t.tri_sign, t.n_cells)
+        return cell_volumes(x, t.tri, t.tri_cells, t.tri_sign, t.n_cells, geo)
 
     def _pressure_like(self, x, params):
         dV = self.volumes(x) - params["V0"]
         lam = params.get("vol_multiplier")
         return dV, params["kappa"] * dV + (0.0 if lam is None else lam)
 
-    def energy(self, x, params):
-        dV = self.volumes(x) - params["V0"]
+    def energy(self, x, params, geo=None):
+        dV = self.volumes(x, geo) - params["V0"]
         e = 0.5 * (params["kappa"] * dV * dV).sum()
         lam = params.get("vol_multiplier")
         if lam is not None:
@@ -148,6 +151,28 @@ class LineTension(EnergyTerm):
         return [Elements(self.topo.edges, _length_local, (params["line_tension"],))]
 
 
+def membrane_reference(D1, D2):
+    """Reference metric of membrane triangles from reference edge vectors ``D1, D2`` (..., 3).
+
+    Returns ``(H, detG, A_ref, N_ref)``: ``H`` (..., 3) such that ``tr C = H . (g11, g12,
+    g22)`` for the current metric ``g = d^T d`` (``H = (G22, -2 G12, G11) / det G``),
+    ``det G`` (...,) (um^4), the reference area ``A_ref`` (...,) and the reference
+    ``N_ref = D1 x D2`` (..., 3).
+    """
+    G11, G12, G22 = (D1 * D1).sum(-1), (D1 * D2).sum(-1), (D2 * D2).sum(-1)
+    N_ref = torch.linalg.cross(D1, D2, dim=-1)
+    detG = (N_ref * N_ref).sum(-1)          # = G11 G22 - G12^2, without the cancellation
+    H = torch.stack((G22, -2.0 * G12, G11), -1) / detG[..., None]
+    return H, detG, 0.5 * torch.sqrt(detG), N_ref
+
+
+def _membrane_density(d1, d2, c, H, detG, A_ref, mu, lam):
+    # A_ref psi with tr C = H . (g11, g12, g22), J^2 = |d1 x d2|^2 / det G
+    trC = H[..., 0] * (d1 * d1).sum(-1) + H[..., 1] * (d1 * d2).sum(-1) + H[..., 2] * (d2 * d2).sum(-1)
+    lnJ = 0.5 * torch.log((c * c).sum(-1) / detG)
+    return A_ref * (0.5 * mu * (trC - 2.0) - mu * lnJ + 0.5 * lam * lnJ * lnJ)
+
+
 def membrane_psi(d1, d2, D1, D2, mu, lam):
     """Areal strain energy of a 2D compressible neo-Hookean membrane triangle.
 
@@ -156,20 +181,15 @@ def membrane_psi(d1, d2, D1, D2, mu, lam):
     ``psi = mu/2 (tr C - 2) - mu ln J + lam/2 (ln J)^2``. Returns ``(A_ref * psi, A_ref)``;
     ``psi = 0`` and ``d psi = 0`` at ``d = D``.
     """
-    G11, G12, G22 = (D1 * D1).sum(-1), (D1 * D2).sum(-1), (D2 * D2).sum(-1)
-    g11, g12, g22 = (d1 * d1).sum(-1), (d1 * d2).sum(-1), (d2 * d2).sum(-1)
-    detG = G11 * G22 - G12 * G12
-    trC = (G22 * g11 - 2.0 * G12 * g12 + G11 * g22) / detG
-    lnJ = 0.5 * torch.log((g11 * g22 - g12 * g12) / detG)
-    A_ref = 0.5 * torch.sqrt(detG)
-    return A_ref * (0.5 * mu * (trC - 2.0) - mu * lnJ + 0.5 * lam * lnJ * lnJ), A_ref
+    H, detG, A_ref, _ = membrane_reference(D1, D2)
+    c = torch.linalg.cross(d1, d2, dim=-1)
+    return _membrane_density(d1, d2, c, H, detG, A_ref, mu, lam), A_ref
 
 
-def _membrane_local(xe, Xe, mu, lam):
+def _membrane_local(xe, H, detG, A_ref, mu, lam):
     x0, x1, x2 = xe.unbind(-2)
-    X0, X1, X2 = Xe.unbind(-2)
-    e, _ = membrane_psi(x1 - x0, x2 - x0, X1 - X0, X2 - X0, mu, lam)
-    return e
+    d1, d2 = x1 - x0, x2 - x0
+    return _membrane_density(d1, d2, torch.linalg.cross(d1, d2, dim=-1), H, detG, A_ref, mu, lam)
 
 
 class MembraneRegulariser(EnergyTerm):
@@ -184,25 +204,44 @@ class MembraneRegulariser(EnergyTerm):
     """
 
     hessian_from_elements = True
+    shares_geometry = True
 
     name = "regulariser"
 
     def __init__(self, topo: Topology):
         self.topo = topo
+        self._ref = None   # (X_ref, its version, membrane_reference(...)) of the last X_ref
 
-    def energy(self, x, params):
+    def reference(self, X_ref: torch.Tensor):
+        """:func:`membrane_reference` of the triangles at ``X_ref`` (N, 3).
+
+        The reference changes once per outer step of the proximal loop while the energy is
+        evaluated many times, so the last one is kept (matched by object and version; an
+        ``X_ref`` that requires grad is never kept, so gradients w.r.t. it stay exact).
+        """
+        m = self._ref
+        if m is not None and m[0] is X_ref and m[1] == X_ref._version:
+            return m[2]
+        X0, X1, X2 = triangle_vectors(X_ref, self.topo.tri)
+        ref = membrane_reference(X1 - X0, X2 - X0)
+        self._ref = None if X_ref.requires_grad else (X_ref, X_ref._version, ref)
+        return ref
+
+    def energy(self, x, params, geo=None):
+        geo = TriangleGeometry(x) if geo is None else geo
         tri = self.topo.tri
-        x0, x1, x2 = triangle_vectors(x, tri)
-        X0, X1, X2 = triangle_vectors(params["X_ref"], tri)
-        d1, d2, D1, D2 = x1 - x0, x2 - x0, X1 - X0, X2 - X0
-        e, _ = membrane_psi(d1, d2, D1, D2, params["reg_mu"], params["reg_lam"])
-        ok = (torch.linalg.cross(d1, d2, dim=-1) * torch.linalg.cross(D1, D2, dim=-1)).sum(-1) > 0
-        e = torch.where(ok & torch.isfinite(e), e, torch.full_like(e, math.inf))
+        H, detG, A_ref, N_ref = self.reference(params["X_ref"])
+        d1, d2 = geo.edges(tri)
+        c = geo.cross(tri)
+        e = _membrane_density(d1, d2, c, H, detG, A_ref, params["reg_mu"], params["reg_lam"])
+        with torch.no_grad():
+            ok = ((c * N_ref).sum(-1) > 0) & torch.isfinite(e)
+        e = torch.where(ok, e, torch.full_like(e, math.inf))
         return e.sum()
 
     def elements(self, x, params):
         tri = self.topo.tri
-        Xr = params["X_ref"]
+        H, detG, A_ref, _ = self.reference(params["X_ref"])
         mu = torch.as_tensor(params["reg_mu"], dtype=x.dtype, device=x.device).expand(len(tri))
         lam = torch.as_tensor(params["reg_lam"], dtype=x.dtype, device=x.device).expand(len(tri))
-        return [Elements(tri, _membrane_local, (Xr[tri], mu, lam))]
+        return [Elements(tri, _membrane_local, (H, detG, A_ref, mu, lam))]
