@@ -198,3 +198,35 @@ def test_element_blocks_of_an_energy_independent_of_x_are_zero():
     x = torch.randn(3, 3, dtype=D)
     (dof, H), = element_blocks(Energy([_Const()]), x, {"c": torch.ones(1, dtype=D)})
     assert H.shape == (1, 6, 6) and float(H.abs().max()) == 0.0 and dof.tolist() == [[0, 1, 2, 3, 4, 5]]
+
+
+def test_kept_assembly_pattern_and_ordering_give_the_exact_operator():
+    """The preconditioner's kept block-to-CSR map and fill-reducing ordering (computed on the
+    first build, reused on later builds with the same pattern but new values) give exactly
+    the dense ``B^T (sum_e P_e^T H_e P_e) B`` and its inverse."""
+    import scipy.sparse as sp
+    from cryptinfer.solver import precond as P
+    P._ORDERING.items.clear()
+    P._ASSEMBLY.items.clear()
+    mono = hex_monolayer(1, n=2)
+    vm = VertexModel(mono, dtype=D)
+    energy, x, params = _vertex_setup()
+    dk = vm.reduced_dofs(x, vm.rigid_substrate_dofs())
+    Bd = dk.B.toarray()
+    blocks = element_blocks(energy, x, params)
+    rng = np.random.default_rng(0)
+    for trial in range(3):   # trial 0 fills the caches, 1 and 2 hit them with other values
+        pb = [(dof, P.project_psd(H + (0.3 * trial) * torch.eye(H.shape[-1], dtype=D))) for dof, H in blocks]
+        A, _ = P._assemble(pb, dk)
+        full = np.zeros((3 * dk.n_nodes, 3 * dk.n_nodes))
+        for dof, H in pb:
+            for d, h in zip(dof.numpy(), H.numpy()):
+                full[np.ix_(d, d)] += h
+        ref = Bd.T @ full @ Bd
+        assert np.allclose(A.toarray(), ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+        Aj = (A + 1e-3 * abs(A.diagonal()).mean() * sp.identity(A.shape[0])).tocsc()
+        lu, perm = P._factorise(Aj)
+        assert (perm is None) == (trial == 0)
+        r = rng.standard_normal(A.shape[0])
+        y = P._SparseLU(lu, None, None, None, x.device, D, perm)._solve(r)
+        assert np.allclose(Aj @ y, r, rtol=0, atol=1e-9 * np.abs(r).max())

@@ -10,7 +10,11 @@ Woodbury identity -- never assembled dense.
 
 * ``"lu"``: sparse LU (SuperLU, scipy) of ``A + shift I`` with the Woodbury correction.
   Host-side: on a CUDA device each application copies one vector to and from the host.
-  CG iterations stay nearly flat under mesh refinement. A low-rank part that names an
+  CG iterations stay nearly flat under mesh refinement. What depends only on the sparsity
+  pattern is computed once per pattern and kept (:class:`_PatternCache`): the map from
+  block entries to the CSR storage of ``A`` (assembly is then one ``bincount``), and the
+  fill-reducing ordering of the reduced matrix (the factorisation then runs on the
+  pre-permuted matrix without ordering, which was half of its time). A low-rank part that names an
   element-local ``substitute`` (the gel's nodal volumetric term, one row per node) enters
   through the substitute's blocks instead of Woodbury.
 * ``"jacobi"``: the diagonal of ``A + G^T W G`` (pure torch, stays on the device); cheap
@@ -53,6 +57,45 @@ def _merged(elements):
     return out
 
 
+class _PatternCache:
+    """A few most recent entries keyed by exact structure, compared by content or identity.
+
+    Keys are cheap fingerprints; every hit is confirmed against the stored structure, so a
+    fingerprint collision can cost time but never give a wrong result.
+    """
+
+    def __init__(self, size: int = 8):
+        self.size, self.items = size, {}
+
+    def get(self, key, confirm):
+        hit = self.items.get(key)
+        if hit is not None and confirm(hit[0]):
+            return hit[1]
+        return None
+
+    def put(self, key, structure, value):
+        if len(self.items) >= self.size:
+            self.items.pop(next(iter(self.items)))
+        self.items[key] = (structure, value)
+        return value
+
+
+_DOF_INDEX = _PatternCache(16)    # element node index tensor -> its (E, 3k) DOF index tensor
+_ASSEMBLY = _PatternCache(4)      # tuple of DOF index tensors -> COO -> CSR map of A
+_ORDERING = _PatternCache(4)      # CSC pattern of the reduced A -> fill-reducing permutation
+
+
+def _dof_index(idx: torch.Tensor) -> torch.Tensor:
+    """(E, 3k) flat DOF indices ``3 node + d`` of the element node indices ``idx`` (E, k);
+    the same tensor object for the same ``idx`` object (so assembly patterns can be kept)."""
+    hit = _DOF_INDEX.get(id(idx), lambda ref: ref is idx)
+    if hit is not None:
+        return hit
+    E, k = idx.shape
+    dof = (3 * idx[:, :, None] + torch.arange(3, device=idx.device)).reshape(E, 3 * k)
+    return _DOF_INDEX.put(id(idx), idx, dof)
+
+
 def element_blocks(energy, x: torch.Tensor, params):
     """List of ``(dof_idx (E, 3k) int64, H (E, 3k, 3k))`` exact element Hessian blocks at ``x``.
 
@@ -77,8 +120,7 @@ def element_blocks(energy, x: torch.Tensor, params):
             if e.shape != (E,):
                 raise ValueError(f"element energy returned shape {tuple(e.shape)}, expected ({E},)")
             if not e.requires_grad:  # independent of x: zero Hessian
-                out.append(((3 * idx[:, :, None] + torch.arange(3, device=x.device)).reshape(E, 3 * k),
-                            x.new_zeros((E, 3 * k, 3 * k))))
+                out.append((_dof_index(idx), x.new_zeros((E, 3 * k, 3 * k))))
                 continue
             g, = torch.autograd.grad(e.sum(), xe, create_graph=True)
             g = g.reshape(E, 3 * k)
@@ -91,8 +133,7 @@ def element_blocks(energy, x: torch.Tensor, params):
                                          allow_unused=True)
                 rows.append(torch.zeros_like(g) if h is None else h.reshape(E, 3 * k))
         H = torch.stack(rows, 1).detach()
-        dof = (3 * idx[:, :, None] + torch.arange(3, device=x.device)).reshape(E, 3 * k)
-        out.append((dof, H))
+        out.append((_dof_index(idx), H))
     return out
 
 
@@ -168,31 +209,82 @@ class _Jacobi:
 class _SparseLU:
     kind = "lu"
 
-    def __init__(self, lu, Z, S_inv, G, device, dtype):
+    def __init__(self, lu, Z, S_inv, G, device, dtype, perm=None):
         self.lu, self.Z, self.S_inv, self.G = lu, Z, S_inv, G
         self.device, self.dtype = device, dtype
+        self.perm = perm  # ``lu`` factorises A[perm][:, perm] (None: A itself)
+
+    def _solve(self, r):
+        if self.perm is None:
+            return self.lu.solve(r)
+        y = np.empty_like(r)
+        y[self.perm] = self.lu.solve(r[self.perm])
+        return y
 
     def __call__(self, r):
         rn = r.detach().cpu().numpy().astype(np.float64)
-        y = self.lu.solve(rn)
+        y = self._solve(rn)
         if self.G is not None:
             y = y - self.Z @ (self.S_inv @ (self.G @ y))
         return torch.as_tensor(y, dtype=self.dtype, device=self.device)
 
 
-def _assemble(blocks, dofs):
-    """``B^T (sum_e P_e^T H_e P_e) B`` as a scipy CSC matrix over the reduced DOFs."""
-    n3 = 3 * dofs.n_nodes
-    rows, cols, vals = [], [], []
-    for dof, H in blocks:
+def _assembly_map(blocks, n3):
+    """CSR structure of ``sum_e P_e^T H_e P_e`` (3N, 3N) and the position of every block
+    entry (row-major, blocks in order) in its data array."""
+    rows, cols = [], []
+    for dof, _ in blocks:
         d = dof.cpu().numpy()
         m = d.shape[1]
         rows.append(np.repeat(d, m, axis=1).reshape(-1))
         cols.append(np.tile(d, (1, m)).reshape(-1))
-        vals.append(H.detach().cpu().numpy().reshape(-1))
-    A = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n3, n3)).tocsr()
+    key = np.concatenate(rows).astype(np.int64) * n3 + np.concatenate(cols)
+    uniq, pos = np.unique(key, return_inverse=True)
+    indptr = np.searchsorted(uniq // n3, np.arange(n3 + 1)).astype(np.int64)
+    return pos.reshape(-1), indptr, (uniq % n3).astype(np.int64)
+
+
+def _assemble(blocks, dofs):
+    """``B^T (sum_e P_e^T H_e P_e) B`` as a scipy CSC matrix over the reduced DOFs.
+
+    The block-to-CSR map is kept per tuple of DOF index tensors (the same objects at every
+    build for a given topology, see :func:`_dof_index`); blocks with fresh index tensors
+    just recompute it.
+    """
+    n3 = 3 * dofs.n_nodes
+    dof_ids = tuple(dof for dof, _ in blocks)
+    key = (n3,) + tuple(id(d) for d in dof_ids)
+    amap = _ASSEMBLY.get(key, lambda ref: len(ref) == len(dof_ids) and all(a is b for a, b in zip(ref, dof_ids)))
+    if amap is None:
+        amap = _ASSEMBLY.put(key, dof_ids, _assembly_map(blocks, n3))
+    pos, indptr, indices = amap
+    vals = np.concatenate([H.detach().cpu().numpy().reshape(-1) for _, H in blocks])
+    data = np.bincount(pos, weights=vals, minlength=len(indices))
+    A = sp.csr_matrix((data, indices, indptr), shape=(n3, n3))
     B = dofs.B
     return (B.T @ A @ B).tocsc(), B
+
+
+def _factorise(A):
+    """SuperLU of the SPD matrix ``A`` (CSC): ``(lu, perm)`` with ``lu`` of ``A[perm][:, perm]``.
+
+    The fill-reducing ordering (minimum degree on ``A + A^T``) is computed once per sparsity
+    pattern; later matrices with the same pattern are permuted and factorised as they are.
+    """
+    A.sort_indices()
+    key = (A.shape[0], A.nnz, hash(A.indptr.tobytes()), hash(A.indices.tobytes()))
+
+    def same(ref):
+        return np.array_equal(ref[0], A.indptr) and np.array_equal(ref[1], A.indices)
+
+    opts = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    perm = _ORDERING.get(key, same)
+    if perm is None:
+        lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", **opts)
+        # SuperLU factorises Pr A Pc; column j of A Pc is column perm_c^-1[j] of A
+        _ORDERING.put(key, (A.indptr.copy(), A.indices.copy()), np.argsort(lu.perm_c))
+        return lu, None
+    return spla.splu(A[perm][:, perm].tocsc(), permc_spec="NATURAL", **opts), perm
 
 
 def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift_rel: float = 1e-8,
@@ -237,8 +329,9 @@ def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift
         d = d + shift_rel * d.mean() + torch.finfo(x.dtype).tiny
         return _Jacobi(1.0 / d)
     A, B = _assemble(blocks, dofs)
-    A = A + sp.identity(n, format="csc") * (shift_rel * max(float(A.diagonal().mean()), 1e-300))
-    lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    A = (A + sp.identity(n, format="csc") * (shift_rel * max(float(A.diagonal().mean()), 1e-300))).tocsc()
+    lu, perm = _factorise(A)
+    solve = _SparseLU(lu, None, None, None, x.device, x.dtype, perm)._solve
     G = Z = S_inv = None
     if lowrank:
         Gs, ws = [], []
@@ -248,7 +341,7 @@ def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift
             ws.append(lr.weights.detach().cpu().numpy())
         G = sp.vstack(Gs).tocsr()
         w = np.concatenate(ws)
-        Z = lu.solve(np.asarray(G.T.todense()))  # (n, C)
+        Z = solve(np.asarray(G.T.todense()))  # (n, C)
         S = np.diag(1.0 / w) + G @ Z
         S_inv = np.linalg.inv(S)
-    return _SparseLU(lu, Z, S_inv, G, x.device, x.dtype)
+    return _SparseLU(lu, Z, S_inv, G, x.device, x.dtype, perm)
