@@ -62,13 +62,13 @@ class SurfaceTension(EnergyTerm):
         return [Elements(self.topo.tri, _area_local, (triangle_tensions(params["gamma"], self.topo),))]
 
 
-def _tetvol_local(xe, w, o):
-    # w (..., 2) weights per owner, o (..., 2, 3) per-owner origins (the owners' centroids)
-    out = 0.0
-    for k in range(2):
-        y0, y1, y2 = (xe - o[..., k:k + 1, :]).unbind(-2)
-        out = out + w[..., k] * (y0 * torch.linalg.cross(y1, y2, dim=-1)).sum(-1) / 6.0
-    return out
+def _tetvol_local(xe, W, Wo):
+    # sum_k w_k (x0 - o_k) . ((x1 - x0) x (x2 - x0)) / 6, the triangle's tetrahedra against its
+    # owners' origins o_k, as (W x0 - Wo) . c / 6 with W = sum_k w_k, Wo = sum_k w_k o_k:
+    # (x0 - o) . (x1 - o) x (x2 - o) = (x0 - o) . c (triple products with a repeated vector vanish)
+    x0, x1, x2 = xe.unbind(-2)
+    c = torch.linalg.cross(x1 - x0, x2 - x0, dim=-1)
+    return ((W[..., None] * x0 - Wo) * c).sum(-1) / 6.0
 
 
 class VolumePenalty(EnergyTerm):
@@ -116,9 +116,9 @@ class VolumePenalty(EnergyTerm):
                 cnt.index_add_(0, cells[:, k], torch.ones_like(xt[:, 0]))
             cent = cent / cnt.clamp_min(1)[:, None]
             pp = torch.cat([p, p.new_zeros(1)])
-            w = pp[cells] * t.tri_sign.to(x.dtype)
-            o = cent[cells]
-        return [Elements(t.tri, _tetvol_local, (w, o))]
+            w = pp[cells] * t.tri_sign.to(x.dtype)                   # (T, 2) per owner
+            Wo = (w[:, :, None] * cent[cells]).sum(1)                # (T, 3)
+        return [Elements(t.tri, _tetvol_local, (w.sum(1), Wo))]
 
     def low_rank(self, x, params):
         t = self.topo
