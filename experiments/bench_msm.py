@@ -6,6 +6,14 @@ For B = 1, 100, 10 000 profiles at M = 200 nodes and B = 1 at M = 20 000, in one
   autograd Function of ``cryptinfer.msm.fused`` with the cached factorisation), forward, and
   forward + backward of a scalar loss w.r.t. ``T_r``, ``lam``, ``mu`` (learnable);
   ``fwd no-mid``: forward with ``midpoints=False``.
+* ``scipy loop fwd`` / ``numpy batched fwd``: the same forward (load, solve, nodal and midpoint
+  stresses, ``sigma_0`` by the "min" rule) written without the layer, with the layer's own
+  coefficient arrays so that all three compute the same discrete map (checked: the largest
+  difference relative to the peer's largest value is in the JSON): a Python loop over the
+  profiles with ``scipy.linalg.solve_banded`` and numpy per profile, and numpy vectorised
+  over the batch with one Thomas sweep (the practical floor of a CPU implementation without
+  custom kernels). These are the peers for the layer's forward; the solve-only rows below
+  compare the tridiagonal solvers alone.
 * ``layer solve`` / ``layer solve fwd+bwd``: the solver the layer uses at that batch size
   (``fused.SharedSolver``: Thomas sweeps for B >= 1024, else cyclic reduction), solve of a
   fresh right-hand side, and factorise + solve + adjoint solve + ``dL/d diag`` (the same work
@@ -21,9 +29,9 @@ For B = 1, 100, 10 000 profiles at M = 200 nodes and B = 1 at M = 20 000, in one
   The dense baseline always runs on one thread (with two, MKL's batched LU of this torch
   build errored with "DLASWP parameter 6" and stalled on the project machine).
 
-Prints a markdown table (times in ms; ``(x)`` = other method / the layer's solver for the same
-quantity, and ``scipy / layer`` = scipy loop solve / layer fwd, i.e. the whole layer against
-bare scipy solves) and writes JSON with the machine (platform, CPU count, load average,
+Prints a markdown table (times in ms; ``(x)`` = other method / the layer for the same
+quantity: the layer's forward for the two forward peers, the layer's solver for the solve
+rows) and writes JSON with the machine (platform, CPU count, load average,
 versions, dtype, torch threads).  Threads are set explicitly
 (``--threads 1,2``; each row records its value).
 
@@ -105,6 +113,84 @@ def thomas_solve(e, cp, inv, b):
     return y
 
 
+def peer_coefficients(r, lam, mu):
+    """Numpy copies of the layer's shared coefficients (load stencil, K, stress stencils),
+    so that the peers below compute the same discrete map."""
+    g = fem.geometry(r)
+    lr, mr = prepare_moduli(lam, mu, r.shape[0] - 1, r.dtype, r.device)
+    jumps = fem.material_jumps(lr, mr, 0.25)
+    co = fused.shared_coefficients(g, lr, mr, jumps if bool(jumps.any()) else None)
+    return {k: v.detach().numpy() for k, v in co.items()}
+
+
+def scipy_loop_forward(T, co):
+    """The MSM forward one profile at a time (``scipy.linalg.solve_banded`` per profile, numpy
+    for the load and the stresses): what a script without a batched solver does.
+    ``T`` (B, M) kPa; returns ``u``, ``sigma_rr``, ``sigma_tt`` (B, M), the two midpoint
+    stresses (B, M-1) and ``sigma_0`` (B,) (rule "min", ``U = 0``)."""
+    B, M = T.shape
+    A, rr, tt, rrm, ttm = co["A"], co["rr_st"], co["tt_st"], co["rr_m"], co["tt_m"]
+    d, e = co["diag"], co["off"]
+    ab = np.zeros((3, M - 2))
+    ab[0, 1:], ab[1], ab[2, :-1] = e, d, e
+    out = {k: np.empty((B, M)) for k in ("u", "sigma_rr", "sigma_tt")}
+    out.update({k: np.empty((B, M - 1)) for k in ("sigma_rr_mid", "sigma_tt_mid")})
+    s0 = np.empty(B)
+    up = np.zeros(M + 4)
+    for b in range(B):
+        t = T[b]
+        rhs = A[1:-1, 0] * t[:-2] + A[1:-1, 1] * t[1:-1] + A[1:-1, 2] * t[2:]
+        up[3:M + 1] = scipy.linalg.solve_banded((1, 1), ab, rhs)
+        u = up[2:M + 2]
+        srr = sum(rr[:, o] * up[o:o + M] for o in range(5))
+        stt = sum(tt[:, o] * up[o:o + M] for o in range(5))
+        s = -srr.min()
+        out["u"][b] = u
+        out["sigma_rr"][b] = srr + s
+        out["sigma_tt"][b] = stt + s
+        out["sigma_rr_mid"][b] = rrm[:, 0] * u[:-1] + rrm[:, 1] * u[1:] + s
+        out["sigma_tt_mid"][b] = ttm[:, 0] * u[:-1] + ttm[:, 1] * u[1:] + s
+        s0[b] = s
+    out["sigma_0"] = s0
+    return out
+
+
+def numpy_batched_forward(T, co, thomas=None):
+    """The same forward hand-vectorised over the batch in numpy (node-first arrays, one
+    Thomas sweep over all profiles): the practical floor for a CPU implementation without
+    custom kernels. Same outputs as :func:`scipy_loop_forward`, shaped (B, ...) as views."""
+    B, M = T.shape
+    A, rr, tt, rrm, ttm = co["A"], co["rr_st"], co["tt_st"], co["rr_m"], co["tt_m"]
+    e = co["off"]
+    cp, inv = thomas if thomas is not None else thomas_factor(co["diag"], e)
+    Tt = np.ascontiguousarray(T.T)
+    rhs = A[1:-1, 0:1] * Tt[:-2] + A[1:-1, 1:2] * Tt[1:-1] + A[1:-1, 2:3] * Tt[2:]
+    up = np.zeros((M + 4, B))
+    up[3:M + 1] = thomas_solve(e, cp, inv, rhs)
+    u = up[2:M + 2]
+    srr = rr[:, 0:1] * up[0:M]
+    stt = tt[:, 0:1] * up[0:M]
+    for o in range(1, 5):
+        srr += rr[:, o:o + 1] * up[o:o + M]
+        stt += tt[:, o:o + 1] * up[o:o + M]
+    s = -srr.min(0)
+    srr += s
+    stt += s
+    srm = rrm[:, 0:1] * u[:-1] + rrm[:, 1:2] * u[1:] + s
+    stm = ttm[:, 0:1] * u[:-1] + ttm[:, 1:2] * u[1:] + s
+    return {"u": u.T, "sigma_rr": srr.T, "sigma_tt": stt.T, "sigma_rr_mid": srm.T,
+            "sigma_tt_mid": stm.T, "sigma_0": s}
+
+
+def _max_rel_diff(res, ref):
+    """max over outputs of max|layer - peer| / max|peer| (``res``: an MSMResult)."""
+    worst = 0.0
+    for k, v in ref.items():
+        a = getattr(res, k).detach().numpy()
+        worst = max(worst, float(np.abs(a - v).max() / max(np.abs(v).max(), 1e-300)))
+    return worst
+
+
 def bench_case(B, M, reps, dense_max_gb, dtype=torch.float64):
     g = torch.Generator().manual_seed(0)
     r = radial_grid(100.0, M, crypt_radius=25.0, dtype=dtype)
@@ -121,6 +207,17 @@ def bench_case(B, M, reps, dense_max_gb, dtype=torch.float64):
         layer.zero_grad(set_to_none=True)
     out["layer_fwd_bwd"] = timeit(fb, reps)
     out["layer_fwd_nomid"] = timeit(lambda: layer(T, midpoints=False), reps)
+    # the whole forward written without the layer: a per-profile scipy loop and numpy
+    # vectorised over the batch, with the layer's own coefficients (same discrete map)
+    co = peer_coefficients(r, lam, mu)
+    Tn = T.numpy()
+    loop_reps = max(1, min(reps, 3)) if B > 1000 else reps
+    out["scipy_loop_fwd"] = timeit(lambda: scipy_loop_forward(Tn, co), loop_reps)
+    out["numpy_batched_fwd"] = timeit(lambda: numpy_batched_forward(Tn, co), reps)
+    with torch.no_grad():
+        res = layer(T)
+    out["scipy_loop_fwd_max_rel_diff"] = _max_rel_diff(res, scipy_loop_forward(Tn, co))
+    out["numpy_batched_fwd_max_rel_diff"] = _max_rel_diff(res, numpy_batched_forward(Tn, co))
     # solve only
     geo = fem.geometry(r)
     lr, mr = prepare_moduli(lam, mu, M - 1, dtype, r.device)
@@ -164,7 +261,6 @@ def bench_case(B, M, reps, dense_max_gb, dtype=torch.float64):
     ab = np.zeros((3, n))
     ab[0, 1:], ab[1], ab[2, :-1] = en, dn, en
     bT = np.ascontiguousarray(bn.T)
-    loop_reps = max(1, min(reps, 3)) if B > 1000 else reps
 
     def sp():
         for k in range(B):
@@ -217,11 +313,11 @@ def fmt(v):
 
 
 def table(rows):
-    hdr = ("| threads | B | M | layer fwd | layer fwd+bwd | layer fwd no-mid | scipy loop solve / "
-           "layer fwd | layer solve (solver) | layer solve fwd+bwd | numpy Thomas solve (x) | "
+    hdr = ("| threads | B | M | layer fwd | layer fwd+bwd | layer fwd no-mid | scipy loop fwd (x) | "
+           "numpy batched fwd (x) | layer solve (solver) | layer solve fwd+bwd | numpy Thomas solve (x) | "
            "numpy Thomas fwd+bwd (x) | scipy loop solve (x) | scipy loop fwd+bwd (x) | "
            "CR solve (x) | CR solve fwd+bwd (x) | dense solve (x) | dense fwd+bwd (x) | note |")
-    lines = [hdr, "|" + "---|" * 18]
+    lines = [hdr, "|" + "---|" * 19]
     for o in rows:
         def rat(k, base):
             v = o[k]
@@ -229,7 +325,7 @@ def table(rows):
         lines.append(
             f"| {o['threads']} | {o['B']} | {o['M']} | {fmt(o['layer_fwd'])} | "
             f"{fmt(o['layer_fwd_bwd'])} | {fmt(o['layer_fwd_nomid'])} | "
-            f"{o['scipy_loop_solve'] / o['layer_fwd']:.2g}x | "
+            f"{rat('scipy_loop_fwd', 'layer_fwd')} | {rat('numpy_batched_fwd', 'layer_fwd')} | "
             f"{fmt(o['layer_solve'])} ({o['layer_solver']}) | {fmt(o['layer_solve_fwd_bwd'])} | "
             f"{rat('numpy_thomas_solve', 'layer_solve')} | "
             f"{rat('numpy_thomas_fwd_bwd', 'layer_solve_fwd_bwd')} | "

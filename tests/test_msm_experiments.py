@@ -41,4 +41,8 @@ def test_bench_smoke(tmp_path):
         assert row["layer_solve_max_abs_diff_vs_scipy"] < 1e-10
         assert row["layer_solver"] in ("thomas", "cr") and row["layer_fwd_nomid"] > 0
         assert row["layer_fwd"] > 0 and row["scipy_loop_solve"] > 0
+        # the forward peers compute the layer's discrete map
+        assert row["scipy_loop_fwd_max_rel_diff"] < 1e-10
+        assert row["numpy_batched_fwd_max_rel_diff"] < 1e-10
+        assert row["scipy_loop_fwd"] > 0 and row["numpy_batched_fwd"] > 0
     assert "| threads |" in res["table"]
