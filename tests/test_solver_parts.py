@@ -46,7 +46,7 @@ def _gel_setup(volumetric):
 def _functorch_blocks(energy, x, params):
     """The reference: forward-over-reverse Hessians of one element at a time under vmap."""
     out = []
-    for idx, fn, args in _merged(energy.elements(x, params)):
+    for idx, fn, args, _, _ in _merged(energy.elements(x, params)):
         k = idx.shape[1]
         H = torch.func.vmap(torch.func.hessian(fn))(x.detach()[idx], *args)
         out.append(H.reshape(len(idx), 3 * k, 3 * k))
@@ -230,3 +230,23 @@ def test_kept_assembly_pattern_and_ordering_give_the_exact_operator():
         r = rng.standard_normal(A.shape[0])
         y = P._SparseLU(lu, None, None, None, x.device, D, perm)._solve(r)
         assert np.allclose(Aj @ y, r, rtol=0, atol=1e-9 * np.abs(r).max())
+
+
+def test_translation_invariant_blocks_and_their_projection():
+    """Blocks of translation-invariant terms (areas, membrane) from the rows of nodes 1..k-1
+    equal functorch's, and their PSD projection in the complement of the translations equals
+    the projection of the full 9 x 9 blocks (negative eigenvalues clamped in both)."""
+    from cryptinfer.solver.precond import project_psd
+    energy, x, params = _vertex_setup()
+    ti = Energy([t for t in energy.terms if t.name in ("surface_tension", "regulariser")])
+    (b,) = element_blocks(ti, x, params)
+    assert b.translation_invariant and b.in_preconditioner
+    (ref,) = _functorch_blocks(ti, x, params)
+    assert torch.allclose(b[1], ref, rtol=1e-10, atol=1e-10 * float(ref.abs().max()))
+    full = project_psd(b[1])
+    red = project_psd(b[1], translation_invariant=True)
+    assert torch.allclose(red, full, rtol=0, atol=1e-10 * float(full.abs().max()))
+    assert float(torch.linalg.eigvalsh(b[1]).min()) < -1e-3 * float(b[1].abs().max())  # they were indefinite
+    # an energy with the volume on the same triangles is not translation invariant: one block
+    (bv,) = element_blocks(Energy([t for t in energy.terms if t.name != "line_tension"]), x, params)
+    assert not bv.translation_invariant

@@ -30,11 +30,21 @@ __all__ = ["Elements", "LowRank", "EnergyTerm", "Energy"]
 @dataclass(frozen=True)
 class Elements:
     """Local energies ``fn(x[idx], *args)`` (E,) summed over the elements: ``idx`` (E, k) node
-    indices, ``args`` per-element tensors with leading dimension E."""
+    indices, ``args`` per-element tensors with leading dimension E.
+
+    ``translation_invariant``: ``fn`` depends on its ``k`` nodes only through the differences
+    ``x_i - x_0`` (areas, lengths, strain energies). Its ``3k x 3k`` Hessian is then fixed by
+    the ``3(k-1)`` rows of nodes ``1..k-1`` (fewer backward passes), and a preconditioner
+    projects the smaller reduced block onto the PSD cone.
+    ``in_preconditioner``: whether a preconditioner uses these blocks (they always enter the
+    exact element HVP).
+    """
 
     idx: torch.Tensor
     fn: Callable
     args: tuple
+    translation_invariant: bool = False
+    in_preconditioner: bool = True
 
 
 @dataclass(frozen=True)

@@ -59,7 +59,8 @@ class SurfaceTension(EnergyTerm):
         return (triangle_tensions(params["gamma"], self.topo) * geo.areas(self.topo.tri)).sum()
 
     def elements(self, x, params):
-        return [Elements(self.topo.tri, _area_local, (triangle_tensions(params["gamma"], self.topo),))]
+        return [Elements(self.topo.tri, _area_local, (triangle_tensions(params["gamma"], self.topo),),
+                         translation_invariant=True)]
 
 
 def _tetvol_local(xe, W, Wo):
@@ -148,7 +149,7 @@ class LineTension(EnergyTerm):
         return (params["line_tension"] * edge_lengths(x, self.topo.edges)).sum()
 
     def elements(self, x, params):
-        return [Elements(self.topo.edges, _length_local, (params["line_tension"],))]
+        return [Elements(self.topo.edges, _length_local, (params["line_tension"],), translation_invariant=True)]
 
 
 def membrane_reference(D1, D2):
@@ -244,4 +245,4 @@ class MembraneRegulariser(EnergyTerm):
         H, detG, A_ref, _ = self.reference(params["X_ref"])
         mu = torch.as_tensor(params["reg_mu"], dtype=x.dtype, device=x.device).expand(len(tri))
         lam = torch.as_tensor(params["reg_lam"], dtype=x.dtype, device=x.device).expand(len(tri))
-        return [Elements(tri, _membrane_local, (H, detG, A_ref, mu, lam))]
+        return [Elements(tri, _membrane_local, (H, detG, A_ref, mu, lam), translation_invariant=True)]

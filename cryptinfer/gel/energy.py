@@ -214,15 +214,17 @@ class NeoHookean(EnergyTerm):
     def elements(self, x, params):
         lam, mu = self._per_tet(params["gel_lam"]), self._per_tet(params["gel_mu"])
         if self.volumetric == "element":
-            return [Elements(self.tets, _nh_full_local, (self.X[self.tets], self.Dinv, self.V, lam, mu))]
+            return [Elements(self.tets, _nh_full_local, (self.X[self.tets], self.Dinv, self.V, lam, mu),
+                             translation_invariant=True)]
         with torch.no_grad():
             Jm1a = self._jm1(x)[1]  # J_a - 1 without cancellation
             Ja = 1.0 + Jm1a
             lam_a = self._nodal(lam).expand_as(Ja)
             dU = lam_a * torch.log1p(Jm1a) / Ja  # U'(J_a), U = lam/2 (ln J)^2
             w = dU[self._slot].sum(1) / 4.0  # weight of each tet volume in sum_a U'(J_a) v_a
-        return [Elements(self.tets, _nh_dev_local, (self.X[self.tets], self.Dinv, self.V, mu)),
-                Elements(self.tets, _wvol_local, (w,))]
+        return [Elements(self.tets, _nh_dev_local, (self.X[self.tets], self.Dinv, self.V, mu),
+                         translation_invariant=True),
+                Elements(self.tets, _wvol_local, (w,), translation_invariant=True)]
 
     def _nodal_curvature(self, x, params):
         with torch.no_grad():

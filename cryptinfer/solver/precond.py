@@ -2,9 +2,12 @@
 
 Every energy term describes itself as local element energies
 (:class:`~cryptinfer.energy.Elements`); their Hessian blocks come from autograd
-(reverse over reverse, batched over the elements; :func:`element_blocks`). Each block is projected onto the
-positive semi-definite cone (negative eigenvalues clamped to zero; area Hessians are
-indefinite), the blocks are assembled into a sparse matrix ``A`` over the free DOFs, and
+(reverse over reverse, batched over the elements; :func:`element_blocks`). Each block that
+a term puts in the preconditioner is projected onto the positive semi-definite cone
+(negative eigenvalues clamped to zero; area Hessians are indefinite; the blocks of a
+translation-invariant element energy in the complement of the translations: a 6 x 6
+instead of a 9 x 9 problem for triangles, the same projection), the blocks are assembled into a sparse matrix ``A`` over the
+free DOFs, and
 the cell-volume rank-one parts ``kappa grad V_c grad V_c^T`` are added exactly through the
 Woodbury identity -- never assembled dense.
 
@@ -30,18 +33,38 @@ import torch
 
 from .objective import DofMap
 
-__all__ = ["element_blocks", "project_psd", "build_preconditioner", "ElementHessian"]
+__all__ = ["element_blocks", "project_psd", "build_preconditioner", "ElementHessian", "Block"]
+
+
+class Block(tuple):
+    """``(dof_idx (E, 3k) int64, H (E, 3k, 3k))``: exact element Hessian blocks of one group of
+    element energies (unpacks like a pair), with the group's flags
+    ``translation_invariant`` and ``in_preconditioner`` (see :class:`~cryptinfer.energy.Elements`)."""
+
+    def __new__(cls, dof, H, translation_invariant=False, in_preconditioner=True):
+        obj = super().__new__(cls, (dof, H))
+        obj.translation_invariant = bool(translation_invariant)
+        obj.in_preconditioner = bool(in_preconditioner)
+        return obj
 
 
 def _merged(elements):
-    """Group element sets that share one ``idx`` tensor into a single summed local energy."""
+    """Group element sets that share one ``idx`` tensor (and ``in_preconditioner``) into a
+    single summed local energy: ``[(idx, fn, args, translation_invariant, in_preconditioner)]``,
+    translation-invariant when every member is.
+
+    Terms are summed before the PSD projection rather than projected one by one: on the free
+    sphere (n = 4, 8) projecting the volume's triangle blocks apart from the areas', or
+    leaving them out, took 25-40% more CG iterations.
+    """
     groups = {}
     for el in elements:
-        groups.setdefault(id(el.idx), []).append(el)
+        groups.setdefault((id(el.idx), el.in_preconditioner), []).append(el)
     out = []
-    for els in groups.values():
+    for (_, inp), els in groups.items():
+        ti = all(e.translation_invariant for e in els)
         if len(els) == 1:
-            out.append((els[0].idx, els[0].fn, els[0].args))
+            out.append((els[0].idx, els[0].fn, els[0].args, ti, inp))
             continue
         sizes = [len(e.args) for e in els]
         fns = [e.fn for e in els]
@@ -53,8 +76,18 @@ def _merged(elements):
                 i += k
             return total
 
-        out.append((els[0].idx, fn, tuple(a for e in els for a in e.args)))
+        out.append((els[0].idx, fn, tuple(a for e in els for a in e.args), ti, inp))
     return out
+
+
+def _difference_map(k: int, dtype, device) -> torch.Tensor:
+    """(3(k-1), 3k) ``T`` with ``T x = (x_1 - x_0, ..., x_{k-1} - x_0)`` (node-major xyz)."""
+    T = torch.zeros(3 * (k - 1), 3 * k, dtype=dtype, device=device)
+    eye = torch.eye(3, dtype=dtype, device=device)
+    for a in range(1, k):
+        T[3 * (a - 1):3 * a, :3] = -eye
+        T[3 * (a - 1):3 * a, 3 * a:3 * a + 3] = eye
+    return T
 
 
 class _PatternCache:
@@ -97,14 +130,17 @@ def _dof_index(idx: torch.Tensor) -> torch.Tensor:
 
 
 def element_blocks(energy, x: torch.Tensor, params):
-    """List of ``(dof_idx (E, 3k) int64, H (E, 3k, 3k))`` exact element Hessian blocks at ``x``.
+    """List of :class:`Block` ``(dof_idx (E, 3k) int64, H (E, 3k, 3k))`` exact element Hessian
+    blocks at ``x``.
 
     Terms defined on the same elements (all per-triangle terms) are summed before
     differentiation, so each element gets one block. The local energies are evaluated for
     all elements at once (they broadcast over leading dimensions), and the blocks come from
-    reverse-over-reverse autograd: one gradient with ``create_graph`` gives ``g`` (E, 3k),
-    then row ``j`` of every block is the gradient of ``sum_e g[e, j]`` (elements do not
-    share variables here), i.e. ``3k`` backward passes in all. Against
+    reverse-over-reverse autograd: one gradient with ``create_graph`` gives ``g`` (E, 3k), then row ``j`` of every block is the gradient of
+    ``sum_e g[e, j]`` (elements do not share variables here), i.e. ``3k`` backward passes in
+    all. For a translation-invariant group the rows of nodes ``1..k-1`` suffice
+    (``3(k-1)`` passes): with ``R`` their columns of nodes ``1..k-1`` (the Hessian in the
+    differences ``x_a - x_0``), ``H = T^T R T`` (:func:`_difference_map`). Against
     ``vmap(hessian(fn))`` (forward-over-reverse through functorch) it gives the same blocks
     to round-off (``tests/test_solver_parts.py``) in 2.3-2.4x less time (measured on one
     core: 21 against 51 ms for 2 832 triangles with every vertex term, 40 against 94 ms for
@@ -112,20 +148,21 @@ def element_blocks(energy, x: torch.Tensor, params):
     process).
     """
     out = []
-    for idx, fn, args in _merged(energy.elements(x, params)):
+    for idx, fn, args, ti, inp in _merged(energy.elements(x, params)):
         E, k = idx.shape
+        first = 3 if (ti and k > 1) else 0
         with torch.enable_grad():
             xe = x.detach()[idx].requires_grad_(True)  # (E, k, 3)
             e = fn(xe, *args)
             if e.shape != (E,):
                 raise ValueError(f"element energy returned shape {tuple(e.shape)}, expected ({E},)")
             if not e.requires_grad:  # independent of x: zero Hessian
-                out.append((_dof_index(idx), x.new_zeros((E, 3 * k, 3 * k))))
+                out.append(Block(_dof_index(idx), x.new_zeros((E, 3 * k, 3 * k)), ti, inp))
                 continue
             g, = torch.autograd.grad(e.sum(), xe, create_graph=True)
             g = g.reshape(E, 3 * k)
             rows = []
-            for j in range(3 * k):
+            for j in range(first, 3 * k):
                 if not g.requires_grad:  # energy linear in x: zero Hessian
                     rows.append(torch.zeros_like(g))
                     continue
@@ -133,7 +170,10 @@ def element_blocks(energy, x: torch.Tensor, params):
                                          allow_unused=True)
                 rows.append(torch.zeros_like(g) if h is None else h.reshape(E, 3 * k))
         H = torch.stack(rows, 1).detach()
-        out.append((_dof_index(idx), H))
+        if first:
+            T = _difference_map(k, H.dtype, H.device)
+            H = T.t() @ H[:, :, first:] @ T
+        out.append(Block(_dof_index(idx), H, ti, inp))
     return out
 
 
@@ -168,13 +208,32 @@ class ElementHessian:
         return self.dofs.restrict(out)
 
 
-def project_psd(H: torch.Tensor, psd_rtol: float = 1e-10) -> torch.Tensor:
+def _translation_complement(k: int, dtype, device) -> torch.Tensor:
+    """(3(k-1), 3k) orthonormal rows spanning the complement of the rigid translations of
+    ``k`` nodes (node-major xyz)."""
+    P = torch.eye(3 * k, dtype=torch.float64) - torch.kron(torch.full((k, k), 1.0 / k, dtype=torch.float64),
+                                                             torch.eye(3, dtype=torch.float64))
+    w, Q = torch.linalg.eigh(P)   # eigenvalues 0 (x3, translations) and 1
+    return Q[:, w > 0.5].t().contiguous().to(dtype=dtype, device=device)
+
+
+def project_psd(H: torch.Tensor, psd_rtol: float = 1e-10, translation_invariant: bool = False) -> torch.Tensor:
     """Nearest symmetric PSD matrices of a batch (E, m, m) (negative eigenvalues -> 0).
 
     Blocks that are already PSD (a Cholesky factorisation of ``H + psd_rtol tr(H)/m I``
     succeeds; eigenvalues below ``-psd_rtol tr(H)/m`` are not accepted) are returned
     symmetrised as they are; only the others pay for an eigendecomposition.
+
+    ``translation_invariant``: the blocks annihilate rigid translations of their ``m / 3``
+    nodes (Hessians of translation-invariant element energies). With ``C`` orthonormal rows
+    spanning the complement of the translations (:func:`_translation_complement`),
+    ``H = C^T (C H C^T) C``, so the same projection is ``C^T proj(C H C^T) C``: for triangles a
+    6 x 6 instead of a 9 x 9 eigenproblem (half the time of batched ``eigh``), the same
+    result to round-off (``tests/test_solver_parts.py``).
     """
+    if translation_invariant and H.shape[-1] > 3:
+        C = _translation_complement(H.shape[-1] // 3, H.dtype, H.device)
+        return C.t() @ project_psd(C @ H @ C.t(), psd_rtol) @ C
     H = 0.5 * (H + H.transpose(-1, -2))
     m = H.shape[-1]
     tr = torch.diagonal(H, dim1=-2, dim2=-1).sum(-1).abs().clamp_min(torch.finfo(H.dtype).tiny)
@@ -301,7 +360,8 @@ def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift
         raise ValueError(f"preconditioner must be 'lu', 'jacobi' or 'none', got {kind!r}")
     blocks = element_blocks(energy, x, params) if blocks is None else blocks
     lowrank = energy.low_rank(x, params) if lowrank is None else lowrank
-    blocks = [(dof, project_psd(H)) for dof, H in blocks]
+    blocks = [(b[0], project_psd(b[1], translation_invariant=getattr(b, "translation_invariant", False)))
+              for b in blocks if getattr(b, "in_preconditioner", True)]
     if kind == "lu":  # low-rank parts with an element-local (PSD) substitute: too many rows for Woodbury
         blocks += [b for lr in lowrank if lr.substitute is not None for b in lr.substitute]
         lowrank = [lr for lr in lowrank if lr.substitute is None]
