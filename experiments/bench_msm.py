@@ -115,7 +115,11 @@ def thomas_solve(e, cp, inv, b):
 
 def peer_coefficients(r, lam, mu):
     """Numpy copies of the layer's shared coefficients (load stencil, K, stress stencils),
-    so that the peers below compute the same discrete map."""
+    so that the peers below compute the same discrete map.
+
+    ``r`` (M,) node radii (um), ``lam``, ``mu`` (M-1,) element Lame moduli (mN/m). Returns
+    the arrays of :func:`cryptinfer.msm.fused.shared_coefficients` as numpy.
+    """
     g = fem.geometry(r)
     lr, mr = prepare_moduli(lam, mu, r.shape[0] - 1, r.dtype, r.device)
     jumps = fem.material_jumps(lr, mr, 0.25)
@@ -126,8 +130,8 @@ def peer_coefficients(r, lam, mu):
 def scipy_loop_forward(T, co):
     """The MSM forward one profile at a time (``scipy.linalg.solve_banded`` per profile, numpy
     for the load and the stresses): what a script without a batched solver does.
-    ``T`` (B, M) kPa; returns ``u``, ``sigma_rr``, ``sigma_tt`` (B, M), the two midpoint
-    stresses (B, M-1) and ``sigma_0`` (B,) (rule "min", ``U = 0``)."""
+    ``T`` (B, M) kPa; returns ``u`` (B, M) um, ``sigma_rr``, ``sigma_tt`` (B, M) mN/m, the two
+    midpoint tensions (B, M-1) mN/m and ``sigma_0`` (B,) mN/m (rule "min", ``U = 0``)."""
     B, M = T.shape
     A, rr, tt, rrm, ttm = co["A"], co["rr_st"], co["tt_st"], co["rr_m"], co["tt_m"]
     d, e = co["diag"], co["off"]
@@ -158,7 +162,8 @@ def scipy_loop_forward(T, co):
 def numpy_batched_forward(T, co, thomas=None):
     """The same forward hand-vectorised over the batch in numpy (node-first arrays, one
     Thomas sweep over all profiles): the practical floor for a CPU implementation without
-    custom kernels. Same outputs as :func:`scipy_loop_forward`, shaped (B, ...) as views."""
+    custom kernels. Same outputs and units as :func:`scipy_loop_forward`, shaped (B, ...) as
+    views. ``thomas``: a precomputed ``thomas_factor(diag, off)`` (else factorised here)."""
     B, M = T.shape
     A, rr, tt, rrm, ttm = co["A"], co["rr_st"], co["tt_st"], co["rr_m"], co["tt_m"]
     e = co["off"]

@@ -162,6 +162,16 @@ def test_regulariser_reference_memo_follows_x_ref():
     Xg = X.clone().requires_grad_(True)
     assert torch.autograd.gradcheck(lambda q: reg.energy(x, dict(params, X_ref=q)), (Xg,), eps=1e-6, atol=1e-6)
     assert reg._ref is None or reg._ref[0] is not Xg
+    # a kept reference is not reused once the same tensor starts requiring grad
+    reg.energy(x, dict(params, X_ref=X))
+    X.requires_grad_(True)
+    (gX,) = torch.autograd.grad(reg.energy(x, dict(params, X_ref=X)), X)
+    assert float(gX.abs().max()) > 0
+    # inference-mode tensors have no version counter: evaluated, never kept
+    with torch.inference_mode():
+        Xi = X.detach().clone()
+        e_inf = float(reg.energy(x, dict(params, X_ref=Xi)))
+    assert e_inf == pytest.approx(float(MembraneRegulariser(topo).energy(x, dict(params, X_ref=X.detach()))), rel=1e-14)
 
 
 def test_regulariser_is_infinite_on_inverted_triangle():

@@ -46,7 +46,7 @@ def _gel_setup(volumetric):
 def _functorch_blocks(energy, x, params):
     """The reference: forward-over-reverse Hessians of one element at a time under vmap."""
     out = []
-    for idx, fn, args, _, _ in _merged(energy.elements(x, params)):
+    for idx, fn, args, _ in _merged(energy.elements(x, params)):
         k = idx.shape[1]
         H = torch.func.vmap(torch.func.hessian(fn))(x.detach()[idx], *args)
         out.append(H.reshape(len(idx), 3 * k, 3 * k))
@@ -240,7 +240,7 @@ def test_translation_invariant_blocks_and_their_projection():
     energy, x, params = _vertex_setup()
     ti = Energy([t for t in energy.terms if t.name in ("surface_tension", "regulariser")])
     (b,) = element_blocks(ti, x, params)
-    assert b.translation_invariant and b.in_preconditioner
+    assert b.translation_invariant
     (ref,) = _functorch_blocks(ti, x, params)
     assert torch.allclose(b[1], ref, rtol=1e-10, atol=1e-10 * float(ref.abs().max()))
     full = project_psd(b[1])
@@ -250,3 +250,44 @@ def test_translation_invariant_blocks_and_their_projection():
     # an energy with the volume on the same triangles is not translation invariant: one block
     (bv,) = element_blocks(Energy([t for t in energy.terms if t.name != "line_tension"]), x, params)
     assert not bv.translation_invariant
+
+
+@pytest.mark.parametrize("case", ["vertex", "gel-nodal", "gel-element"])
+def test_every_element_flagged_translation_invariant_is(case):
+    """The contract of ``Elements.translation_invariant``: the local energy does not change
+    under a translation of its nodes, so its element gradient sums to zero over the nodes
+    (a wrong flag would corrupt the exact element HVP)."""
+    energy, x, params = _vertex_setup() if case == "vertex" else _gel_setup(case.split("-")[1])
+    flagged = [el for el in energy.elements(x, params) if el.translation_invariant]
+    assert flagged
+    for el in flagged:
+        xe = x.detach()[el.idx].requires_grad_(True)
+        (g,) = torch.autograd.grad(el.fn(xe, *el.args).sum(), xe)
+        shift = torch.tensor([0.3, -0.2, 0.7], dtype=D)
+        assert torch.allclose(el.fn(xe.detach() + shift, *el.args), el.fn(xe.detach(), *el.args), rtol=1e-10, atol=1e-12)
+        assert float(g.sum(1).abs().max()) < 1e-10 * max(float(g.abs().max()), 1e-300)
+
+
+def test_block_pickles_and_kept_patterns_follow_the_gel_substitute():
+    """Blocks copy/pickle with their flag; a nodal gel's substitute blocks reuse one DOF
+    tensor, so its assembly map is computed once over repeated builds."""
+    import copy
+    import pickle
+
+    from cryptinfer.solver import precond as P
+    energy, x, params = _gel_setup("nodal")
+    (b, *_) = element_blocks(energy, x, params)
+    for c in (copy.copy(b), copy.deepcopy(b), pickle.loads(pickle.dumps(b))):
+        assert c.translation_invariant == b.translation_invariant and torch.equal(c[1], b[1])
+    P.clear_caches()
+    calls = []
+    orig = P._assembly_map
+    P._assembly_map = lambda *a: calls.append(1) or orig(*a)
+    try:
+        n = x.shape[0]
+        dofs = DofMap.from_masks(n, fixed=np.arange(n) < 4)
+        for _ in range(3):
+            P.build_preconditioner("lu", energy, x, params, dofs)
+    finally:
+        P._assembly_map = orig
+    assert len(calls) == 1

@@ -24,7 +24,7 @@ import torch
 
 from ..geometry import TriangleGeometry
 
-__all__ = ["Elements", "LowRank", "EnergyTerm", "Energy"]
+__all__ = ["Elements", "LowRank", "EnergyTerm", "Energy", "element_dofs"]
 
 
 @dataclass(frozen=True)
@@ -35,16 +35,35 @@ class Elements:
     ``translation_invariant``: ``fn`` depends on its ``k`` nodes only through the differences
     ``x_i - x_0`` (areas, lengths, strain energies). Its ``3k x 3k`` Hessian is then fixed by
     the ``3(k-1)`` rows of nodes ``1..k-1`` (fewer backward passes), and a preconditioner
-    projects the smaller reduced block onto the PSD cone.
-    ``in_preconditioner``: whether a preconditioner uses these blocks (they always enter the
-    exact element HVP).
+    projects the smaller reduced block onto the PSD cone. A wrong ``True`` corrupts the exact
+    element HVP, so every flagged term is checked in ``tests/test_solver_parts.py`` (its
+    element gradients sum to zero over the nodes).
     """
 
     idx: torch.Tensor
     fn: Callable
     args: tuple
     translation_invariant: bool = False
-    in_preconditioner: bool = True
+
+
+_ELEMENT_DOFS = {}   # id(idx) -> (idx, its version, dof tensor); a few topology tensors per process
+
+
+def element_dofs(idx: torch.Tensor) -> torch.Tensor:
+    """(E, 3k) int64 flat DOF indices ``3 node + d`` of element node indices ``idx`` (E, k).
+
+    The same tensor object is returned for the same ``idx`` object (and version), so that
+    preconditioners can keep assembly patterns keyed by it.
+    """
+    hit = _ELEMENT_DOFS.get(id(idx))
+    if hit is not None and hit[0] is idx and hit[1] == idx._version:
+        return hit[2]
+    E, k = idx.shape
+    dof = (3 * idx[:, :, None] + torch.arange(3, device=idx.device)).reshape(E, 3 * k)
+    if len(_ELEMENT_DOFS) >= 32:
+        _ELEMENT_DOFS.pop(next(iter(_ELEMENT_DOFS)))
+    _ELEMENT_DOFS[id(idx)] = (idx, idx._version, dof)
+    return dof
 
 
 @dataclass(frozen=True)
@@ -100,6 +119,8 @@ class Energy:
     """
 
     def __init__(self, terms: Sequence[EnergyTerm]):
+        if not terms:
+            raise ValueError("Energy needs at least one term")
         names = [t.name for t in terms]
         if len(set(names)) != len(names):
             raise ValueError(f"energy term names must be unique, got {names}")

@@ -152,13 +152,16 @@ class LineTension(EnergyTerm):
         return [Elements(self.topo.edges, _length_local, (params["line_tension"],), translation_invariant=True)]
 
 
+_functorch_wrapped = getattr(getattr(torch._C, "_functorch", None), "is_functorch_wrapped_tensor", lambda t: False)
+
+
 def membrane_reference(D1, D2):
     """Reference metric of membrane triangles from reference edge vectors ``D1, D2`` (..., 3).
 
-    Returns ``(H, detG, A_ref, N_ref)``: ``H`` (..., 3) such that ``tr C = H . (g11, g12,
-    g22)`` for the current metric ``g = d^T d`` (``H = (G22, -2 G12, G11) / det G``),
-    ``det G`` (...,) (um^4), the reference area ``A_ref`` (...,) and the reference
-    ``N_ref = D1 x D2`` (..., 3).
+    Returns ``(H, detG, A_ref, N_ref)``: ``H`` (..., 3) (um^-2) such that ``tr C = H . (g11,
+    g12, g22)`` for the current metric ``g = d^T d`` (``H = (G22, -2 G12, G11) / det G``),
+    ``det G`` (...,) (um^4), the reference area ``A_ref`` (...,) (um^2) and the reference
+    ``N_ref = D1 x D2`` (..., 3) (um^2).
     """
     G11, G12, G22 = (D1 * D1).sum(-1), (D1 * D2).sum(-1), (D2 * D2).sum(-1)
     N_ref = torch.linalg.cross(D1, D2, dim=-1)
@@ -214,18 +217,23 @@ class MembraneRegulariser(EnergyTerm):
         self._ref = None   # (X_ref, its version, membrane_reference(...)) of the last X_ref
 
     def reference(self, X_ref: torch.Tensor):
-        """:func:`membrane_reference` of the triangles at ``X_ref`` (N, 3).
+        """:func:`membrane_reference` of the triangles at ``X_ref`` (N, 3), um.
 
         The reference changes once per outer step of the proximal loop while the energy is
-        evaluated many times, so the last one is kept (matched by object and version; an
-        ``X_ref`` that requires grad is never kept, so gradients w.r.t. it stay exact).
+        evaluated many times, so the last one is kept, matched by object and version
+        counter. It is neither kept nor reused for an ``X_ref`` that requires grad (so
+        gradients w.r.t. it stay exact), for inference-mode tensors (no version counter) or
+        under ``torch.func`` transforms. Writes that bypass the version counter
+        (``X_ref.data[...] = ...``, through ``.numpy()``) are not seen: pass a new tensor
+        instead (the relaxation does, at every outer step).
         """
+        keep = not (X_ref.requires_grad or X_ref.is_inference() or _functorch_wrapped(X_ref))
         m = self._ref
-        if m is not None and m[0] is X_ref and m[1] == X_ref._version:
+        if keep and m is not None and m[0] is X_ref and m[1] == X_ref._version:
             return m[2]
         X0, X1, X2 = triangle_vectors(X_ref, self.topo.tri)
         ref = membrane_reference(X1 - X0, X2 - X0)
-        self._ref = None if X_ref.requires_grad else (X_ref, X_ref._version, ref)
+        self._ref = (X_ref, X_ref._version, ref) if keep else None
         return ref
 
     def energy(self, x, params, geo=None):

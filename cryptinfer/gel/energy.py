@@ -35,7 +35,7 @@ import math
 import numpy as np
 import torch
 
-from ..energy.base import Elements, EnergyTerm, LowRank
+from ..energy.base import Elements, EnergyTerm, LowRank, element_dofs
 
 __all__ = ["NeoHookean", "NodalForces", "det3", "strain_measures", "lame", "neo_hookean_psi", "tet_volumes", "tet_step_limit"]
 
@@ -245,7 +245,7 @@ class NeoHookean(EnergyTerm):
             c = self._nodal_curvature(x, params)
             g = self._volume_gradients(x)  # (K, 4, 3)
             K = len(self.tets)
-            dof = (3 * self.tets[:, :, None] + torch.arange(3, device=x.device)).reshape(K, 12)
+            dof = element_dofs(self.tets)  # (K, 12), the same object at every call
             rows = self._slot[:, :, None].expand(K, 4, 12).reshape(-1)  # node patch a of each corner
             dofs = dof[:, None, :].expand(K, 4, 12).reshape(-1)
             vals = (g.reshape(K, 1, 12) / 4.0).expand(K, 4, 12).reshape(-1)

@@ -5,8 +5,10 @@ Every energy term describes itself as local element energies
 (reverse over reverse, batched over the elements; :func:`element_blocks`). Each block that
 a term puts in the preconditioner is projected onto the positive semi-definite cone
 (negative eigenvalues clamped to zero; area Hessians are indefinite; the blocks of a
-translation-invariant element energy in the complement of the translations: a 6 x 6
-instead of a 9 x 9 problem for triangles, the same projection), the blocks are assembled into a sparse matrix ``A`` over the
+translation-invariant element energy in the complement of the translations, the same
+projection on a smaller problem: 9 x 9 instead of 12 x 12 for gel tetrahedra, 3 x 3 instead
+of 6 x 6 for junction edges; the vertex model's triangles carry the volume term too, which
+is not translation invariant, and keep their 9 x 9 blocks), the blocks are assembled into a sparse matrix ``A`` over the
 free DOFs, and
 the cell-volume rank-one parts ``kappa grad V_c grad V_c^T`` are added exactly through the
 Woodbury identity -- never assembled dense.
@@ -26,45 +28,49 @@ Woodbury identity -- never assembled dense.
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import torch
 
+from ..energy.base import element_dofs
 from .objective import DofMap
 
-__all__ = ["element_blocks", "project_psd", "build_preconditioner", "ElementHessian", "Block"]
+__all__ = ["element_blocks", "project_psd", "build_preconditioner", "ElementHessian", "Block", "clear_caches"]
 
 
 class Block(tuple):
     """``(dof_idx (E, 3k) int64, H (E, 3k, 3k))``: exact element Hessian blocks of one group of
-    element energies (unpacks like a pair), with the group's flags
-    ``translation_invariant`` and ``in_preconditioner`` (see :class:`~cryptinfer.energy.Elements`)."""
+    element energies (unpacks like a pair), flagged ``translation_invariant`` when every
+    energy of the group is (see :class:`~cryptinfer.energy.Elements`)."""
 
-    def __new__(cls, dof, H, translation_invariant=False, in_preconditioner=True):
+    def __new__(cls, dof, H, translation_invariant=False):
         obj = super().__new__(cls, (dof, H))
         obj.translation_invariant = bool(translation_invariant)
-        obj.in_preconditioner = bool(in_preconditioner)
         return obj
+
+    def __getnewargs__(self):
+        return (self[0], self[1], self.translation_invariant)
 
 
 def _merged(elements):
-    """Group element sets that share one ``idx`` tensor (and ``in_preconditioner``) into a
-    single summed local energy: ``[(idx, fn, args, translation_invariant, in_preconditioner)]``,
-    translation-invariant when every member is.
+    """Group element sets that share one ``idx`` tensor into a single summed local energy:
+    ``[(idx, fn, args, translation_invariant)]``, translation-invariant when every member is.
 
     Terms are summed before the PSD projection rather than projected one by one: on the free
     sphere (n = 4, 8) projecting the volume's triangle blocks apart from the areas', or
-    leaving them out, took 25-40% more CG iterations.
+    leaving them out of the preconditioner, took 25-40% more CG iterations.
     """
     groups = {}
     for el in elements:
-        groups.setdefault((id(el.idx), el.in_preconditioner), []).append(el)
+        groups.setdefault(id(el.idx), []).append(el)
     out = []
-    for (_, inp), els in groups.items():
+    for els in groups.values():
         ti = all(e.translation_invariant for e in els)
         if len(els) == 1:
-            out.append((els[0].idx, els[0].fn, els[0].args, ti, inp))
+            out.append((els[0].idx, els[0].fn, els[0].args, ti))
             continue
         sizes = [len(e.args) for e in els]
         fns = [e.fn for e in els]
@@ -76,10 +82,11 @@ def _merged(elements):
                 i += k
             return total
 
-        out.append((els[0].idx, fn, tuple(a for e in els for a in e.args), ti, inp))
+        out.append((els[0].idx, fn, tuple(a for e in els for a in e.args), ti))
     return out
 
 
+@functools.lru_cache(maxsize=32)
 def _difference_map(k: int, dtype, device) -> torch.Tensor:
     """(3(k-1), 3k) ``T`` with ``T x = (x_1 - x_0, ..., x_{k-1} - x_0)`` (node-major xyz)."""
     T = torch.zeros(3 * (k - 1), 3 * k, dtype=dtype, device=device)
@@ -113,20 +120,14 @@ class _PatternCache:
         return value
 
 
-_DOF_INDEX = _PatternCache(16)    # element node index tensor -> its (E, 3k) DOF index tensor
 _ASSEMBLY = _PatternCache(4)      # tuple of DOF index tensors -> COO -> CSR map of A
 _ORDERING = _PatternCache(4)      # CSC pattern of the reduced A -> fill-reducing permutation
 
 
-def _dof_index(idx: torch.Tensor) -> torch.Tensor:
-    """(E, 3k) flat DOF indices ``3 node + d`` of the element node indices ``idx`` (E, k);
-    the same tensor object for the same ``idx`` object (so assembly patterns can be kept)."""
-    hit = _DOF_INDEX.get(id(idx), lambda ref: ref is idx)
-    if hit is not None:
-        return hit
-    E, k = idx.shape
-    dof = (3 * idx[:, :, None] + torch.arange(3, device=idx.device)).reshape(E, 3 * k)
-    return _DOF_INDEX.put(id(idx), idx, dof)
+def clear_caches() -> None:
+    """Forget the kept assembly maps and orderings (they hold arrays the size of the blocks)."""
+    _ASSEMBLY.items.clear()
+    _ORDERING.items.clear()
 
 
 def element_blocks(energy, x: torch.Tensor, params):
@@ -148,7 +149,7 @@ def element_blocks(energy, x: torch.Tensor, params):
     process).
     """
     out = []
-    for idx, fn, args, ti, inp in _merged(energy.elements(x, params)):
+    for idx, fn, args, ti in _merged(energy.elements(x, params)):
         E, k = idx.shape
         first = 3 if (ti and k > 1) else 0
         with torch.enable_grad():
@@ -157,7 +158,7 @@ def element_blocks(energy, x: torch.Tensor, params):
             if e.shape != (E,):
                 raise ValueError(f"element energy returned shape {tuple(e.shape)}, expected ({E},)")
             if not e.requires_grad:  # independent of x: zero Hessian
-                out.append(Block(_dof_index(idx), x.new_zeros((E, 3 * k, 3 * k)), ti, inp))
+                out.append(Block(element_dofs(idx), x.new_zeros((E, 3 * k, 3 * k)), ti))
                 continue
             g, = torch.autograd.grad(e.sum(), xe, create_graph=True)
             g = g.reshape(E, 3 * k)
@@ -173,7 +174,7 @@ def element_blocks(energy, x: torch.Tensor, params):
         if first:
             T = _difference_map(k, H.dtype, H.device)
             H = T.t() @ H[:, :, first:] @ T
-        out.append(Block(_dof_index(idx), H, ti, inp))
+        out.append(Block(element_dofs(idx), H, ti))
     return out
 
 
@@ -208,6 +209,7 @@ class ElementHessian:
         return self.dofs.restrict(out)
 
 
+@functools.lru_cache(maxsize=32)
 def _translation_complement(k: int, dtype, device) -> torch.Tensor:
     """(3(k-1), 3k) orthonormal rows spanning the complement of the rigid translations of
     ``k`` nodes (node-major xyz)."""
@@ -227,9 +229,10 @@ def project_psd(H: torch.Tensor, psd_rtol: float = 1e-10, translation_invariant:
     ``translation_invariant``: the blocks annihilate rigid translations of their ``m / 3``
     nodes (Hessians of translation-invariant element energies). With ``C`` orthonormal rows
     spanning the complement of the translations (:func:`_translation_complement`),
-    ``H = C^T (C H C^T) C``, so the same projection is ``C^T proj(C H C^T) C``: for triangles a
-    6 x 6 instead of a 9 x 9 eigenproblem (half the time of batched ``eigh``), the same
-    result to round-off (``tests/test_solver_parts.py``).
+    ``H = C^T (C H C^T) C``, so the same projection is ``C^T proj(C H C^T) C``: for a
+    triangle a 6 x 6 instead of a 9 x 9 eigenproblem (half the time of batched ``eigh``),
+    for a tetrahedron 9 x 9 instead of 12 x 12, the same result to round-off
+    (``tests/test_solver_parts.py``).
     """
     if translation_invariant and H.shape[-1] > 3:
         C = _translation_complement(H.shape[-1] // 3, H.dtype, H.device)
@@ -307,8 +310,8 @@ def _assemble(blocks, dofs):
     """``B^T (sum_e P_e^T H_e P_e) B`` as a scipy CSC matrix over the reduced DOFs.
 
     The block-to-CSR map is kept per tuple of DOF index tensors (the same objects at every
-    build for a given topology, see :func:`_dof_index`); blocks with fresh index tensors
-    just recompute it.
+    build for a given topology, see :func:`~cryptinfer.energy.base.element_dofs`); blocks
+    with fresh index tensors just recompute it.
     """
     n3 = 3 * dofs.n_nodes
     dof_ids = tuple(dof for dof, _ in blocks)
@@ -361,7 +364,7 @@ def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift
     blocks = element_blocks(energy, x, params) if blocks is None else blocks
     lowrank = energy.low_rank(x, params) if lowrank is None else lowrank
     blocks = [(b[0], project_psd(b[1], translation_invariant=getattr(b, "translation_invariant", False)))
-              for b in blocks if getattr(b, "in_preconditioner", True)]
+              for b in blocks]
     if kind == "lu":  # low-rank parts with an element-local (PSD) substitute: too many rows for Woodbury
         blocks += [b for lr in lowrank if lr.substitute is not None for b in lr.substitute]
         lowrank = [lr for lr in lowrank if lr.substitute is None]
