@@ -2,14 +2,13 @@
 
 Every energy term describes itself as local element energies
 (:class:`~cryptinfer.energy.Elements`); their Hessian blocks come from autograd
-(reverse over reverse, batched over the elements; :func:`element_blocks`). Each block that
-a term puts in the preconditioner is projected onto the positive semi-definite cone
-(negative eigenvalues clamped to zero; area Hessians are indefinite; the blocks of a
-translation-invariant element energy in the complement of the translations, the same
-projection on a smaller problem: 9 x 9 instead of 12 x 12 for gel tetrahedra, 3 x 3 instead
-of 6 x 6 for junction edges; the vertex model's triangles carry the volume term too, which
-is not translation invariant, and keep their 9 x 9 blocks), the blocks are assembled into a sparse matrix ``A`` over the
-free DOFs, and
+(reverse over reverse, batched over the elements; :func:`element_blocks`). Each block is
+projected onto the positive semi-definite cone (negative eigenvalues clamped to zero; area
+Hessians are indefinite; the blocks of a translation-invariant element energy in the
+complement of the translations, the same projection on a smaller problem: 9 x 9 instead of
+12 x 12 for gel tetrahedra, 3 x 3 instead of 6 x 6 for junction edges; the vertex model's
+triangles carry the volume term too, which is not translation invariant, and keep their
+9 x 9 blocks), the blocks are assembled into a sparse matrix ``A`` over the free DOFs, and
 the cell-volume rank-one parts ``kappa grad V_c grad V_c^T`` are added exactly through the
 Woodbury identity -- never assembled dense.
 
@@ -19,9 +18,10 @@ Woodbury identity -- never assembled dense.
   pattern is computed once per pattern and kept (:class:`_PatternCache`): the map from
   block entries to the CSR storage of ``A`` (assembly is then one ``bincount``), and the
   fill-reducing ordering of the reduced matrix (the factorisation then runs on the
-  pre-permuted matrix without ordering, which was half of its time). A low-rank part that names an
-  element-local ``substitute`` (the gel's nodal volumetric term, one row per node) enters
-  through the substitute's blocks instead of Woodbury.
+  pre-permuted matrix without ordering: 44 -> 38 ms per build on the 37-cell monolayer at
+  n = 4). A low-rank part that names an element-local ``substitute`` (the gel's nodal
+  volumetric term, one row per node) enters through the substitute's blocks instead of
+  Woodbury.
 * ``"jacobi"``: the diagonal of ``A + G^T W G`` (pure torch, stays on the device); cheap
   to build, but CG iterations grow with refinement.
 * ``"none"``: identity.
