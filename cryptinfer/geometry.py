@@ -65,13 +65,12 @@ class TriangleGeometry:
 
 def triangle_cross(x: torch.Tensor, tri: torch.Tensor) -> torch.Tensor:
     """(T, 3) ``(x1 - x0) x (x2 - x0)``: twice the area times the unit normal (right-hand winding)."""
-    x0, x1, x2 = triangle_vectors(x, tri)
-    return torch.linalg.cross(x1 - x0, x2 - x0, dim=-1)
+    return TriangleGeometry(x).cross(tri)
 
 
 def triangle_areas(x: torch.Tensor, tri: torch.Tensor) -> torch.Tensor:
     """(T,) triangle areas (length^2)."""
-    return 0.5 * torch.linalg.vector_norm(triangle_cross(x, tri), dim=-1)
+    return TriangleGeometry(x).areas(tri)
 
 
 def triangle_normals(x: torch.Tensor, tri: torch.Tensor) -> torch.Tensor:
