@@ -61,6 +61,7 @@ from cryptinfer.msm.tridiag import tridiag_factor_rows, tridiag_solve_rows
 
 
 WARMUPS = []   # (calls, total s) of each timeit warm-up, reported in the JSON
+LAST_MIN = [None]  # fastest timed call (ms) of the last timeit
 
 
 def timeit(fn, reps, min_warm=3, max_warm_s=15.0):
@@ -86,7 +87,14 @@ def timeit(fn, reps, min_warm=3, max_warm_s=15.0):
         t = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t)
+    LAST_MIN[0] = 1e3 * float(min(ts))
     return 1e3 * float(np.median(ts))
+
+
+def timed(out: dict, key: str, fn, reps, **kw) -> None:
+    """``out[key]`` = median ms of :func:`timeit`; the fastest call goes to ``out["min_ms"]``."""
+    out[key] = timeit(fn, reps, **kw)
+    out.setdefault("min_ms", {})[key] = LAST_MIN[0]
 
 
 def thomas_factor(d, e):
@@ -203,22 +211,22 @@ def bench_case(B, M, reps, dense_max_gb, dtype=torch.float64):
     T = 0.1 * torch.randn(B, M, generator=g, dtype=dtype)
     out = {"B": B, "M": M}
     layer = MSMLayer(r, lam, mu, learnable=True)
-    out["layer_fwd"] = timeit(lambda: layer(T), reps)
+    timed(out, "layer_fwd", lambda: layer(T), reps)
 
     def fb():
         Tg = T.detach().requires_grad_()
         res = layer(Tg)
         (res.sigma_rr.square().sum() + res.sigma_tt.sum()).backward()
         layer.zero_grad(set_to_none=True)
-    out["layer_fwd_bwd"] = timeit(fb, reps)
-    out["layer_fwd_nomid"] = timeit(lambda: layer(T, midpoints=False), reps)
+    timed(out, "layer_fwd_bwd", fb, reps)
+    timed(out, "layer_fwd_nomid", lambda: layer(T, midpoints=False), reps)
     # the whole forward written without the layer: a per-profile scipy loop and numpy
     # vectorised over the batch, with the layer's own coefficients (same discrete map)
     co = peer_coefficients(r, lam, mu)
     Tn = T.numpy()
     loop_reps = max(1, min(reps, 3)) if B > 1000 else reps
-    out["scipy_loop_fwd"] = timeit(lambda: scipy_loop_forward(Tn, co), loop_reps)
-    out["numpy_batched_fwd"] = timeit(lambda: numpy_batched_forward(Tn, co), reps)
+    timed(out, "scipy_loop_fwd", lambda: scipy_loop_forward(Tn, co), loop_reps)
+    timed(out, "numpy_batched_fwd", lambda: numpy_batched_forward(Tn, co), reps)
     with torch.no_grad():
         res = layer(T)
     out["scipy_loop_fwd_max_rel_diff"] = _max_rel_diff(res, scipy_loop_forward(Tn, co))
@@ -230,39 +238,33 @@ def bench_case(B, M, reps, dense_max_gb, dtype=torch.float64):
     n = M - 2
     brows = torch.randn(n, B, generator=g, dtype=dtype)
     fac = tridiag_factor_rows(diag, off)
-    out["cr_solve"] = timeit(lambda: tridiag_solve_rows(diag, off, brows, fac), reps)
+    timed(out, "cr_solve", lambda: tridiag_solve_rows(diag, off, brows, fac), reps)
 
     def cr_fb():
         dd, oo, bb = (x.detach().requires_grad_() for x in (diag, off, brows))
         tridiag_solve_rows(dd, oo, bb).square().sum().backward()
-    out["cr_fwd_bwd"] = timeit(cr_fb, reps)
+    timed(out, "cr_fwd_bwd", cr_fb, reps)
     sol = fused.shared_solver(diag, off)
     out["layer_solver"] = "thomas" if sol.use_thomas(B) else "cr"
 
-    def lay_solve(rhs=brows):
-        x = rhs.clone()
-        fused._solve_inplace(sol, x, prescaled=False)
-        return x
-    out["layer_solve"] = timeit(lay_solve, reps)
+    timed(out, "layer_solve", lambda: fused.shared_solve(sol, brows), reps)
 
     def lay_fb():
         s2 = fused.shared_solver(diag, off)
-        x = brows.clone()
-        fused._solve_inplace(s2, x, prescaled=False)
-        a = 2 * x
-        fused._solve_inplace(s2, a, prescaled=False)
+        x = fused.shared_solve(s2, brows)
+        a = fused.shared_solve(s2, x).mul_(2)
         return -(a * x).sum(1)
-    out["layer_solve_fwd_bwd"] = timeit(lay_fb, reps)
+    timed(out, "layer_solve_fwd_bwd", lay_fb, reps)
     dn, en, bn = diag[:, 0].numpy(), off[:, 0].numpy(), brows.numpy()
     cp, inv = thomas_factor(dn, en)
-    out["numpy_thomas_solve"] = timeit(lambda: thomas_solve(en, cp, inv, bn), reps)
+    timed(out, "numpy_thomas_solve", lambda: thomas_solve(en, cp, inv, bn), reps)
 
     def th_fb():
         c2, i2 = thomas_factor(dn, en)
         x = thomas_solve(en, c2, i2, bn)
         a = thomas_solve(en, c2, i2, 2 * x)
         return -(a * x).sum(1)
-    out["numpy_thomas_fwd_bwd"] = timeit(th_fb, reps)
+    timed(out, "numpy_thomas_fwd_bwd", th_fb, reps)
     ab = np.zeros((3, n))
     ab[0, 1:], ab[1], ab[2, :-1] = en, dn, en
     bT = np.ascontiguousarray(bn.T)
@@ -270,13 +272,13 @@ def bench_case(B, M, reps, dense_max_gb, dtype=torch.float64):
     def sp():
         for k in range(B):
             scipy.linalg.solve_banded((1, 1), ab, bT[k])
-    out["scipy_loop_solve"] = timeit(sp, loop_reps)
+    timed(out, "scipy_loop_solve", sp, loop_reps)
 
     def sp_fb():
         for k in range(B):
             x = scipy.linalg.solve_banded((1, 1), ab, bT[k])
             scipy.linalg.solve_banded((1, 1), ab, 2 * x)
-    out["scipy_loop_fwd_bwd"] = timeit(sp_fb, loop_reps)
+    timed(out, "scipy_loop_fwd_bwd", sp_fb, loop_reps)
     per = n * n * 8 / 1e9
     if per > dense_max_gb:
         out["dense_solve"] = out["dense_fwd_bwd"] = None
@@ -309,7 +311,7 @@ def bench_case(B, M, reps, dense_max_gb, dtype=torch.float64):
     ref = scipy.linalg.solve_banded((1, 1), ab, bT[0])
     x = tridiag_solve_rows(diag, off, brows, fac)[:, 0].numpy()
     out["max_abs_diff_vs_scipy"] = float(np.abs(x - ref).max())
-    out["layer_solve_max_abs_diff_vs_scipy"] = float(np.abs(lay_solve()[:, 0].numpy() - ref).max())
+    out["layer_solve_max_abs_diff_vs_scipy"] = float(np.abs(fused.shared_solve(sol, brows)[:, 0].numpy() - ref).max())
     return out
 
 
@@ -369,7 +371,7 @@ def main(out="experiments/results/bench_msm.json", smoke=False, threads=(1, 2), 
                "cpu_count": os.cpu_count(), "python": platform.python_version(),
                "torch": torch.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
                "dtype": "float64", "threads": list(threads), "reps": reps,
-               "statistic": "median ms", "dense_max_gb": dense_max_gb,
+               "statistic": "median ms (fastest call of each in rows[i]['min_ms'])", "dense_max_gb": dense_max_gb,
                "loadavg_1_5_15_start": load_start,
                "loadavg_1_5_15_end": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
                "env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "MALLOC_MMAP_THRESHOLD_",

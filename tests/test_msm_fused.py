@@ -137,3 +137,19 @@ def test_fused_rejects_nonfinite_traction(solver):
     T[1, 4] = float("inf")
     with pytest.raises(ValueError, match="T_r: contains NaN"):
         msm_solve(r, T, lam, mu, sigma_0=0.0)
+
+
+def test_shared_solve_equals_matrix_inverse(solver):
+    # the out-of-place solve (bench_msm's "layer solve") on both factorisations
+    g = torch.Generator().manual_seed(3)
+    n, B = 30, 7
+    d = 4.0 + torch.rand(n, generator=g, dtype=DT)
+    e = -torch.rand(n - 1, generator=g, dtype=DT)
+    b = torch.randn(n, B, generator=g, dtype=DT)
+    b0 = b.clone()
+    s = fused.shared_solver(d, e)
+    x = fused.shared_solve(s, b)
+    K = torch.diag(d) + torch.diag(e, 1) + torch.diag(e, -1)
+    assert s.use_thomas(B) == (solver == "thomas")
+    assert torch.allclose(x, torch.linalg.solve(K, b), atol=1e-13, rtol=0)
+    assert torch.equal(b, b0)  # out of place: the right-hand side is left alone

@@ -33,8 +33,8 @@ import torch
 from . import fem
 from .tridiag import TridiagFactor, _apply_factor_rows, tridiag_factor_rows
 
-__all__ = ["SharedSolver", "shared_solver", "shared_coefficients", "shared_forward",
-           "THOMAS_MIN_BATCH", "THOMAS_MAX_NODES"]
+__all__ = ["SharedSolver", "shared_solver", "shared_solve", "shared_coefficients",
+           "shared_forward", "THOMAS_MIN_BATCH", "THOMAS_MAX_NODES"]
 
 # Thomas sweeps cost two kernel launches per node; use them only where the batch amortises
 # that (measured on CPU: faster than cyclic reduction from B ~ 1000 at M = 200).
@@ -88,12 +88,19 @@ def shared_solver(diag: torch.Tensor, off: torch.Tensor, cr: TridiagFactor | Non
 
 def _thomas_sweeps(s: SharedSolver, x: torch.Tensor) -> None:
     """In place: ``x`` (n, B) holds ``D'^{-1} rhs`` on entry and ``K^{-1} rhs`` on exit."""
-    n = x.shape[0]
-    fwd, bwd = s.fwd, s.bwd
-    for i in range(1, n):
-        x[i].add_(x[i - 1], alpha=-fwd[i])
-    for i in range(n - 2, -1, -1):
-        x[i].add_(x[i + 1], alpha=-bwd[i])
+    # row views made once (``unbind``): indexing ``x[i]`` in the loop costs as much
+    # dispatch as the row kernel itself at B = 10 000
+    rows = x.unbind(0)
+    fwd = s.fwd
+    for i in range(1, len(rows)):
+        rows[i].add_(rows[i - 1], alpha=-fwd[i])
+    _back_rows(s, rows)
+
+
+def _back_rows(s: SharedSolver, rows) -> None:
+    bwd = s.bwd
+    for i in range(len(rows) - 2, -1, -1):
+        rows[i].add_(rows[i + 1], alpha=-bwd[i])
 
 
 def _load_forward_sweep(s: SharedSolver, A_free: torch.Tensor, T: torch.Tensor,
@@ -111,19 +118,18 @@ def _load_forward_sweep(s: SharedSolver, A_free: torch.Tensor, T: torch.Tensor,
     # the threaded BLAS, whose per-call thread hand-off stalls badly on a loaded machine
     coef = (A_free * s.inv).tolist()                # rhs_i / d'_i on T_{i-1}, T_i, T_{i+1}
     fwd = s.fwd
+    rows = up.unbind(0)
     for i in range(1, M - 1):
         c0, c1, c2 = coef[i - 1]
-        y = up[i + 2]
-        torch.mul(up[i + 3], c0, out=y)
-        y.add_(up[i + 4], alpha=c1).add_(up[i + 5], alpha=c2)
+        y = rows[i + 2]
+        torch.mul(rows[i + 3], c0, out=y)
+        y.add_(rows[i + 4], alpha=c1).add_(rows[i + 5], alpha=c2)
         if i > 1:
-            y.add_(up[i + 1], alpha=-fwd[i - 1])
+            y.add_(rows[i + 1], alpha=-fwd[i - 1])
 
 
 def _back_sweep(s: SharedSolver, x: torch.Tensor) -> None:
-    bwd = s.bwd
-    for i in range(x.shape[0] - 2, -1, -1):
-        x[i].add_(x[i + 1], alpha=-bwd[i])
+    _back_rows(s, x.unbind(0))
 
 
 def _adjoint_forward_sweep(s: SharedSolver, gp: torch.Tensor, present, gu, init: bool):
@@ -140,6 +146,7 @@ def _adjoint_forward_sweep(s: SharedSolver, gp: torch.Tensor, present, gu, init:
     terms = [[] for _ in range(M)]
     for G, coef in present:
         cl = coef.tolist()
+        G = G.unbind(0)
         if coef.shape[1] == 5:
             for j, row in enumerate(cl):
                 for o, c in enumerate(row):
@@ -152,23 +159,38 @@ def _adjoint_forward_sweep(s: SharedSolver, gp: torch.Tensor, present, gu, init:
                     terms[e].append((G[e], cb))
                 terms[e + 1].append((G[e], ca))
     if gu is not None:
+        gu_rows = gu.unbind(0)
         for m in range(1, M):
-            terms[m].append((gu[m], 1.0))
+            terms[m].append((gu_rows[m], 1.0))
     g_far = gp[M + 1].clone()
     for row, c in terms[M - 1]:
         g_far.add_(row, alpha=c)
     inv = s.inv[:, 0].tolist()
     fwd = s.fwd
+    rows = gp.unbind(0)
     for m in range(1, M - 1):
-        y = gp[m + 2]
+        y = rows[m + 2]
         iv = inv[m - 1]
         if init:
             y.mul_(iv)
         for row, c in terms[m]:
             y.add_(row, alpha=c * iv)
         if m > 1:
-            y.add_(gp[m + 1], alpha=-fwd[m - 1])
+            y.add_(rows[m + 1], alpha=-fwd[m - 1])
     return g_far
+
+
+def shared_solve(s: SharedSolver, b: torch.Tensor) -> torch.Tensor:
+    """``K^{-1} b`` for ``b`` (n, B) (node-first), out of place; no autograd.
+
+    With Thomas pivots the first pass writes ``D'^{-1} b`` into the new buffer (no separate
+    copy), then two in-place sweeps; otherwise the cyclic-reduction factor.
+    """
+    if s.use_thomas(b.shape[1]):
+        x = torch.mul(b, s.inv)
+        _thomas_sweeps(s, x)
+        return x
+    return _apply_factor_rows(s.cr, b)
 
 
 def _solve_inplace(s: SharedSolver, x: torch.Tensor, prescaled: bool) -> None:
