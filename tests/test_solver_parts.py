@@ -46,7 +46,7 @@ def _gel_setup(volumetric):
 def _functorch_blocks(energy, x, params):
     """The reference: forward-over-reverse Hessians of one element at a time under vmap."""
     out = []
-    for idx, fn, args, _ in _merged(energy.elements(x, params)):
+    for idx, fn, args, _, _ in _merged(energy.elements(x, params)):
         k = idx.shape[1]
         H = torch.func.vmap(torch.func.hessian(fn))(x.detach()[idx], *args)
         out.append(H.reshape(len(idx), 3 * k, 3 * k))

@@ -38,12 +38,18 @@ class Elements:
     projects the smaller reduced block onto the PSD cone. A wrong ``True`` corrupts the exact
     element HVP, so every flagged term is checked in ``tests/test_solver_parts.py`` (its
     element gradients sum to zero over the nodes).
+
+    ``hessian``: optional closed form ``hessian(x[idx], *args)`` -> (E, 3k, 3k) of the same
+    local energy's Hessian (node-major xyz). When every energy on the same elements has one,
+    the element blocks are their sum, without autograd (each is checked against autograd in
+    ``tests/test_local_hessians.py``).
     """
 
     idx: torch.Tensor
     fn: Callable
     args: tuple
     translation_invariant: bool = False
+    hessian: Callable | None = None
 
 
 _ELEMENT_DOFS = {}   # id(idx) -> (idx, its version, dof tensor); a few topology tensors per process

@@ -26,6 +26,7 @@ import torch
 
 from ..geometry import TriangleGeometry, cell_volumes, edge_lengths, triangle_vectors, volume_gradient_coo
 from .base import Elements, EnergyTerm, LowRank
+from .local_hessians import area_hessian, membrane_hessian, tetvol_hessian
 from .topology import Topology
 
 __all__ = ["SurfaceTension", "VolumePenalty", "LineTension", "MembraneRegulariser",
@@ -60,7 +61,7 @@ class SurfaceTension(EnergyTerm):
 
     def elements(self, x, params):
         return [Elements(self.topo.tri, _area_local, (triangle_tensions(params["gamma"], self.topo),),
-                         translation_invariant=True)]
+                         translation_invariant=True, hessian=area_hessian)]
 
 
 def _tetvol_local(xe, W, Wo):
@@ -119,7 +120,7 @@ class VolumePenalty(EnergyTerm):
             pp = torch.cat([p, p.new_zeros(1)])
             w = pp[cells] * t.tri_sign.to(x.dtype)                   # (T, 2) per owner
             Wo = (w[:, :, None] * cent[cells]).sum(1)                # (T, 3)
-        return [Elements(t.tri, _tetvol_local, (w.sum(1), Wo))]
+        return [Elements(t.tri, _tetvol_local, (w.sum(1), Wo), hessian=tetvol_hessian)]
 
     def low_rank(self, x, params):
         t = self.topo
@@ -253,4 +254,5 @@ class MembraneRegulariser(EnergyTerm):
         H, detG, A_ref, _ = self.reference(params["X_ref"])
         mu = torch.as_tensor(params["reg_mu"], dtype=x.dtype, device=x.device).expand(len(tri))
         lam = torch.as_tensor(params["reg_lam"], dtype=x.dtype, device=x.device).expand(len(tri))
-        return [Elements(tri, _membrane_local, (H, detG, A_ref, mu, lam), translation_invariant=True)]
+        return [Elements(tri, _membrane_local, (H, detG, A_ref, mu, lam), translation_invariant=True,
+                         hessian=membrane_hessian)]

@@ -36,6 +36,7 @@ import scipy.sparse.linalg as spla
 import torch
 
 from ..energy.base import element_dofs
+from ..energy.local_hessians import summed_hessian
 from .objective import DofMap
 
 __all__ = ["element_blocks", "project_psd", "build_preconditioner", "ElementHessian", "Block", "clear_caches"]
@@ -55,9 +56,21 @@ class Block(tuple):
         return (self[0], self[1], self.translation_invariant)
 
 
+def _summed(fns, sizes):
+    """``f(xe, *args) = sum_i fns[i](xe, *args_i)`` with the members' args concatenated."""
+    def fn(xe, *args):
+        total, i = 0.0, 0
+        for f, k in zip(fns, sizes):
+            total = total + f(xe, *args[i:i + k])
+            i += k
+        return total
+    return fn
+
+
 def _merged(elements):
     """Group element sets that share one ``idx`` tensor into a single summed local energy:
-    ``[(idx, fn, args, translation_invariant)]``, translation-invariant when every member is.
+    ``[(idx, fn, args, translation_invariant, hessian)]``, translation-invariant when every
+    member is; ``hessian`` is the sum of the members' closed forms (None unless all have one).
 
     Terms are summed before the PSD projection rather than projected one by one: on the free
     sphere (n = 4, 8) projecting the volume's triangle blocks apart from the areas', or
@@ -69,20 +82,13 @@ def _merged(elements):
     out = []
     for els in groups.values():
         ti = all(e.translation_invariant for e in els)
+        hess = [e.hessian for e in els]
         if len(els) == 1:
-            out.append((els[0].idx, els[0].fn, els[0].args, ti))
+            out.append((els[0].idx, els[0].fn, els[0].args, ti, hess[0]))
             continue
         sizes = [len(e.args) for e in els]
-        fns = [e.fn for e in els]
-
-        def fn(xe, *args, fns=fns, sizes=sizes):
-            total, i = 0.0, 0
-            for f, k in zip(fns, sizes):
-                total = total + f(xe, *args[i:i + k])
-                i += k
-            return total
-
-        out.append((els[0].idx, fn, tuple(a for e in els for a in e.args), ti))
+        h = None if None in hess else (summed_hessian(hess, sizes) or _summed(hess, sizes))
+        out.append((els[0].idx, _summed([e.fn for e in els], sizes), tuple(a for e in els for a in e.args), ti, h))
     return out
 
 
@@ -149,8 +155,15 @@ def element_blocks(energy, x: torch.Tensor, params):
     process).
     """
     out = []
-    for idx, fn, args, ti in _merged(energy.elements(x, params)):
+    for idx, fn, args, ti, hess in _merged(energy.elements(x, params)):
         E, k = idx.shape
+        if hess is not None:  # a closed form for every member of the group: no autograd
+            with torch.no_grad():
+                H = hess(x.detach()[idx], *(a.detach() if torch.is_tensor(a) else a for a in args))
+            if H.shape != (E, 3 * k, 3 * k):
+                raise ValueError(f"element Hessian returned shape {tuple(H.shape)}, expected ({E}, {3 * k}, {3 * k})")
+            out.append(Block(element_dofs(idx), H, ti))
+            continue
         first = 3 if (ti and k > 1) else 0
         with torch.enable_grad():
             xe = x.detach()[idx].requires_grad_(True)  # (E, k, 3)

@@ -1,0 +1,91 @@
+"""Closed-form triangle Hessians (cryptinfer.energy.local_hessians) against autograd.
+
+Each formula is checked against ``torch.func.hessian`` of the local energy it claims to
+differentiate, on random (including nearly flat and strongly sheared) triangles; then the
+element blocks of a whole vertex energy with the closed forms against the same blocks by
+autograd (the closed forms stripped), which is the path every other term still takes.
+"""
+import dataclasses
+
+import pytest
+import torch
+
+from cryptinfer.energy.local_hessians import area_hessian, cross_matrix, membrane_hessian, tetvol_hessian
+from cryptinfer.energy.terms import _area_local, _membrane_local, _tetvol_local, membrane_reference
+from cryptinfer.solver.precond import element_blocks
+
+from test_solver_parts import _vertex_setup
+
+D = torch.float64
+
+
+def _triangles(E=40, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    xe = torch.randn(E, 3, 3, generator=g, dtype=D)
+    xe[:5, 2] = 0.5 * (xe[:5, 0] + xe[:5, 1]) + 1e-3 * torch.randn(5, 3, generator=g, dtype=D)  # nearly flat
+    xe[5:10, 1] = xe[5:10, 0] + 20.0 * (xe[5:10, 1] - xe[5:10, 0])                               # long edge
+    return xe, g
+
+
+def _autograd(fn, xe, *args):
+    return torch.func.vmap(torch.func.hessian(fn))(xe, *args).reshape(len(xe), 9, 9)
+
+
+def _close(H, R):
+    scale = R.abs().amax(dim=(1, 2), keepdim=True)
+    return float(((H - R).abs() / scale).max())
+
+
+def test_cross_matrix_is_the_cross_product():
+    g = torch.Generator().manual_seed(3)
+    v, w = torch.randn(2, 7, 3, generator=g, dtype=D)
+    assert torch.allclose(cross_matrix(v) @ w[..., None], torch.linalg.cross(v, w, dim=-1)[..., None], atol=1e-14)
+
+
+def test_area_hessian():
+    xe, g = _triangles()
+    G = 0.5 + torch.rand(len(xe), generator=g, dtype=D)
+    assert _close(area_hessian(xe, G), _autograd(_area_local, xe, G)) < 1e-11
+
+
+def test_tetvol_hessian():
+    xe, g = _triangles(seed=1)
+    W = torch.randn(len(xe), generator=g, dtype=D)
+    Wo = torch.randn(len(xe), 3, generator=g, dtype=D)
+    assert _close(tetvol_hessian(xe, W, Wo), _autograd(_tetvol_local, xe, W, Wo)) < 1e-12
+
+
+@pytest.mark.parametrize("strain", [0.0, 0.05, 0.5])
+def test_membrane_hessian(strain):
+    # at the reference (strain 0) and away from it; reference triangles near the current ones
+    xe, g = _triangles(seed=2)
+    X = xe + strain * torch.randn(xe.shape, generator=g, dtype=D)
+    H, detG, A_ref, _ = membrane_reference(X[:, 1] - X[:, 0], X[:, 2] - X[:, 0])
+    mu = 0.1 + torch.rand(len(xe), generator=g, dtype=D)
+    lam = 0.1 + torch.rand(len(xe), generator=g, dtype=D)
+    args = (H, detG, A_ref, mu, lam)
+    assert _close(membrane_hessian(xe, *args), _autograd(_membrane_local, xe, *args)) < 1e-10
+
+
+def test_closed_forms_equal_autograd_blocks_on_a_vertex_energy():
+    energy, x, params = _vertex_setup(seed=4)
+
+    class Stripped:  # the same elements without closed forms: element_blocks uses autograd
+        def elements(self, x, params):
+            return [dataclasses.replace(e, hessian=None) for e in energy.elements(x, params)]
+
+    assert any(e.hessian is not None for e in energy.elements(x, params))
+    fast, slow = element_blocks(energy, x, params), element_blocks(Stripped(), x, params)
+    assert len(fast) == len(slow) == 2          # triangles (three terms summed) and junction edges
+    for b1, b2 in zip(fast, slow):
+        assert torch.equal(b1[0], b2[0]) and b1.translation_invariant == b2.translation_invariant
+        assert float((b1[1] - b2[1]).abs().max()) <= 1e-11 * float(b2[1].abs().max())
+
+
+def test_closed_form_float32_matches_float64():
+    xe, g = _triangles(seed=5)
+    G = 0.5 + torch.rand(len(xe), generator=g, dtype=D)
+    H64 = area_hessian(xe, G)
+    H32 = area_hessian(xe.float(), G.float())
+    assert H32.dtype == torch.float32
+    assert _close(H32.double(), H64) < 1e-3
