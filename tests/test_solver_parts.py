@@ -291,3 +291,21 @@ def test_block_pickles_and_kept_patterns_follow_the_gel_substitute():
     finally:
         P._assembly_map = orig
     assert len(calls) == 1
+
+
+@pytest.mark.parametrize("mix", ["all-indefinite", "mixed", "all-psd"])
+def test_project_psd_is_the_eigenvalue_clamp(mix):
+    from cryptinfer.solver.precond import project_psd
+    g = torch.Generator().manual_seed(5)
+    A = torch.randn(12, 6, 6, generator=g, dtype=D)
+    H = A + A.transpose(1, 2)
+    psd = A @ A.transpose(1, 2)
+    if mix == "mixed":
+        H[::2] = psd[::2]
+    elif mix == "all-psd":
+        H = psd
+    w, Q = torch.linalg.eigh(H)
+    ref = (Q * w.clamp_min(0.0)[..., None, :]) @ Q.transpose(1, 2)
+    out = project_psd(H)
+    assert torch.allclose(out, ref, atol=1e-12, rtol=0)
+    assert float(torch.linalg.eigvalsh(out).min()) >= -1e-12

@@ -256,8 +256,12 @@ def project_psd(H: torch.Tensor, psd_rtol: float = 1e-10, translation_invariant:
     shift = (psd_rtol * tr / m)[:, None, None] * torch.eye(m, dtype=H.dtype, device=H.device)
     _, info = torch.linalg.cholesky_ex(H + shift)
     bad = info != 0
-    if not bool(bad.any()):
+    nbad = int(bad.sum())
+    if nbad == 0:
         return H
+    if nbad == len(H):   # the vertex model's triangle blocks: no masked copies
+        w, Q = torch.linalg.eigh(H)
+        return (Q * w.clamp_min(0.0)[..., None, :]) @ Q.transpose(-1, -2)
     w, Q = torch.linalg.eigh(H[bad])
     out = H.clone()
     out[bad] = (Q * w.clamp_min(0.0)[..., None, :]) @ Q.transpose(-1, -2)
