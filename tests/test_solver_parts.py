@@ -309,3 +309,30 @@ def test_project_psd_is_the_eigenvalue_clamp(mix):
     out = project_psd(H)
     assert torch.allclose(out, ref, atol=1e-12, rtol=0)
     assert float(torch.linalg.eigvalsh(out).min()) >= -1e-12
+
+
+def test_assembly_map_equals_dense_sum_for_mixed_element_sizes():
+    """Triangles, tetrahedra and edges sharing nodes, a node in no element, repeated element
+    node sets: the CSR built from node pairs is the dense sum of the scattered blocks."""
+    from cryptinfer.solver import precond as P
+    from cryptinfer.energy.base import element_dofs
+    rng = np.random.default_rng(7)
+    N = 23                                       # node 22 is in no element
+    blocks = []
+    for E, k in ((30, 3), (12, 4), (9, 2)):
+        idx = torch.as_tensor(np.stack([rng.choice(22, k, replace=False) for _ in range(E)]))
+        idx[-1] = idx[0]                         # the same element twice
+        H = torch.as_tensor(rng.standard_normal((E, 3 * k, 3 * k)))
+        blocks.append((element_dofs(idx), H))
+    pos, indptr, indices = P._assembly_map(blocks, 3 * N)
+    vals = np.concatenate([H.numpy().reshape(-1) for _, H in blocks])
+    A = np.zeros((3 * N, 3 * N))
+    rows = np.repeat(np.arange(3 * N), np.diff(indptr))
+    np.add.at(A, (rows, indices), np.bincount(pos, weights=vals, minlength=len(indices)))
+    ref = np.zeros((3 * N, 3 * N))
+    for dof, H in blocks:
+        for d, h in zip(dof.numpy(), H.numpy()):
+            ref[np.ix_(d, d)] += h
+    assert np.allclose(A, ref, rtol=0, atol=1e-12)
+    assert all(np.all(np.diff(indices[a:b]) > 0) for a, b in zip(indptr[:-1], indptr[1:]))  # sorted, unique
+    assert indptr[3 * 22 + 3] == indptr[3 * 22]  # the isolated node has no entries
