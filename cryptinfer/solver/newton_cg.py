@@ -45,9 +45,9 @@ class NewtonOptions:
     max_iter : Newton steps.  max_cg : HVPs per Newton step.
     precond : "lu" | "jacobi" | "none".  hvp_mode : "auto" (default) | "reverse" |
     "element" | "forward" (see :class:`~cryptinfer.solver.objective.Objective`; all exact
-    autograd HVPs). An element HVP is the cheapest product (0.2-0.3 of a gradient against
-    0.75-0.8 for double backward), but it needs the element Hessian blocks (12-15
-    gradients) at its Newton step; "auto" uses element products at the Newton steps whose
+    HVPs). An element HVP is the cheapest product (0.2-0.35 of a gradient against 0.8-0.9
+    for double backward), but it needs the element Hessian blocks at its Newton step (4-6
+    gradients for the vertex model's closed forms, more by autograd); "auto" uses element products at the Newton steps whose
     preconditioner is rebuilt (the blocks are computed then anyway) and double backward at
     the others (measured in ``experiments/bench_relax.py``). "forward" does not support the
     slaved parametrisation (no forward-mode AD through the sparse basis product).

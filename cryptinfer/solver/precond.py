@@ -152,7 +152,9 @@ def element_blocks(energy, x: torch.Tensor, params):
     to round-off (``tests/test_solver_parts.py``) in 2.3-2.4x less time (measured on one
     core: 21 against 51 ms for 2 832 triangles with every vertex term, 40 against 94 ms for
     6 144), and without functorch's first-call cost (about 1.6 s of imports and tracing per
-    process).
+    process). A group whose every member supplies a closed-form ``hessian``
+    (:class:`~cryptinfer.energy.Elements`; the vertex model's triangle terms) skips autograd
+    and sums those instead.
     """
     out = []
     for idx, fn, args, ti, hess in _merged(energy.elements(x, params)):
