@@ -316,8 +316,9 @@ def _assembly_map(blocks, n3):
 
     Built from the node pairs that share an element (``sum_e k_e^2`` of them) rather than
     from every DOF entry (9x as many): the unique, sorted node pairs ``(I, J)`` give each
-    DOF row ``3I + a`` the columns ``3J + b`` of all ``J`` paired with ``I``, in order. At
-    98 304 triangles this takes 0.1 s instead of 1.3 s for sorting 8 million entries.
+    DOF row ``3I + a`` the columns ``3J + b`` of all ``J`` paired with ``I``, in order. Over a
+    sphere continuation to 98 304 triangles (six patterns, the last with 8 million block
+    entries) it took 0.61 s instead of 1.74 s.
     """
     N = n3 // 3
     groups, keys = [], []
