@@ -1,8 +1,10 @@
 """Preconditioners for Newton-CG built from per-element Hessian blocks.
 
 Every energy term describes itself as local element energies
-(:class:`~cryptinfer.energy.Elements`); their Hessian blocks come from autograd
-(reverse over reverse, batched over the elements; :func:`element_blocks`). Each block is
+(:class:`~cryptinfer.energy.Elements`); their Hessian blocks come from the terms' closed
+forms where every term on the same elements has one (the vertex model's triangles,
+:mod:`cryptinfer.energy.local_hessians`), otherwise from autograd (reverse over reverse,
+batched over the elements; :func:`element_blocks`). Each block is
 projected onto the positive semi-definite cone (negative eigenvalues clamped to zero; area
 Hessians are indefinite; the blocks of a translation-invariant element energy in the
 complement of the translations, the same projection on a smaller problem: 9 x 9 instead of
@@ -262,12 +264,16 @@ def project_psd(H: torch.Tensor, psd_rtol: float = 1e-10, translation_invariant:
     if nbad == 0:
         return H
     if nbad == len(H):   # the vertex model's triangle blocks: no masked copies
-        w, Q = torch.linalg.eigh(H)
-        return (Q * w.clamp_min(0.0)[..., None, :]) @ Q.transpose(-1, -2)
-    w, Q = torch.linalg.eigh(H[bad])
+        return _clamped(H)
     out = H.clone()
-    out[bad] = (Q * w.clamp_min(0.0)[..., None, :]) @ Q.transpose(-1, -2)
+    out[bad] = _clamped(H[bad])
     return out
+
+
+def _clamped(H: torch.Tensor) -> torch.Tensor:
+    """``Q max(w, 0) Q^T`` for symmetric ``H`` (E, m, m) = ``Q w Q^T``."""
+    w, Q = torch.linalg.eigh(H)
+    return (Q * w.clamp_min(0.0)[..., None, :]) @ Q.transpose(-1, -2)
 
 
 class _Identity:
