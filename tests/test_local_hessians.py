@@ -89,3 +89,69 @@ def test_closed_form_float32_matches_float64():
     H32 = area_hessian(xe.float(), G.float())
     assert H32.dtype == torch.float32
     assert _close(H32.double(), H64) < 1e-3
+
+
+def _gn_reference(xe, G, args):
+    """Independent Gauss-Newton blocks from autograd pieces: ``G/(2s) J^T (I - n n^T) J`` for
+    the area (``J = dc/dx`` of ``c = a x b``) and ``A_ref (mu/2 d2 trC + lam dL dL^T)`` for the
+    membrane (trC quadratic, so its Hessian is exact)."""
+    H, detG, A_ref, mu, lam = args
+
+    def cvec(x):
+        return torch.linalg.cross(x[1] - x[0], x[2] - x[0], dim=-1)
+
+    def trC(x, h):
+        a, b = x[1] - x[0], x[2] - x[0]
+        return h[0] * (a @ a) + h[1] * (a @ b) + h[2] * (b @ b)
+
+    def logratio(x, dg):
+        return torch.log(torch.linalg.vector_norm(cvec(x))) - 0.5 * torch.log(dg)
+
+    out_a, out_m = [], []
+    for i in range(len(xe)):
+        J = torch.autograd.functional.jacobian(cvec, xe[i]).reshape(3, 9)
+        c = cvec(xe[i])
+        s = torch.linalg.vector_norm(c)
+        P = torch.eye(3, dtype=D) - torch.outer(c, c) / s**2
+        out_a.append(G[i].clamp_min(0) / (2 * s) * J.T @ P @ J)
+        d2t = torch.autograd.functional.hessian(lambda x: trC(x, H[i]), xe[i]).reshape(9, 9)
+        dL = torch.autograd.functional.jacobian(lambda x: logratio(x, detG[i]), xe[i]).reshape(9)
+        out_m.append(A_ref[i] * (mu[i] / 2 * d2t + lam[i] * torch.outer(dL, dL)))
+    return torch.stack(out_a), torch.stack(out_m)
+
+
+def test_gauss_newton_blocks_are_psd_and_match_an_independent_construction():
+    from cryptinfer.energy.local_hessians import summed_hessian
+    xe, g = _triangles(E=24, seed=6)
+    G = torch.rand(len(xe), generator=g, dtype=D) - 0.2            # some negative: clamped
+    X = xe + 0.1 * torch.randn(xe.shape, generator=g, dtype=D)
+    Hm, detG, A_ref, _ = membrane_reference(X[:, 1] - X[:, 0], X[:, 2] - X[:, 0])
+    mu = 0.1 + torch.rand(len(xe), generator=g, dtype=D)
+    lam = 0.1 + torch.rand(len(xe), generator=g, dtype=D)
+    margs = (Hm, detG, A_ref, mu, lam)
+    W = torch.randn(len(xe), generator=g, dtype=D)
+    Wo = torch.randn(len(xe), 3, generator=g, dtype=D)
+    ref_a, ref_m = _gn_reference(xe, G, margs)
+    gn_a = summed_hessian([area_hessian], [1], gauss_newton=True)(xe, G)
+    gn_m = summed_hessian([membrane_hessian], [5], gauss_newton=True)(xe, *margs)
+    assert _close(gn_a[G > 0], ref_a[G > 0]) < 1e-11
+    assert float(gn_a[G <= 0].abs().max()) == 0.0
+    assert _close(gn_m, ref_m) < 1e-10
+    total = summed_hessian([area_hessian, tetvol_hessian, membrane_hessian], [1, 2, 5], gauss_newton=True)
+    H = total(xe, G, W, Wo, *margs)
+    assert _close(H, gn_a + gn_m) < 1e-13                             # the volume term drops out
+    w = torch.linalg.eigvalsh(H)
+    assert float((w.min(-1).values / w.max(-1).values.clamp_min(1e-300)).min()) > -1e-12   # PSD
+    # the exact blocks are indefinite on the same triangles: the projection has work to do
+    E = summed_hessian([area_hessian, tetvol_hessian, membrane_hessian], [1, 2, 5])(xe, G, W, Wo, *margs)
+    assert float(torch.linalg.eigvalsh(E).min()) < -1e-3
+
+
+def test_gauss_newton_element_blocks_are_flagged_psd():
+    energy, x, params = _vertex_setup(seed=7)
+    exact = element_blocks(energy, x, params)
+    gn = element_blocks(energy, x, params, gauss_newton=True)
+    assert [b.psd for b in exact] == [False, False]
+    assert [b.psd for b in gn] == [True, False]        # triangles: closed Gauss-Newton form; edges: autograd
+    assert torch.equal(gn[1][1], exact[1][1]) and torch.equal(gn[0][0], exact[0][0])
+    assert not torch.allclose(gn[0][1], exact[0][1])

@@ -46,7 +46,7 @@ def _gel_setup(volumetric):
 def _functorch_blocks(energy, x, params):
     """The reference: forward-over-reverse Hessians of one element at a time under vmap."""
     out = []
-    for idx, fn, args, _, _ in _merged(energy.elements(x, params)):
+    for idx, fn, args, *_ in _merged(energy.elements(x, params)):
         k = idx.shape[1]
         H = torch.func.vmap(torch.func.hessian(fn))(x.detach()[idx], *args)
         out.append(H.reshape(len(idx), 3 * k, 3 * k))
@@ -336,3 +336,31 @@ def test_assembly_map_equals_dense_sum_for_mixed_element_sizes():
     assert np.allclose(A, ref, rtol=0, atol=1e-12)
     assert all(np.all(np.diff(indices[a:b]) > 0) for a, b in zip(indptr[:-1], indptr[1:]))  # sorted, unique
     assert indptr[3 * 22 + 3] == indptr[3 * 22]  # the isolated node has no entries
+
+
+def test_preconditioner_blocks_auto_resolution_and_the_same_equilibrium():
+    """``precond_blocks="auto"`` resolves to Gauss-Newton blocks for a tissue on a substrate
+    and to projected exact blocks for a free cell (recorded in the result's options); the
+    preconditioner changes the path, not the equilibrium (the same energy and cell vertices;
+    face-interior nodes, which the slaved parametrisation lays out from the path's last
+    reference, may differ tangentially by more)."""
+    from cryptinfer.mesh import single_cell
+    mono = hex_monolayer(1, n=2)
+    vm = VertexModel(mono, dtype=D)
+    g = radial_pattern(mono, apical=lambda r: 1 + 4 * np.exp(-r**2 / 4), basal=1.0, lateral=0.5, dtype=D)
+    p = vm.params(g, kappa=1e4)
+    auto = relax(vm, p, vm.rigid_substrate_dofs())
+    proj = relax(vm, p, vm.rigid_substrate_dofs(), options=RelaxOptions(newton=NewtonOptions(precond_blocks="projected")))
+    assert auto.success and proj.success
+    assert auto.options["newton"]["precond_blocks"] == "gauss-newton"
+    assert proj.options["newton"]["precond_blocks"] == "projected"
+    energy = lambda r: sum(float(v) for v in r.breakdown.values())
+    assert abs(energy(auto) - energy(proj)) <= 1e-8 * abs(energy(proj))
+    base = torch.zeros(mono.n_nodes, dtype=torch.bool)
+    base[torch.as_tensor(mono.base_tri).reshape(-1)] = True
+    assert float((auto.x - proj.x)[base].abs().max()) < 1e-5 * mono.width
+    cell = VertexModel(single_cell(n=1), dtype=D)
+    free = relax(cell, cell.params(cell.uniform_gamma(1.0), kappa=1e4), cell.free_dofs(), options=RelaxOptions(max_outer=1))
+    assert free.options["newton"]["precond_blocks"] == "projected"
+    with pytest.raises(ValueError, match="precond_blocks"):
+        NewtonOptions(precond_blocks="exact")

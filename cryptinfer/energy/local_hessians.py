@@ -135,28 +135,42 @@ class TriangleHessian:
     ``(x0, a, b)`` (``Y01``, ``Y02`` None for a translation-invariant energy) from the shared
     :class:`_Edges` ``e``; calling the object, ``h(xe, *args)`` with ``xe`` (..., 3, 3) (node,
     xyz), gives the (..., 9, 9) node-coordinate Hessian (node-major ``(x0, x1, x2)``); its
-    docstring is that of ``blocks`` and describes the call.
+    docstring is that of ``blocks`` and describes the call. ``gauss_newton`` (optional, same
+    signature as ``blocks``): the blocks of a positive semi-definite Gauss-Newton
+    approximation (see :func:`summed_hessian`).
     """
 
-    def __init__(self, blocks):
+    def __init__(self, blocks, gauss_newton=None):
         self.blocks = blocks
+        self.gauss_newton = gauss_newton
         self.__doc__ = blocks.__doc__
 
     def __call__(self, xe: torch.Tensor, *args) -> torch.Tensor:
         return _node_blocks(*self.blocks(_Edges(xe), *args))
 
 
-def summed_hessian(hessians, sizes):
+def summed_hessian(hessians, sizes, gauss_newton: bool = False):
     """The closed-form Hessian of a sum of triangle energies (each with its ``sizes[i]``
     args, concatenated) as one :class:`TriangleHessian`-like callable: the blocks are summed
-    and mapped to node coordinates once. None unless every member is a TriangleHessian."""
+    and mapped to node coordinates once. None unless every member is a TriangleHessian.
+
+    ``gauss_newton``: sum the members' Gauss-Newton blocks instead (None unless every member
+    has them). They are positive semi-definite by construction, for non-negative tensions and
+    moduli (negative ones are clamped to zero): the area keeps ``J^T (I - n n^T) J / (2 s)``
+    and drops ``K(n) / 2``; the membrane keeps ``mu/2 d2 trC + lam dL dL^T`` and drops
+    ``(lam L - mu) d2L``; the tetrahedral volume term (bilinear, indefinite) drops out, its
+    cell's ``kappa grad V grad V^T`` staying exact in the preconditioner's low-rank part.
+    """
     if not all(isinstance(h, TriangleHessian) for h in hessians):
         return None
+    if gauss_newton and any(h.gauss_newton is None for h in hessians):
+        return None
+    parts = [h.gauss_newton if gauss_newton else h.blocks for h in hessians]
 
     def hess(xe, *args):
         e, total, i = _Edges(xe), [None] * 5, 0
-        for h, k in zip(hessians, sizes):
-            total = [_add(p, q) for p, q in zip(total, h.blocks(e, *args[i:i + k]))]
+        for blocks, k in zip(parts, sizes):
+            total = [_add(p, q) for p, q in zip(total, blocks(e, *args[i:i + k]))]
             i += k
         Y11, Y12, Y22, Y01, Y02 = total
         return _node_blocks(Y11, Y12, Y22, Y01, Y02)
@@ -170,6 +184,29 @@ def _area_blocks(e: _Edges, G):
     return (f * _col(e.bb) * e.nn,
             f * (e.JJab - _outer(e.ja, e.jb)) - _col(0.5 * G) * cross_matrix(e.n),
             f * _col(e.aa) * e.nn, None, None)
+
+
+def _area_gn_blocks(e: _Edges, G):
+    """Gauss-Newton blocks of ``G * area`` (:func:`summed_hessian`): the exact blocks without
+    ``-G/2 [n]``, with ``G`` clamped at zero."""
+    f = _col(0.5 * G.clamp_min(0.0) / e.s)
+    return f * _col(e.bb) * e.nn, f * (e.JJab - _outer(e.ja, e.jb)), f * _col(e.aa) * e.nn, None, None
+
+
+def _membrane_gn_blocks(e: _Edges, H, detG, A_ref, mu, lam):
+    """Gauss-Newton blocks of the membrane energy: ``A_ref (mu/2 d2 trC + lam dL dL^T)``
+    (:func:`summed_hessian`), with ``mu`` and ``lam`` clamped at zero."""
+    m = A_ref * mu.clamp_min(0.0)
+    c2 = _col(A_ref * lam.clamp_min(0.0) / (e.s * e.s))
+    return (_scaled_eye(m * H[..., 0], e.a) + c2 * _outer(e.ja, e.ja),
+            _scaled_eye(0.5 * m * H[..., 1], e.a) + c2 * _outer(e.ja, e.jb),
+            _scaled_eye(m * H[..., 2], e.a) + c2 * _outer(e.jb, e.jb), None, None)
+
+
+def _tetvol_gn_blocks(e: _Edges, W, Wo):
+    """Gauss-Newton blocks of the tetrahedral volume term: zero (:func:`summed_hessian`)."""
+    Z = torch.zeros_like(e.xe)
+    return Z, Z, Z, None, None
 
 
 def _membrane_blocks(e: _Edges, H, detG, A_ref, mu, lam):
@@ -198,6 +235,6 @@ def _tetvol_blocks(e: _Edges, W, Wo):
             -w * cross_matrix(e.b), w * cross_matrix(e.a))
 
 
-area_hessian = TriangleHessian(_area_blocks)
-membrane_hessian = TriangleHessian(_membrane_blocks)
-tetvol_hessian = TriangleHessian(_tetvol_blocks)
+area_hessian = TriangleHessian(_area_blocks, _area_gn_blocks)
+membrane_hessian = TriangleHessian(_membrane_blocks, _membrane_gn_blocks)
+tetvol_hessian = TriangleHessian(_tetvol_blocks, _tetvol_gn_blocks)

@@ -56,6 +56,12 @@ class NewtonOptions:
     cg_rtol : largest relative CG residual (forcing term).
     max_stall : consecutive accepted steps shorter than 1e-6 that do not lower ``max|grad|``
         after which the solve stops (status 4): the energy can no longer resolve progress.
+    precond_blocks : "auto" (default) | "projected" | "gauss-newton": the element blocks of
+        an "lu" or "jacobi" preconditioner built by :func:`~cryptinfer.solver.relax`
+        (:func:`~cryptinfer.solver.precond.build_preconditioner`). "auto" is resolved by
+        ``relax``: "projected" when every coordinate is free (a free cell: the tensions'
+        curvature terms are balanced by the pressure, which the Gauss-Newton blocks leave
+        out), "gauss-newton" when nodes are held (a substrate, fixed nodes).
     precond_refresh : the preconditioner is rebuilt when a CG solve needs more than this
         factor times the iterations of the first solve after the last build (or at least
         8); 0 rebuilds it at every Newton step.
@@ -71,6 +77,11 @@ class NewtonOptions:
     precond_refresh: float = 2.0
     cg_rtol: float = 0.05
     max_stall: int = 5
+    precond_blocks: str = "auto"
+
+    def __post_init__(self):
+        if self.precond_blocks not in ("auto", "projected", "gauss-newton"):
+            raise ValueError(f"precond_blocks must be 'auto', 'projected' or 'gauss-newton', got {self.precond_blocks!r}")
 
 
 def pcg(hvp, b, M, rtol: float, maxiter: int):

@@ -40,22 +40,26 @@ import torch
 from ..energy.base import element_dofs
 from ..energy.local_hessians import summed_hessian
 from .objective import DofMap
+from .ordering import dense_rows, nested_dissection
 
-__all__ = ["element_blocks", "project_psd", "build_preconditioner", "ElementHessian", "Block", "clear_caches"]
+__all__ = ["element_blocks", "project_psd", "build_preconditioner", "ElementHessian", "Block", "clear_caches",
+           "BLOCK_KINDS"]
 
 
 class Block(tuple):
-    """``(dof_idx (E, 3k) int64, H (E, 3k, 3k))``: exact element Hessian blocks of one group of
+    """``(dof_idx (E, 3k) int64, H (E, 3k, 3k))``: element Hessian blocks of one group of
     element energies (unpacks like a pair), flagged ``translation_invariant`` when every
-    energy of the group is (see :class:`~cryptinfer.energy.Elements`)."""
+    energy of the group is (see :class:`~cryptinfer.energy.Elements`), and ``psd`` when the
+    blocks are positive semi-definite by construction (Gauss-Newton blocks: no projection)."""
 
-    def __new__(cls, dof, H, translation_invariant=False):
+    def __new__(cls, dof, H, translation_invariant=False, psd=False):
         obj = super().__new__(cls, (dof, H))
         obj.translation_invariant = bool(translation_invariant)
+        obj.psd = bool(psd)
         return obj
 
     def __getnewargs__(self):
-        return (self[0], self[1], self.translation_invariant)
+        return (self[0], self[1], self.translation_invariant, self.psd)
 
 
 def _summed(fns, sizes):
@@ -69,10 +73,13 @@ def _summed(fns, sizes):
     return fn
 
 
-def _merged(elements):
+def _merged(elements, gauss_newton: bool = False):
     """Group element sets that share one ``idx`` tensor into a single summed local energy:
-    ``[(idx, fn, args, translation_invariant, hessian)]``, translation-invariant when every
-    member is; ``hessian`` is the sum of the members' closed forms (None unless all have one).
+    ``[(idx, fn, args, translation_invariant, hessian, psd)]``, translation-invariant when
+    every member is; ``hessian`` is the sum of the members' closed forms (None unless all
+    have one). ``gauss_newton``: where every member has Gauss-Newton blocks
+    (:func:`~cryptinfer.energy.local_hessians.summed_hessian`), ``hessian`` sums those and
+    ``psd`` is True.
 
     Terms are summed before the PSD projection rather than projected one by one: on the free
     sphere (n = 4, 8) projecting the volume's triangle blocks apart from the areas', or
@@ -85,12 +92,14 @@ def _merged(elements):
     for els in groups.values():
         ti = all(e.translation_invariant for e in els)
         hess = [e.hessian for e in els]
-        if len(els) == 1:
-            out.append((els[0].idx, els[0].fn, els[0].args, ti, hess[0]))
-            continue
         sizes = [len(e.args) for e in els]
-        h = None if None in hess else (summed_hessian(hess, sizes) or _summed(hess, sizes))
-        out.append((els[0].idx, _summed([e.fn for e in els], sizes), tuple(a for e in els for a in e.args), ti, h))
+        gn = summed_hessian(hess, sizes, gauss_newton=True) if gauss_newton and None not in hess else None
+        if len(els) == 1:
+            out.append((els[0].idx, els[0].fn, els[0].args, ti, gn or hess[0], gn is not None))
+            continue
+        h = gn or (None if None in hess else (summed_hessian(hess, sizes) or _summed(hess, sizes)))
+        out.append((els[0].idx, _summed([e.fn for e in els], sizes), tuple(a for e in els for a in e.args), ti, h,
+                    gn is not None))
     return out
 
 
@@ -138,9 +147,10 @@ def clear_caches() -> None:
     _ORDERING.items.clear()
 
 
-def element_blocks(energy, x: torch.Tensor, params):
+def element_blocks(energy, x: torch.Tensor, params, gauss_newton: bool = False):
     """List of :class:`Block` ``(dof_idx (E, 3k) int64, H (E, 3k, 3k))`` exact element Hessian
-    blocks at ``x``.
+    blocks at ``x`` (``gauss_newton``: Gauss-Newton blocks, flagged ``psd``, for the groups
+    whose every term has them; exact blocks for the others).
 
     Terms defined on the same elements (all per-triangle terms) are summed before
     differentiation, so each element gets one block. The local energies are evaluated for
@@ -159,14 +169,14 @@ def element_blocks(energy, x: torch.Tensor, params):
     and sums those instead.
     """
     out = []
-    for idx, fn, args, ti, hess in _merged(energy.elements(x, params)):
+    for idx, fn, args, ti, hess, psd in _merged(energy.elements(x, params), gauss_newton):
         E, k = idx.shape
         if hess is not None:  # a closed form for every member of the group: no autograd
             with torch.no_grad():
                 H = hess(x.detach()[idx], *(a.detach() if torch.is_tensor(a) else a for a in args))
             if H.shape != (E, 3 * k, 3 * k):
                 raise ValueError(f"element Hessian returned shape {tuple(H.shape)}, expected ({E}, {3 * k}, {3 * k})")
-            out.append(Block(element_dofs(idx), H, ti))
+            out.append(Block(element_dofs(idx), H, ti, psd))
             continue
         first = 3 if (ti and k > 1) else 0
         with torch.enable_grad():
@@ -379,11 +389,36 @@ def _assemble(blocks, dofs):
     return (B.T @ A @ B).tocsc(), B
 
 
-def _factorise(A):
-    """SuperLU of the SPD matrix ``A`` (CSC): ``(lu, perm)`` with ``lu`` of ``A[perm][:, perm]``.
+_ND_MIN = 8000   # below this size minimum degree is as fast on every pattern measured
 
-    The fill-reducing ordering (minimum degree on ``A + A^T``) is computed once per sparsity
-    pattern; later matrices with the same pattern are permuted and factorised as they are.
+
+def _ordering(A):
+    """``(perm, lu)``: a fill-reducing ordering of the SPD matrix ``A`` (CSC), new -> old,
+    and, where computing it factorised ``A`` already, that factorisation (else None).
+
+    Minimum degree on ``A + A^T`` (SuperLU's MMD) unless the pattern is large (``n >=
+    8000``) and has dense rows (:func:`~cryptinfer.solver.ordering.dense_rows`: the vertex
+    coordinates of a slaved free cell, each coupled to a third of the nodes): then nested
+    dissection (:func:`~cryptinfer.solver.ordering.nested_dissection`). On the free-cell sphere
+    at 24 576 facets the ordering plus the factorisation took 0.15 s against MMD's 0.25 s
+    (98 304 facets: 0.65 against 2.4 s), with 10% less fill; on monolayers and gels (no
+    dense rows) MMD's factors are 1.1-4x sparser and it stays.
+    """
+    n = A.shape[0]
+    opts = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    if n >= _ND_MIN and dense_rows(A).any():
+        return nested_dissection(A), None
+    lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", **opts)
+    # SuperLU factorises Pr A Pc; column j of A Pc is column perm_c^-1[j] of A
+    return np.argsort(lu.perm_c), lu
+
+
+def _factorise(A):
+    """SuperLU of the SPD matrix ``A`` (CSC): ``(lu, perm)`` with ``lu`` of ``A[perm][:, perm]``
+    (``perm`` None: of ``A`` itself).
+
+    The fill-reducing ordering (:func:`_ordering`) is computed once per sparsity pattern;
+    later matrices with the same pattern are permuted and factorised as they are.
     """
     A.sort_indices()
     key = (A.shape[0], A.nnz, hash(A.indptr.tobytes()), hash(A.indices.tobytes()))
@@ -391,32 +426,47 @@ def _factorise(A):
     def same(ref):
         return np.array_equal(ref[0], A.indptr) and np.array_equal(ref[1], A.indices)
 
-    opts = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     perm = _ORDERING.get(key, same)
     if perm is None:
-        lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", **opts)
-        # SuperLU factorises Pr A Pc; column j of A Pc is column perm_c^-1[j] of A
-        _ORDERING.put(key, (A.indptr.copy(), A.indices.copy()), np.argsort(lu.perm_c))
-        return lu, None
+        perm, lu = _ordering(A)
+        _ORDERING.put(key, (A.indptr.copy(), A.indices.copy()), perm)
+        if lu is not None:
+            return lu, None
+    opts = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     return spla.splu(A[perm][:, perm].tocsc(), permc_spec="NATURAL", **opts), perm
 
 
+BLOCK_KINDS = ("projected", "gauss-newton")
+
+
 def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift_rel: float = 1e-8,
-                         blocks=None, lowrank=None):
+                         blocks=None, lowrank=None, block_kind: str = "projected"):
     """Preconditioner ``M ~ H^-1`` at ``x`` as a callable on free-DOF vectors (n_free,).
 
     ``shift_rel`` adds ``shift_rel * mean(diag A)`` to the diagonal so that rigid-body
     modes of a free cell do not make ``A`` singular. ``blocks`` / ``lowrank`` may be passed
     when already computed (exact, unprojected blocks from :func:`element_blocks`).
+
+    ``block_kind``: "projected" (exact element blocks, each projected onto the PSD cone) or
+    "gauss-newton" (the closed-form Gauss-Newton blocks of the vertex model's triangle terms,
+    PSD by construction, so no eigendecomposition; other groups stay projected exact blocks;
+    passed ``blocks`` are not used). Measured (``experiments/bench_relax.py``): on the
+    37-cell crypt-like monolayer at n = 4, Gauss-Newton blocks took 89 HVPs instead of 154
+    and 1.7x less time; on the free sphere they took 313 instead of 197.
     """
     if kind == "none":
         return _Identity()
     if kind not in ("lu", "jacobi"):
         raise ValueError(f"preconditioner must be 'lu', 'jacobi' or 'none', got {kind!r}")
-    blocks = element_blocks(energy, x, params) if blocks is None else blocks
+    if block_kind not in BLOCK_KINDS:
+        raise ValueError(f"block_kind must be one of {BLOCK_KINDS}, got {block_kind!r}")
+    if block_kind == "gauss-newton":
+        blocks = element_blocks(energy, x, params, gauss_newton=True)
+    elif blocks is None:
+        blocks = element_blocks(energy, x, params)
     lowrank = energy.low_rank(x, params) if lowrank is None else lowrank
-    blocks = [(b[0], project_psd(b[1], translation_invariant=getattr(b, "translation_invariant", False)))
-              for b in blocks]
+    blocks = [(b[0], b[1] if getattr(b, "psd", False) else
+               project_psd(b[1], translation_invariant=getattr(b, "translation_invariant", False))) for b in blocks]
     if kind == "lu":  # low-rank parts with an element-local (PSD) substitute: too many rows for Woodbury
         blocks += [b for lr in lowrank if lr.substitute is not None for b in lr.substitute]
         lowrank = [lr for lr in lowrank if lr.substitute is None]

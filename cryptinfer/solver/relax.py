@@ -178,6 +178,15 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
     newton_opts = options.newton
     if newton_opts.max_step is None:
         newton_opts = replace(newton_opts, max_step=0.5 * width)
+    if newton_opts.precond_blocks == "auto":
+        held = dofs.n_free < 3 * dofs.n_nodes
+        newton_opts = replace(newton_opts, precond_blocks="gauss-newton" if held else "projected")
+    resolved = replace(resolved, newton=newton_opts)
+    # "auto" products use the exact element blocks where the preconditioner is built from
+    # them; Gauss-Newton preconditioners do not need them, so products are double backward
+    hvp_mode = newton_opts.hvp_mode
+    if hvp_mode == "auto" and newton_opts.precond_blocks == "gauss-newton":
+        hvp_mode = "reverse"
 
     def reduced(xc):
         if options.parametrisation == "full":
@@ -205,12 +214,13 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
         for attempt in range(options.max_retries + 1):
             p = dict(params, X_ref=x, reg_mu=torch.tensor(reg_mu, dtype=x.dtype, device=x.device),
                      reg_lam=torch.tensor(reg_mu * options.reg_lam_ratio, dtype=x.dtype, device=x.device))
-            obj = Objective(WR, p, dk, x, hvp_mode=newton_opts.hvp_mode)
+            obj = Objective(WR, p, dk, x, hvp_mode=hvp_mode)
             z0 = dk.gather(x)
             if options.method == "newton-cg":
                 def pb(z, o, p=p):
                     return build_preconditioner(newton_opts.precond, WR, dk.scatter(z, x), p, dk,
-                                                blocks=o.blocks, lowrank=o.lowrank)
+                                                blocks=o.blocks, lowrank=o.lowrank,
+                                                block_kind=newton_opts.precond_blocks)
                 use = warm[:2] if (warm is not None and attempt == 0 and warm[2] == z0.numel()) else None
                 res = newton_cg(obj, z0, inner_gtol, newton_opts, precond=use,
                                 precond_builder=None if newton_opts.precond == "none" else pb)
