@@ -49,7 +49,9 @@ class NewtonOptions:
     for double backward), but it needs the element Hessian blocks at its Newton step (4-6
     gradients for the vertex model's closed forms, more by autograd); "auto" uses element products at the Newton steps whose
     preconditioner is rebuilt (the blocks are computed then anyway) and double backward at
-    the others (measured in ``experiments/bench_relax.py``). "forward" does not support the
+    the others (measured in ``experiments/bench_relax.py``); :func:`~cryptinfer.solver.relax`
+    with Gauss-Newton preconditioner blocks (which do not need the exact ones) runs "auto" as
+    "reverse". "forward" does not support the
     slaved parametrisation (no forward-mode AD through the sparse basis product).
     max_step : largest node displacement of one step (length; None: no cap).
     c1 : Armijo constant.  max_backtrack : halvings before the line search gives up.

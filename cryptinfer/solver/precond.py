@@ -4,7 +4,10 @@ Every energy term describes itself as local element energies
 (:class:`~cryptinfer.energy.Elements`); their Hessian blocks come from the terms' closed
 forms where every term on the same elements has one (the vertex model's triangles,
 :mod:`cryptinfer.energy.local_hessians`), otherwise from autograd (reverse over reverse,
-batched over the elements; :func:`element_blocks`). Each block is
+batched over the elements; :func:`element_blocks`). With ``block_kind="gauss-newton"``
+(:func:`build_preconditioner`) the triangle terms give Gauss-Newton blocks instead, PSD by
+construction (:func:`~cryptinfer.energy.local_hessians.summed_hessian`), and are used as
+they are. Every other block is
 projected onto the positive semi-definite cone (negative eigenvalues clamped to zero; area
 Hessians are indefinite; the blocks of a translation-invariant element energy in the
 complement of the translations, the same projection on a smaller problem: 9 x 9 instead of
@@ -21,7 +24,8 @@ Woodbury identity -- never assembled dense.
   block entries to the CSR storage of ``A`` (assembly is then one ``bincount``), and the
   fill-reducing ordering of the reduced matrix (the factorisation then runs on the
   pre-permuted matrix without ordering: 44 -> 38 ms per build on the 37-cell monolayer at
-  n = 4). A low-rank part that names an element-local ``substitute`` (the gel's nodal
+  n = 4): minimum degree, or nested dissection (:mod:`.ordering`) for a large pattern with
+  dense rows (:func:`_ordering`). A low-rank part that names an element-local ``substitute`` (the gel's nodal
   volumetric term, one row per node) enters through the substitute's blocks instead of
   Woodbury.
 * ``"jacobi"``: the diagonal of ``A + G^T W G`` (pure torch, stays on the device); cheap
