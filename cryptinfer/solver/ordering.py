@@ -9,17 +9,26 @@ with the same fill (0.16 against 0.075 s at 24 576 facets: the separators give S
 larger supernodes). Scipy has no AMD or METIS, so this module orders by nested dissection
 (George's automatic nested dissection, level-synchronous):
 
-1. Dense rows ("hubs": degree above ``hub_factor`` times the median, e.g. the vertex
-   coordinates of the slaved parametrisation, which every node of their faces depends on)
-   are taken out and ordered last, as AMD does with dense rows; without that every node is
-   two steps from every other and no level set separates anything.
+1. Dense rows (AMD's rule: more than ``max(16, 10 sqrt(n))`` entries; e.g. the vertex
+   coordinates of the slaved free cell, each coupled to a third of the nodes) are left out of
+   the dissection, as AMD leaves them out of its elimination; with them every node is two
+   steps from every other and no level set separates anything. Each is then placed right
+   after the last of its neighbours (:func:`_with_hubs`): a row coupled to everything goes
+   last, one coupled to a patch goes with the smallest separator enclosing the patch.
 2. Every connected piece of the remaining graph larger than ``leaf`` is cut by one level
    set of a breadth-first search from a pseudo-peripheral node (the farthest node from an
-   arbitrary start): the level at which half the piece has been reached. Each level set of
-   a BFS separates the levels before it from those after it.
+   arbitrary start): the smallest level that leaves at least ``balance`` of the piece on
+   either side. Each level set of a BFS separates the levels before it from those after it;
+   its nodes with no neighbour in the next level separate nothing and join the near side.
 3. The separator is ordered after the two sides, and the sides are cut again; all pieces
    of one round are handled together (one multi-source BFS per sweep over the whole
    graph), so the cost is a few graph sweeps per round and about ``log2(n / leaf)`` rounds.
+
+On the free-cell sphere's preconditioner (24 576 / 98 304 facets) this gives 9% / 8% less
+fill than MMD in 0.06-0.09 / 0.3-0.4 s. On monolayers and gels, whose many moderately
+dense rows (vertex coordinates coupled to their faces) stay in the graph, the level sets
+are thick and the fill is 1.1-4x MMD's, so the preconditioner uses it only for large
+patterns with dense rows (:func:`~cryptinfer.solver.precond._ordering`).
 
 Pieces of at most ``leaf`` nodes keep their natural order.
 """
