@@ -394,6 +394,7 @@ def _assemble(blocks, dofs):
 
 
 _ND_MIN = 8000   # below this size minimum degree is as fast on every pattern measured
+_SPLU_OPTS = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})   # SPD: no pivoting
 
 
 def _ordering(A):
@@ -405,14 +406,12 @@ def _ordering(A):
     coordinates of a slaved free cell, each coupled to a third of the nodes): then nested
     dissection (:func:`~cryptinfer.solver.ordering.nested_dissection`). On the free-cell sphere
     at 24 576 facets the ordering plus the factorisation took 0.15 s against MMD's 0.25 s
-    (98 304 facets: 0.65 against 2.4 s), with 10% less fill; on monolayers and gels (no
+    (98 304 facets: 0.65 against 2.4 s), with 8-9% less fill; on monolayers and gels (no
     dense rows) MMD's factors are 1.1-4x sparser and it stays.
     """
-    n = A.shape[0]
-    opts = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-    if n >= _ND_MIN and dense_rows(A).any():
+    if A.shape[0] >= _ND_MIN and dense_rows(A).any():
         return nested_dissection(A), None
-    lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", **opts)
+    lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", **_SPLU_OPTS)
     # SuperLU factorises Pr A Pc; column j of A Pc is column perm_c^-1[j] of A
     return np.argsort(lu.perm_c), lu
 
@@ -436,8 +435,7 @@ def _factorise(A):
         _ORDERING.put(key, (A.indptr.copy(), A.indices.copy()), perm)
         if lu is not None:
             return lu, None
-    opts = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-    return spla.splu(A[perm][:, perm].tocsc(), permc_spec="NATURAL", **opts), perm
+    return spla.splu(A[perm][:, perm].tocsc(), permc_spec="NATURAL", **_SPLU_OPTS), perm
 
 
 BLOCK_KINDS = ("projected", "gauss-newton")
@@ -456,7 +454,7 @@ def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift
     PSD by construction, so no eigendecomposition; other groups stay projected exact blocks;
     passed ``blocks`` are not used). Measured (``experiments/bench_relax.py``): on the
     37-cell crypt-like monolayer at n = 4, Gauss-Newton blocks took 89 HVPs instead of 154
-    and 1.7x less time; on the free sphere they took 313 instead of 197.
+    and 1.4-1.5x less time; on the free sphere they took 313 instead of 197.
     """
     if kind == "none":
         return _Identity()
