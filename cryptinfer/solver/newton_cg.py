@@ -32,6 +32,7 @@ import torch
 from scipy.optimize import OptimizeResult
 
 from .objective import Objective
+from .precond import BLOCK_KINDS
 
 __all__ = ["NewtonOptions", "newton_cg", "pcg"]
 
@@ -82,8 +83,8 @@ class NewtonOptions:
     precond_blocks: str = "auto"
 
     def __post_init__(self):
-        if self.precond_blocks not in ("auto", "projected", "gauss-newton"):
-            raise ValueError(f"precond_blocks must be 'auto', 'projected' or 'gauss-newton', got {self.precond_blocks!r}")
+        if self.precond_blocks not in ("auto",) + BLOCK_KINDS:
+            raise ValueError(f"precond_blocks must be one of {('auto',) + BLOCK_KINDS}, got {self.precond_blocks!r}")
 
 
 def pcg(hvp, b, M, rtol: float, maxiter: int):

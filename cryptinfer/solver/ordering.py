@@ -95,8 +95,12 @@ def _first_per_group(keys: np.ndarray, values: np.ndarray, ngroups: int, largest
 def dense_rows(A: sp.spmatrix, dense: float = 10.0) -> np.ndarray:
     """(n,) bool: rows of the symmetric pattern of ``A`` (n, n) with more than
     ``max(16, dense * sqrt(n))`` off-diagonal entries (AMD's rule for dense rows)."""
-    G = _pattern(A)
-    return np.diff(G.indptr) > max(16.0, dense * np.sqrt(A.shape[0]))
+    return _dense(_pattern(A), dense)
+
+
+def _dense(G: sp.csr_matrix, dense: float) -> np.ndarray:
+    """The rule of :func:`dense_rows` on an off-diagonal pattern ``G`` (:func:`_pattern`)."""
+    return np.diff(G.indptr) > max(16.0, dense * np.sqrt(G.shape[0]))
 
 
 def _pattern(A: sp.spmatrix) -> sp.csr_matrix:
@@ -123,7 +127,7 @@ def nested_dissection(A: sp.spmatrix, leaf: int = 16, dense: float = 10.0, balan
     if A.shape != (n, n):
         raise ValueError(f"nested_dissection needs a square matrix, got shape {A.shape}")
     G = _pattern(A)
-    hub = np.diff(G.indptr) > max(16.0, dense * np.sqrt(n))
+    hub = _dense(G, dense)
     nodes = np.nonzero(~hub)[0]          # active nodes (global ids); S is G on them
     perm = np.empty(len(nodes), np.int64)  # ordering of the non-hub nodes, filled below
     S = G[nodes][:, nodes].tocsr()
