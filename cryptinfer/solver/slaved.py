@@ -23,6 +23,7 @@ nodes distributed like the refined reference lattice.
 from __future__ import annotations
 
 import warnings
+import weakref
 
 import numpy as np
 import scipy.sparse as sp
@@ -97,29 +98,113 @@ def _unit(v):
     return v / np.maximum(n, 1e-300)
 
 
-def _offset_basis(X, unit, start, nfaces, corner, bt, w, fixed, pinned):
+class _Template:
+    """What :func:`slaved_dofs` needs that depends only on the topology and the constraints
+    (``fixed``, ``pinned``), not on the positions: built once per monolayer and constraint
+    set (:func:`_template`), so an outer step only recomputes normals, offset directions
+    and the sparse product."""
+
+    def __init__(self, mono: Monolayer, fixed: np.ndarray, pinned: np.ndarray):
+        N, n = mono.n_nodes, mono.n
+        tri, tf, F = mono.tri, mono.tri_face, mono.n_faces
+        # (node, face) normal accumulation: one row per key, one column per triangle
+        uk, inv = np.unique((tri * F + tf[:, None]).ravel(), return_inverse=True)
+        self.S = sp.csr_matrix((np.ones(inv.size), (inv, np.repeat(np.arange(len(tri)), 3))),
+                               shape=(len(uk), len(tri)))
+        node_of = uk // F
+        self.nfaces = np.bincount(node_of, minlength=N)
+        self.start = np.searchsorted(node_of, np.arange(N))
+        is_base = np.zeros(N, bool)
+        is_base[mono.base_tri] = True
+        self.corner = corner = is_base & (self.nfaces >= 2)
+        centre = is_base & (self.nfaces == 1)
+        # host base triangle and lattice weights of every node (first base triangle holding it)
+        L = mono.lattice
+        ii, jj = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
+        okl = (ii + jj) <= n
+        nodes_l = L[:, okl]
+        _, first = np.unique(nodes_l.ravel(), return_index=True)
+        a = np.broadcast_to((ii / n)[okl], nodes_l.shape).ravel()[first]
+        b = np.broadcast_to((jj / n)[okl], nodes_l.shape).ravel()[first]
+        ht = np.broadcast_to(np.arange(L.shape[0])[:, None], nodes_l.shape).ravel()[first]
+        bt = mono.base_tri[ht]
+        w = np.stack([1 - a - b, a, b], 1)
+        self.one = (self.nfaces == 1) & ~corner
+        # junction nodes: their two nonzero-weight hosts (a junction node lies on a base
+        # edge), in base-triangle order (the sign of the tangent is irrelevant; the order
+        # keeps results reproducible)
+        j = np.nonzero((self.nfaces >= 2) & ~corner)[0]
+        self.junc = j
+        if len(j):
+            hosts = np.where(w[j] > 1e-12, bt[j], -1)
+            if (np.sort(hosts, axis=1)[:, 1:] < 0).any():
+                raise RuntimeError("junction node with fewer than two host vertices")
+            order = np.argsort(np.where(hosts >= 0, np.arange(3)[None, :], 9), axis=1)[:, :2]
+            self.hosts = np.take_along_axis(bt[j], order, axis=1)
+        else:
+            self.hosts = np.zeros((0, 2), np.int64)
+        self.fixed, self.pinned = fixed, pinned
+        # columns: vertex coordinates, then offsets
+        cmask = np.zeros((N, 3), bool)
+        cmask[corner & ~fixed] = True
+        cmask[corner & pinned, 2] = False
+        ccol = -np.ones((N, 3), np.int64)
+        ccol[cmask] = np.arange(cmask.sum())
+        self.nc = int(cmask.sum())
+        r, c, v = [], [], []
+        ci, cd = np.nonzero(cmask)  # vertices
+        r.append(3 * ci + cd); c.append(ccol[ci, cd]); v.append(np.ones(len(ci)))
+        # face centres: mean of their polygon's vertices
+        fan = centre[mono.base_tri[:, 0]]
+        pairs = np.unique(np.concatenate([mono.base_tri[fan][:, [0, 1]], mono.base_tri[fan][:, [0, 2]]]), axis=0)
+        pairs = pairs[~fixed[pairs[:, 0]]]
+        cnt = np.bincount(pairs[:, 0], minlength=N)
+        for d in range(3):
+            cols = ccol[pairs[:, 1], d]
+            k = cols >= 0
+            r.append(3 * pairs[k, 0] + d); c.append(cols[k]); v.append(1.0 / cnt[pairs[k, 0]])
+        self.rows, self.cols, self.vals = np.concatenate(r), np.concatenate(c), np.concatenate(v)
+        # B = P D: the base nodes' displacements D, plus the lattice interpolation of the
+        # other (non-base, non-fixed) nodes on their base triangle's corners
+        other = np.nonzero(~is_base & ~fixed)[0]
+        wr, wc, wv = [], [], []
+        for k in range(3):
+            m = w[other, k] > 1e-12
+            wr.append(other[m]); wc.append(bt[other[m], k]); wv.append(w[other[m], k])
+        W = sp.csr_matrix((np.concatenate(wv), (np.concatenate(wr), np.concatenate(wc))), shape=(N, N))
+        base_rows = sp.diags(np.repeat(is_base.astype(float), 3))
+        self.P = (sp.kron(W, sp.identity(3), format="csr") @ base_rows + sp.identity(3 * N, format="csr")).tocsr()
+
+
+_TEMPLATES: "weakref.WeakKeyDictionary[Monolayer, dict]" = weakref.WeakKeyDictionary()
+
+
+def _template(mono: Monolayer, fixed: np.ndarray, pinned: np.ndarray) -> _Template:
+    per = _TEMPLATES.setdefault(mono, {})
+    key = (fixed.tobytes(), pinned.tobytes())
+    if key not in per:
+        if len(per) >= 4:
+            per.pop(next(iter(per)))
+        per[key] = _Template(mono, fixed, pinned)
+    return per[key]
+
+
+def _offset_basis(X, unit, t: _Template):
     """(N, 2, 3) offset directions and (N, 2) validity of every non-vertex node."""
     N = len(X)
     V = np.zeros((N, 2, 3))
     ok = np.zeros((N, 2), bool)
-    one = (nfaces == 1) & ~corner
-    V[one, 0] = unit[start[one]]
+    one = t.one
+    V[one, 0] = unit[t.start[one]]
     ok[one, 0] = True
-    junc = (nfaces >= 2) & ~corner
-    j = np.nonzero(junc)[0]
+    j, h = t.junc, t.hosts
     if len(j):
-        hosts = np.where(w[j, :, None] > 1e-12, bt[j][:, :, None], -1)[:, :, 0]
-        h = np.sort(hosts, axis=1)[:, 1:]  # the two nonzero-weight hosts (a junction node lies on a base edge)
-        if (h < 0).any():
-            raise RuntimeError("junction node with fewer than two host vertices")
-        # sign of t is irrelevant; keep the base-triangle order of the hosts for reproducibility
-        order = np.argsort(np.where(hosts >= 0, np.arange(3)[None, :], 9), axis=1)[:, :2]
-        h = np.take_along_axis(bt[j], order, axis=1)
-        t = _unit(X[h[:, 1]] - X[h[:, 0]])
-        e = np.eye(3)[np.argmin(np.abs(t), axis=1)]
-        u1 = _unit(np.cross(t, e))
-        V[j, 0], V[j, 1] = u1, np.cross(t, u1)
+        tj = _unit(X[h[:, 1]] - X[h[:, 0]])
+        e = np.eye(3)[np.argmin(np.abs(tj), axis=1)]
+        u1 = _unit(np.cross(tj, e))
+        V[j, 0], V[j, 1] = u1, np.cross(tj, u1)
         ok[j] = True
+    fixed, pinned = t.fixed, t.pinned
     ok[fixed] = False
     p = np.nonzero(pinned & ~fixed & ok[:, 0])[0]
     if len(p):
@@ -147,72 +232,29 @@ def slaved_dofs(mono: Monolayer, x: torch.Tensor, fixed=None, pinned_z=None, ful
     Built with sparse algebra: ``B = (W kron I3) D + D + O`` with ``D`` the displacement of
     the base nodes (vertices: their own coordinates; face centres: the mean of their
     polygon's vertices plus a normal offset), ``W`` the lattice interpolation weights of every
-    other node on its base triangle's corners, and ``O`` the nodes' own offsets.
+    other node on its base triangle's corners, and ``O`` the nodes' own offsets. What does
+    not depend on ``x`` is kept per monolayer and constraint set.
     """
-    N, n = mono.n_nodes, mono.n
+    N = mono.n_nodes
     X = x.detach().cpu().numpy().astype(np.float64)
     fixed = np.zeros(N, bool) if fixed is None else np.asarray(fixed, bool)
     pinned = np.zeros(N, bool) if pinned_z is None else np.asarray(pinned_z, bool)
-    tri, tf, F = mono.tri, mono.tri_face, mono.n_faces
+    t = _template(mono, fixed, pinned)
+    tri = mono.tri
     cr = np.cross(X[tri[:, 1]] - X[tri[:, 0]], X[tri[:, 2]] - X[tri[:, 0]])
-    uk, inv = np.unique((tri * F + tf[:, None]).ravel(), return_inverse=True)
-    acc = np.zeros((len(uk), 3))
-    np.add.at(acc, inv, np.repeat(cr, 3, axis=0))
-    node_of = uk // F
-    nfaces = np.bincount(node_of, minlength=N)
-    start = np.searchsorted(node_of, np.arange(N))
-    unit = _unit(acc)
-    is_base = np.zeros(N, bool)
-    is_base[mono.base_tri] = True
-    corner = is_base & (nfaces >= 2)
-    centre = is_base & (nfaces == 1)
-    # host base triangle and lattice weights of every node (first base triangle holding it)
-    L = mono.lattice
-    ii, jj = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
-    okl = (ii + jj) <= n
-    nodes_l = L[:, okl]
-    _, first = np.unique(nodes_l.ravel(), return_index=True)
-    a = np.broadcast_to((ii / n)[okl], nodes_l.shape).ravel()[first]
-    b = np.broadcast_to((jj / n)[okl], nodes_l.shape).ravel()[first]
-    ht = np.broadcast_to(np.arange(L.shape[0])[:, None], nodes_l.shape).ravel()[first]
-    bt = mono.base_tri[ht]
-    w = np.stack([1 - a - b, a, b], 1)
-    # columns: vertex coordinates, then offsets
-    cmask = np.zeros((N, 3), bool)
-    cmask[corner & ~fixed] = True
-    cmask[corner & pinned, 2] = False
-    ccol = -np.ones((N, 3), np.int64)
-    ccol[cmask] = np.arange(cmask.sum())
-    V, ok = _offset_basis(X, unit, start, nfaces, corner, bt, w, fixed, pinned)
+    unit = _unit(t.S @ cr)
+    V, ok = _offset_basis(X, unit, t)
     ocol = -np.ones((N, 2), np.int64)
-    ocol[ok] = cmask.sum() + np.arange(ok.sum())
-    nq = int(cmask.sum() + ok.sum())
-    r, c, v = [], [], []
-    ci, cd = np.nonzero(cmask)  # vertices
-    r.append(3 * ci + cd); c.append(ccol[ci, cd]); v.append(np.ones(len(ci)))
-    # face centres: mean of their polygon's vertices
-    fan = centre[mono.base_tri[:, 0]]
-    pairs = np.unique(np.concatenate([mono.base_tri[fan][:, [0, 1]], mono.base_tri[fan][:, [0, 2]]]), axis=0)
-    pairs = pairs[~fixed[pairs[:, 0]]]
-    cnt = np.bincount(pairs[:, 0], minlength=N)
-    for d in range(3):
-        cols = ccol[pairs[:, 1], d]
-        k = cols >= 0
-        r.append(3 * pairs[k, 0] + d); c.append(cols[k]); v.append(1.0 / cnt[pairs[k, 0]])
+    ocol[ok] = t.nc + np.arange(ok.sum())
+    nq = int(t.nc + ok.sum())
     # own offsets of every non-vertex node
     oi, ok_k = np.nonzero(ok)
-    for d in range(3):
-        r.append(3 * oi + d); c.append(ocol[oi, ok_k]); v.append(V[oi, ok_k, d])
-    D = sp.csr_matrix((np.concatenate(v), (np.concatenate(r), np.concatenate(c))), shape=(3 * N, nq))
-    # interpolated part of the other (non-base, non-fixed) nodes
-    other = np.nonzero(~is_base & ~fixed)[0]
-    wr, wc, wv = [], [], []
-    for k in range(3):
-        m = w[other, k] > 1e-12
-        wr.append(other[m]); wc.append(bt[other[m], k]); wv.append(w[other[m], k])
-    W = sp.csr_matrix((np.concatenate(wv), (np.concatenate(wr), np.concatenate(wc))), shape=(N, N))
-    base_rows = sp.diags(np.repeat(is_base.astype(float), 3))
-    B = (sp.kron(W, sp.identity(3), format="csr") @ (base_rows @ D)) + D
+    r = np.concatenate([t.rows] + [3 * oi + d for d in range(3)])
+    c = np.concatenate([t.cols] + [ocol[oi, ok_k]] * 3)
+    v = np.concatenate([t.vals] + [V[oi, ok_k, d] for d in range(3)])
+    D = sp.csr_matrix((v, (r, c)), shape=(3 * N, nq))
+    B = t.P @ D
+    corner = t.corner
     if full is not None:
         own = np.asarray(full, bool) & ~fixed & ~corner
         if own.any():
