@@ -24,7 +24,10 @@ Tables:
    wall time, next to Surface Evolver's figures for a unit cube (5.8e-5 at 24 576 facets in
    1.2 s; 1.4e-5 at 98 304 facets in 7.7 s on this kind of machine): a direct relax at
    tolerance 1e-8, and continuation from n = 2 through every doubling (as Surface Evolver
-   refines and iterates) to 1e-8 and to 1e-6 (the area error is the same to 3 digits).
+   refines and iterates): coarse levels to 1e-4 and the finest to 1e-8 or 1e-6 (the area
+   error is the same to 3 digits), and at 24 576 and 98 304 facets faster protocols that
+   loosen the tolerances and skip the fine level's preconditioner build
+   (``fine_precond="none"``): what the last digits of accuracy cost in time.
 4. The default crypt scene (127 cells) at refinements 1 and 2, each in a fresh process:
    wall time, Newton steps, HVPs, time per HVP against time per gradient, peak memory (RSS).
 """
@@ -142,12 +145,14 @@ def _sphere_error(r):
     return A / (36 * math.pi * V * V) ** (1 / 3) - 1.0
 
 
-def sphere_table(ns, dtype, c2f_ns=(), c2f_tols=(1e-8,)):
+def sphere_table(ns, dtype, c2f_runs=(), reps: int = 1):
     """Free cell -> sphere: relative area error against the sphere of the same volume.
 
-    ``ns``: a direct :func:`relax` at refinement n (tolerance 1e-8). ``c2f_ns``: continuation
-    from n = 2 through every doubling (Surface Evolver's protocol is the same: refine and
-    iterate), each coarse level to 1e-4, the finest to each tolerance of ``c2f_tols``.
+    ``ns``: a direct :func:`relax` at refinement n (tolerance 1e-8). ``c2f_runs``: tuples
+    ``(n, coarse_tol, gtol, fine_precond)``, each a continuation from n = 2 through every
+    doubling (Surface Evolver's protocol is the same: refine and iterate), the coarse levels
+    to ``coarse_tol``, the finest to ``gtol`` with the preconditioner ``fine_precond``
+    (:func:`relax_coarse_to_fine`); the fastest of ``reps`` runs counts.
     """
     rows = []
     for n in ns:
@@ -155,20 +160,33 @@ def sphere_table(ns, dtype, c2f_ns=(), c2f_tols=(1e-8,)):
         vm = VertexModel(m, dtype=dtype)
         p = vm.params(vm.uniform_gamma(1.0), kappa=KAPPA)
         r = relax(vm, p, vm.free_dofs())
-        rows.append({"n": n, "facets": m.n_tri, "method": "direct", "gtol": 1e-8, "success": bool(r.success),
-                     "wall_s": r.wall_time, "area_rel_error": _sphere_error(r), "newton": int(r.nit),
+        rows.append({"n": n, "facets": m.n_tri, "method": "direct", "coarse_tol": None, "gtol": 1e-8,
+                     "fine_precond": "lu", "success": bool(r.success), "wall_s": r.wall_time,
+                     "area_rel_error": _sphere_error(r), "newton": int(r.nit), "hvps": int(r.nhvp),
                      "outer_fine": int(r.n_outer)})
-    for n in c2f_ns:
+    for n, coarse_tol, tol, fine_precond in c2f_runs:
         levels = int(round(math.log2(n // 2)))
-        for tol in c2f_tols:
+        best = None
+        for _ in range(reps):
             m = single_cell(n=n)
             vm = VertexModel(m, dtype=dtype)
             p = vm.params(vm.uniform_gamma(1.0), kappa=KAPPA)
-            r = relax_coarse_to_fine(vm, p, "free", RelaxOptions(gtol=tol, xtol=tol), levels=levels)
-            rows.append({"n": n, "facets": m.n_tri, "method": f"c2f from n=2 ({levels} levels)", "gtol": tol,
-                         "success": bool(r.success), "wall_s": r.wall_time, "area_rel_error": _sphere_error(r),
-                         "newton": int(r.nit), "outer_fine": int(r.n_outer)})
+            r = relax_coarse_to_fine(vm, p, "free", RelaxOptions(gtol=tol, xtol=tol), levels=levels,
+                                     coarse_tol=coarse_tol, fine_precond=fine_precond)
+            if best is None or r.wall_time < best.wall_time:
+                best = r
+        r = best
+        rows.append({"n": n, "facets": m.n_tri, "method": f"c2f from n=2 ({levels} levels)", "coarse_tol": coarse_tol,
+                     "gtol": tol, "fine_precond": fine_precond, "success": bool(r.success), "wall_s": r.wall_time,
+                     "area_rel_error": _sphere_error(r), "newton": int(r.nit), "hvps": int(r.nhvp),
+                     "newton_fine": int(r.levels[-1]["newton"]), "outer_fine": int(r.n_outer)})
     return rows
+
+
+# continuation protocols of the sphere table: (coarse_tol, gtol, fine preconditioner); the
+# first two converge tightly, the others trade the fine level's tolerance for time
+_STRICT = ((1e-4, 1e-8, "lu"), (1e-4, 1e-6, "lu"))
+_FAST = ((1e-3, 1e-4, "none"), (1e-3, 1e-3, "lu"), (1e-3, 1e-3, "none"), (3e-3, 1e-3, "none"))
 
 
 _CRYPT_CASE = r"""
@@ -237,7 +255,7 @@ def main(smoke: bool = False, out: str | None = None, threads: int = 1, dtype=to
     if smoke:
         hv = hvp_table(1, 1, dtype, 3)
         cases = [("sphere n=2", sphere_case(2), "free", {"max_outer": 3})]
-        sph = sphere_table([2], dtype, c2f_ns=[4], c2f_tols=(1e-6,))
+        sph = sphere_table([2], dtype, c2f_runs=[(4, 1e-4, 1e-6, "lu"), (4, 1e-3, 1e-3, "none")])
         crypt = []
         reps = 1
     else:
@@ -245,7 +263,8 @@ def main(smoke: bool = False, out: str | None = None, threads: int = 1, dtype=to
         cases = [("sphere n=4", sphere_case(4), "free", {}), ("sphere n=8", sphere_case(8), "free", {}),
                  ("monolayer 37 cells n=2", mono_case(3, 2), "rigid", {}),
                  ("monolayer 37 cells n=4", mono_case(3, 4), "rigid", {})]
-        sph = sphere_table([4, 8, 16], dtype, c2f_ns=[8, 16, 32, 64], c2f_tols=(1e-8, 1e-6))
+        runs = [(n,) + q for n in (8, 16) for q in _STRICT] + [(n,) + q for n in (32, 64) for q in _STRICT + _FAST]
+        sph = sphere_table([4, 8, 16], dtype, c2f_runs=runs, reps=reps)
         crypt = crypt_table([1, 2])
     sol = solver_table(cases, dtype, reps)
     result = {"machine": dict(machine(dtype), solver_reps=reps, solver_statistic="min wall over reps"), "hvp": hv, "solvers": sol, "sphere": sph, "crypt": crypt,
@@ -254,8 +273,9 @@ def main(smoke: bool = False, out: str | None = None, threads: int = 1, dtype=to
     print("## HVP cost\n" + markdown_table(hv, ["mode", "triangles", "free_dofs", "t_grad_ms", "t_setup_ms", "t_hvp_ms", "hvp_over_grad"]))
     print("\n## Solvers\n" + markdown_table(sol, ["case", "triangles", "method", "hvp_mode", "success", "wall_s", "outer", "newton_or_iters", "hvps",
                                       "precond_builds", "cg_per_newton", "speedup_vs_best_peer"]))
-    print("\n## Sphere accuracy vs time\n" + markdown_table(sph, ["n", "facets", "method", "gtol", "success", "wall_s", "area_rel_error",
-                                                       "newton", "outer_fine"]))
+    print("\n## Sphere accuracy vs time\n" + markdown_table(sph, ["n", "facets", "method", "coarse_tol", "gtol", "fine_precond",
+                                                       "success", "wall_s", "area_rel_error", "newton", "hvps",
+                                                       "newton_fine", "outer_fine"]))
     print("\nSurface Evolver (unit cube -> sphere): 5.8e-5 at 24576 facets in 1.2 s; 1.4e-5 at 98304 facets in 7.7 s")
     if crypt:
         print("\n## Default crypt (rigid substrate)\n" + markdown_table(crypt, ["case", "cells", "triangles", "success", "wall_s", "outer",

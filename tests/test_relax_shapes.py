@@ -194,3 +194,25 @@ def test_coarse_to_fine_continuation_reaches_the_same_equilibrium():
     assert torch.allclose(cont.volumes, direct.volumes, rtol=1e-6)
     with pytest.raises(ValueError, match="divisible"):
         relax_coarse_to_fine(VertexModel(hex_monolayer(1, n=3)), p, levels=1)
+
+
+def test_continuation_fine_level_without_preconditioner():
+    """``fine_precond="none"``: the fine level builds no preconditioner (the coarse ones
+    still do), records it in its resolved options, and ends at the equilibrium the default
+    reaches (same area, same volume); an unknown kind is refused."""
+    from cryptinfer.solver import relax_coarse_to_fine
+    runs = {}
+    for kind in (None, "none"):
+        vm = VertexModel(single_cell(n=8))
+        p = vm.params(vm.uniform_gamma(1.0), kappa=1e3)
+        runs[kind] = relax_coarse_to_fine(vm, p, "free", RelaxOptions(gtol=1e-6, xtol=1e-6), levels=2, fine_precond=kind)
+    lu, none = runs[None], runs["none"]
+    assert lu.success and none.success, (lu.message, none.message)
+    assert [lv["nprecond"] > 0 for lv in none.levels] == [True, True, False]
+    assert lu.levels[-1]["nprecond"] > 0
+    assert none.options["newton"]["precond"] == "none" and lu.options["newton"]["precond"] == "lu"
+    a_lu, a_none = lu.breakdown["surface_tension"], none.breakdown["surface_tension"]
+    assert abs(a_none - a_lu) <= 1e-7 * a_lu
+    assert torch.allclose(none.volumes, lu.volumes, rtol=1e-7)
+    with pytest.raises(ValueError, match="precond"):
+        relax_coarse_to_fine(vm, p, "free", levels=1, fine_precond="ilu")

@@ -11,6 +11,15 @@ Coarse levels are solved to a loose tolerance (``coarse_tol``, relative like ``g
 the fine level starts with a softer regulariser (``fine_reg_eta``): the start is close, so
 large proximal damping would only slow it down. The fine level's stopping rule is the usual
 one, so the result is an equilibrium to the same tolerance as a direct :func:`relax`.
+
+What is left to do on the fine level after prolongation is mostly local: the new midpoint
+nodes lie on the coarse chords and move out by the sagitta, while the smooth shape is
+already right. Unpreconditioned CG resolves such local errors in a few products, so with a
+loose fine tolerance ``fine_precond="none"`` spares the fine level its preconditioner build
+(the largest cost of one fine Newton step: about 0.5 s of 0.7 s at 24 576 triangles). With a
+tight tolerance the smooth error matters again and CG without a preconditioner slows down
+sharply (at 24 576 triangles, gtol 1e-6: 1270 products instead of 74), so the default keeps
+``options.newton.precond``. Measured in ``experiments/bench_relax.py``.
 """
 from __future__ import annotations
 
@@ -30,7 +39,8 @@ log = logging.getLogger(__name__)
 
 
 def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options: RelaxOptions = RelaxOptions(),
-                         levels: int = 1, coarse_tol: float = 1e-4, fine_reg_eta: float = 0.01, callback=None):
+                         levels: int = 1, coarse_tol: float = 1e-4, fine_reg_eta: float = 0.01,
+                         fine_precond: str | None = None, callback=None):
     """Relax ``model`` (a :class:`~cryptinfer.model.VertexModel` at refinement ``n``) by
     continuation from ``n / 2**levels``.
 
@@ -42,9 +52,12 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
         ``gtol = xtol = coarse_tol``).
     levels : coarse levels (``n`` must be divisible by ``2**levels``); 0 is a plain relax.
     coarse_tol, fine_reg_eta : see the module docstring.
+    fine_precond : the fine level's preconditioner (one of
+        :data:`~cryptinfer.solver.precond.PRECOND_KINDS`); None keeps
+        ``options.newton.precond`` (see the module docstring).
 
     Returns the fine level's ``OptimizeResult`` with ``levels`` (a list of per-level summaries:
-    refinement, success, outer and Newton steps, HVPs, wall time), the counts ``nit``,
+    refinement, success, outer and Newton steps, HVPs, preconditioner builds, wall time), the counts ``nit``,
     ``nhvp``, ``ncg`` summed over all levels, and ``wall_time`` of the whole continuation.
     If a coarse level fails (e.g. a collapse), that level's result is returned with
     ``success=False`` and a message naming the level; its ``x`` is prolonged to the fine
@@ -59,6 +72,7 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
         raise ValueError(f"constraint must be 'rigid' or 'free', got {constraint!r}")
     if levels < 0 or model.mono.n % (2**levels):
         raise ValueError(f"levels={levels}: refinement n={model.mono.n} must be divisible by 2**levels")
+    fine_newton = options.newton if fine_precond is None else replace(options.newton, precond=fine_precond)
     if "line_tension" in params:
         raise ValueError("coarse-to-fine continuation does not carry junction-edge line tensions across refinements")
     mono = model.mono
@@ -76,13 +90,16 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
         pl = dict(params) if fine else vm.params(params["gamma"], kappa=float(params["kappa"]), V0=params["V0"])
         if mult is not None:
             pl["vol_multiplier"] = mult.clone()
-        opts = replace(options, reg_eta=fine_reg_eta) if (fine and i > 0) else (
-            options if fine else replace(options, gtol=coarse_tol, xtol=coarse_tol))
+        if fine:
+            opts = replace(options, newton=fine_newton, **({"reg_eta": fine_reg_eta} if i > 0 else {}))
+        else:
+            opts = replace(options, gtol=coarse_tol, xtol=coarse_tol)
         log.info("continuation level %d/%d: refinement n = %d (%d triangles), tolerance %.1e",
                  i + 1, len(chain), m.n, m.n_tri, opts.gtol)
         res = relax(vm, pl, dofs_of(vm), x0=x, options=opts, callback=callback)
         summary.append({"n": m.n, "success": bool(res.success), "outer": int(res.n_outer), "newton": int(res.nit),
-                        "hvp": int(res.nhvp), "wall_time": float(res.wall_time), "message": res.message})
+                        "hvp": int(res.nhvp), "nprecond": int(res.nprecond), "wall_time": float(res.wall_time),
+                        "message": res.message})
         for c in counts:
             counts[c] += int(res.get(c, 0))
         mult = res.params.get("vol_multiplier", mult)

@@ -32,7 +32,7 @@ import torch
 from scipy.optimize import OptimizeResult
 
 from .objective import Objective
-from .precond import BLOCK_KINDS
+from .precond import BLOCK_KINDS, PRECOND_KINDS
 
 __all__ = ["NewtonOptions", "newton_cg", "pcg"]
 
@@ -83,6 +83,8 @@ class NewtonOptions:
     precond_blocks: str = "auto"
 
     def __post_init__(self):
+        if self.precond not in PRECOND_KINDS:
+            raise ValueError(f"precond must be one of {PRECOND_KINDS}, got {self.precond!r}")
         if self.precond_blocks not in ("auto",) + BLOCK_KINDS:
             raise ValueError(f"precond_blocks must be one of {('auto',) + BLOCK_KINDS}, got {self.precond_blocks!r}")
 
@@ -158,7 +160,7 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
         if build:
             M = precond_builder(z, obj) if precond_builder is not None else (lambda r: r)
             cg_ref = None
-            nbuild += 1
+            nbuild += precond_builder is not None
         gn = float(torch.linalg.vector_norm(g))
         eta = min(options.cg_rtol, gn / max(g0, 1e-300))
         p, it, cg_status = pcg(obj.hvp, -g, M, eta, options.max_cg)

@@ -47,7 +47,7 @@ from .objective import DofMap
 from .ordering import dense_rows, nested_dissection
 
 __all__ = ["element_blocks", "project_psd", "build_preconditioner", "ElementHessian", "Block", "clear_caches",
-           "BLOCK_KINDS"]
+           "BLOCK_KINDS", "PRECOND_KINDS"]
 
 
 class Block(tuple):
@@ -439,6 +439,7 @@ def _factorise(A):
 
 
 BLOCK_KINDS = ("projected", "gauss-newton")
+PRECOND_KINDS = ("lu", "jacobi", "none")
 
 
 def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift_rel: float = 1e-8,
@@ -458,8 +459,8 @@ def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift
     """
     if kind == "none":
         return _Identity()
-    if kind not in ("lu", "jacobi"):
-        raise ValueError(f"preconditioner must be 'lu', 'jacobi' or 'none', got {kind!r}")
+    if kind not in PRECOND_KINDS:
+        raise ValueError(f"preconditioner must be one of {PRECOND_KINDS}, got {kind!r}")
     if block_kind not in BLOCK_KINDS:
         raise ValueError(f"block_kind must be one of {BLOCK_KINDS}, got {block_kind!r}")
     if block_kind == "gauss-newton":
