@@ -85,6 +85,28 @@ def test_slaved_basis_product_matches_dense_and_is_twice_differentiable():
     assert torch.autograd.gradgradcheck(f, (qs,))
 
 
+def test_slaved_basis_cache_keeps_constraints_and_positions_apart():
+    """The per-monolayer template of the slaved basis is keyed by the constraint set and
+    holds nothing that depends on positions: interleaved constraint sets and moved positions
+    give the same ``B`` as a build from an empty cache."""
+    from cryptinfer.solver import slaved
+    mono = hex_monolayer(1, n=2)
+    vm = VertexModel(mono, dtype=D)
+    g = torch.Generator().manual_seed(1)
+    xs = [vm.x0() + 0.02 * torch.randn(mono.n_nodes, 3, generator=g, dtype=D) for _ in range(2)]
+    sets = [vm.free_dofs(), vm.rigid_substrate_dofs(), vm.rigid_substrate_dofs(fix_boundary=False)]
+    cached = [vm.reduced_dofs(x, d).B for x in xs for d in sets]
+    fresh = []
+    for x in xs:
+        for d in sets:
+            slaved._TEMPLATES.clear()
+            fresh.append(vm.reduced_dofs(x, d).B)
+    for a, b in zip(cached, fresh):
+        assert a.shape == b.shape and abs(a - b).max() == 0.0
+    assert len({B.shape[1] for B in cached[:3]}) == 3          # the constraint sets differ
+    assert abs(cached[0] - cached[3]).max() > 1e-3              # and so do the positions
+
+
 def test_auto_hvp_equals_double_backward_with_and_without_blocks():
     energy, x, params = _vertex_setup(seed=3)
     dofs = DofMap.from_masks(len(x))
