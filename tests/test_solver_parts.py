@@ -87,24 +87,42 @@ def test_slaved_basis_product_matches_dense_and_is_twice_differentiable():
 
 def test_slaved_basis_cache_keeps_constraints_and_positions_apart():
     """The per-monolayer template of the slaved basis is keyed by the constraint set and
-    holds nothing that depends on positions: interleaved constraint sets and moved positions
-    give the same ``B`` as a build from an empty cache."""
+    holds nothing that depends on positions or on the caller's arrays: interleaved
+    constraint sets (more than the cache keeps), the gel's ``full`` basal nodes, moved
+    positions and a mask changed in place after a call all give the same ``B`` as a build
+    from an empty cache."""
     from cryptinfer.solver import slaved
     mono = hex_monolayer(1, n=2)
-    vm = VertexModel(mono, dtype=D)
+    N = mono.n_nodes
     g = torch.Generator().manual_seed(1)
-    xs = [vm.x0() + 0.02 * torch.randn(mono.n_nodes, 3, generator=g, dtype=D) for _ in range(2)]
-    sets = [vm.free_dofs(), vm.rigid_substrate_dofs(), vm.rigid_substrate_dofs(fix_boundary=False)]
-    cached = [vm.reduced_dofs(x, d).B for x in xs for d in sets]
+    x0 = torch.tensor(mono.X, dtype=D)
+    xs = [x0 + 0.02 * torch.randn(N, 3, generator=g, dtype=D) for _ in range(2)]
+    ring = np.zeros(N, bool)
+    ring[mono.boundary] = True
+    some = np.zeros(N, bool)
+    some[::7] = True
+    sets = [dict(), dict(fixed=ring, pinned_z=mono.basal), dict(pinned_z=mono.basal), dict(fixed=some),
+            dict(fixed=ring | some), dict(fixed=ring, full=mono.basal)]
+    def build(x, kw):
+        return slaved.slaved_dofs(mono, x, **kw).B
+    slaved._TEMPLATES.clear()
+    cached = [build(x, kw) for _ in range(2) for x in xs for kw in sets]   # 6 sets: evictions
     fresh = []
-    for x in xs:
-        for d in sets:
-            slaved._TEMPLATES.clear()
-            fresh.append(vm.reduced_dofs(x, d).B)
+    for _ in range(2):
+        for x in xs:
+            for kw in sets:
+                slaved._TEMPLATES.clear()
+                fresh.append(build(x, kw))
     for a, b in zip(cached, fresh):
         assert a.shape == b.shape and abs(a - b).max() == 0.0
-    assert len({B.shape[1] for B in cached[:3]}) == 3          # the constraint sets differ
-    assert abs(cached[0] - cached[3]).max() > 1e-3              # and so do the positions
+    assert len({B.shape[1] for B in cached[:len(sets)]}) == len(sets)       # the constraint sets differ
+    assert abs(cached[0] - cached[len(sets)]).max() > 1e-3                  # and so do the positions
+    slaved._TEMPLATES.clear()
+    mask = ring.copy()
+    before = build(xs[0], dict(fixed=mask))
+    mask[:] = False                                                          # the caller reuses its array
+    after = build(xs[0], dict(fixed=ring.copy()))
+    assert after.shape == before.shape and abs(after - before).max() == 0.0
 
 
 def test_auto_hvp_equals_double_backward_with_and_without_blocks():

@@ -15,11 +15,14 @@ one, so the result is an equilibrium to the same tolerance as a direct :func:`re
 What is left to do on the fine level after prolongation is mostly local: the new midpoint
 nodes lie on the coarse chords and move out by the sagitta, while the smooth shape is
 already right. Unpreconditioned CG resolves such local errors in a few products, so with a
-loose fine tolerance ``fine_precond="none"`` spares the fine level its preconditioner build
-(the largest cost of one fine Newton step: about 0.5 s of 0.7 s at 24 576 triangles). With a
+loose fine tolerance ``fine_precond="none"`` spares the fine level its preconditioner build,
+the first on that sparsity pattern (ordering, assembly map, PSD projection, factorisation) and
+most of what a fine Newton step costs: at 24 576 triangles, with coarse levels and the fine
+level to 1e-3, the continuation takes 1.73 s with it and 0.83 s without. With a
 tight tolerance the smooth error matters again and CG without a preconditioner slows down
-sharply (at 24 576 triangles, gtol 1e-6: 1270 products instead of 74), so the default keeps
-``options.newton.precond``. Measured in ``experiments/bench_relax.py``.
+sharply (measured at 24 576 triangles with coarse levels to 1e-3 and the fine level to 1e-6:
+1270 products instead of 74), so the default keeps ``options.newton.precond``. The sphere
+table of ``experiments/bench_relax.py`` measures both against time.
 """
 from __future__ import annotations
 
@@ -54,7 +57,8 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
     coarse_tol, fine_reg_eta : see the module docstring.
     fine_precond : the fine level's preconditioner (one of
         :data:`~cryptinfer.solver.precond.PRECOND_KINDS`); None keeps
-        ``options.newton.precond`` (see the module docstring).
+        ``options.newton.precond`` (see the module docstring). Only Newton-CG has a
+        preconditioner: with ``options.method`` a scipy peer it changes nothing.
 
     Returns the fine level's ``OptimizeResult`` with ``levels`` (a list of per-level summaries:
     refinement, success, outer and Newton steps, HVPs, preconditioner builds, wall time), the counts ``nit``,

@@ -143,7 +143,7 @@ class _Template:
             self.hosts = np.take_along_axis(bt[j], order, axis=1)
         else:
             self.hosts = np.zeros((0, 2), np.int64)
-        self.fixed, self.pinned = fixed, pinned
+        self.fixed, self.pinned = fixed.copy(), pinned.copy()  # the caller may change its masks later
         # columns: vertex coordinates, then offsets
         cmask = np.zeros((N, 3), bool)
         cmask[corner & ~fixed] = True
@@ -180,13 +180,17 @@ _TEMPLATES: "weakref.WeakKeyDictionary[Monolayer, dict]" = weakref.WeakKeyDictio
 
 
 def _template(mono: Monolayer, fixed: np.ndarray, pinned: np.ndarray) -> _Template:
+    """The template of ``mono`` under the masks ``fixed``, ``pinned`` (N,) bool; the four
+    most recently used constraint sets of each monolayer are kept."""
     per = _TEMPLATES.setdefault(mono, {})
     key = (fixed.tobytes(), pinned.tobytes())
-    if key not in per:
+    t = per.pop(key, None)
+    if t is None:
+        t = _Template(mono, fixed, pinned)
         if len(per) >= 4:
             per.pop(next(iter(per)))
-        per[key] = _Template(mono, fixed, pinned)
-    return per[key]
+    per[key] = t   # (re)inserted last: the dict's order is the order of use
+    return t
 
 
 def _offset_basis(X, unit, t: _Template):
