@@ -18,8 +18,8 @@ already right. Unpreconditioned CG resolves such local errors in a few products,
 loose fine tolerance ``fine_precond="none"`` spares the fine level its preconditioner build,
 the first on that sparsity pattern (ordering, assembly map, PSD projection, factorisation) and
 most of what a fine Newton step costs: at 24 576 triangles, with coarse levels and the fine
-level to 1e-3, the continuation takes 1.73 s with it and 0.83 s without. With a
-tight tolerance the smooth error matters again and CG without a preconditioner slows down
+level to 1e-3, the continuation takes 1.73 s with it and 0.83 s without (1.24 s and 0.76 s in
+a second run). With a tight tolerance the smooth error matters again and CG without a preconditioner slows down
 sharply (measured at 24 576 triangles with coarse levels to 1e-3 and the fine level to 1e-6:
 1270 products instead of 74), so the default keeps ``options.newton.precond``. The sphere
 table of ``experiments/bench_relax.py`` measures both against time.
@@ -61,8 +61,9 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
         preconditioner: with ``options.method`` a scipy peer it changes nothing.
 
     Returns the fine level's ``OptimizeResult`` with ``levels`` (a list of per-level summaries:
-    refinement, success, outer and Newton steps, HVPs, preconditioner builds, wall time), the counts ``nit``,
-    ``nhvp``, ``ncg`` summed over all levels, and ``wall_time`` of the whole continuation.
+    refinement, success, outer and Newton steps, HVPs, preconditioner builds, wall time), the
+    counts ``nit``, ``nhvp``, ``ncg`` summed over all levels, and ``wall_time`` of the whole
+    continuation.
     If a coarse level fails (e.g. a collapse), that level's result is returned with
     ``success=False`` and a message naming the level; its ``x`` is prolonged to the fine
     mesh (so it has the fine model's shape, like every other result), and the coarse
