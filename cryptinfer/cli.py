@@ -1,5 +1,6 @@
 """Command line: ``cryptinfer run [SCENE.toml]`` (the main job: a crypt on a rigid substrate),
-``cryptinfer shapes`` (relaxation cases with exact answers) and ``cryptinfer msm``."""
+``cryptinfer shapes`` (relaxation cases with exact answers), ``cryptinfer msm`` and
+``cryptinfer fit`` (gamma_max from normal-traction profiles)."""
 from __future__ import annotations
 
 import argparse
@@ -99,6 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
         add_msm = None
     if add_msm is not None:
         add_msm(sub)
+    from .inference.cli import add_parser as add_fit
+    add_fit(sub)
     return ap
 
 

@@ -219,10 +219,11 @@ def _plane_inputs(points, values, weights):
     return points, values, weights
 
 
-def gaussian_filter_nodes(points, values, weights, width: float, chunk: int | None = None) -> torch.Tensor:
+def gaussian_filter_nodes(points, values, weights, width: float, chunk: int | None = None, at=None) -> torch.Tensor:
     """Area-weighted Gaussian smoothing of a nodal field in the plane.
 
-    ``s_i = sum_j K_ij w_j v_j / sum_j K_ij w_j`` with ``K_ij = exp(-|p_i - p_j|^2 / (2 width^2))``.
+    ``s_i = sum_j K_ij w_j v_j / sum_j K_ij w_j`` with ``K_ij = exp(-|q_i - p_j|^2 / (2 width^2))``,
+    evaluated at the nodes themselves (``q = p``) or at the points ``at``.
     A constant field is preserved exactly; the area-weighted integral ``sum w v`` is
     preserved approximately away from the patch boundary (where the kernel is truncated).
 
@@ -232,12 +233,16 @@ def gaussian_filter_nodes(points, values, weights, width: float, chunk: int | No
         areas (um^2), >= 0. width : kernel standard deviation (um), > 0.
     chunk : rows per block (default: about 2**22 / P); dense O(P^2) in blocks of
         ``chunk * P`` kernel entries, fine up to ~20k points.
+    at : optional (Q, 2) evaluation points (um); default the nodes.
 
     Returns
     -------
-    (P,) smoothed field, dtype/device of ``values``.
+    (P,) smoothed field at the nodes, or (Q,) at ``at``; dtype/device of ``values``.
     """
     points, values, weights = _plane_inputs(points, values, weights)
+    q = points if at is None else _as_tensor(at, like=values)
+    if q.ndim != 2 or q.shape[1] != 2:
+        raise ValueError(f"at must have shape (Q, 2), got {tuple(q.shape)}")
     if not (math.isfinite(width) and width > 0):
         raise ValueError(f"width must be positive and finite, got {width!r}")
     P = values.shape[0]
@@ -247,12 +252,11 @@ def gaussian_filter_nodes(points, values, weights, width: float, chunk: int | No
         chunk = max(1, (1 << 22) // P)
     inv = 1.0 / (2.0 * float(width) ** 2)
     wv = weights * values
-    out = torch.empty_like(values)
-    for s in range(0, P, chunk):
-        d2 = torch.cdist(points[s:s + chunk], points).square()
-        K = torch.exp(-d2 * inv)
-        out[s:s + chunk] = (K @ wv) / (K @ weights)
-    return out
+    parts = []
+    for s in range(0, q.shape[0], chunk):
+        K = torch.exp(-torch.cdist(q[s:s + chunk], points).square() * inv)
+        parts.append((K @ wv) / (K @ weights))
+    return torch.cat(parts) if parts else values.new_zeros(0)
 
 
 def radial_profile(points, values, weights, centre=(0.0, 0.0), bins=10, r_max: float | None = None,

@@ -52,3 +52,20 @@ def test_benchmark_helpers():
     a, b = map(float, subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                                      check=True).stdout.split())
     assert 0 < a < 400 and 190 < b - a < 260
+
+
+def test_fit_gamma_max_smoke(tmp_path):
+    res = _load("fit_gamma_max").main(tmp_path, smoke=True)
+    assert (tmp_path / "fit_gamma_max.json").exists()
+    est = res["methods"][0]["estimate"]
+    assert 0.5 * res["truth"]["sample_mean"] < est < 2.0 * res["truth"]["sample_mean"]
+    b = res["methods"][1]
+    assert b["low"] < est < b["high"]
+    assert 0.0 <= res["coverage"]["bootstrap"] <= 1.0 and res["repeats"] == 10
+
+
+def test_bench_fit_smoke(tmp_path):
+    res = _load("bench_fit").main(smoke=True, reps=1, out=tmp_path / "f.json")
+    assert (tmp_path / "f.json").exists() and res["relax_success"]
+    assert res["rows"][0]["wall_s"] > 0 and res["rows"][1]["ratio"] > 0
+    assert res["machine"]["dtype"] == "float64"

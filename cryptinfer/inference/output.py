@@ -1,0 +1,129 @@
+"""Files of ``cryptinfer fit``: ``fit.json``, ``fit.h5`` and ``fit.png`` in one directory.
+
+Layout (docs/inference.md):
+
+* ``fit.json`` -- ``gamma_max_mN_per_m`` (pooled), ``gamma_max_sd_mN_per_m`` (across crypts),
+  ``gamma_max_se_mN_per_m`` (their standard error of the mean), ``gamma_max_se_gauss_newton_mN_per_m``,
+  ``bootstrap`` (``low``, ``high``, ``level``, ``n``, ``seed``), ``per_crypt`` (``name``,
+  ``gamma_max_mN_per_m``), ``parameters``, the resolved scene, data files, units, signs and versions;
+* ``fit.h5`` -- ``data/{r, T, sd, names, sources}``, ``model/profile_per_mN_per_m``,
+  ``fit/{per_crypt, fitted, residuals}``, ``equilibrium/{reference_positions, final_positions}``
+  and the relax's outer-step history (``optimiser/*``); units as dataset attributes;
+* ``fit.png`` -- data (mean and SD band over crypts), each crypt, and the fitted model.
+
+All three are written to temporary files beside their targets and moved into place together.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+
+import numpy as np
+
+from ..msm.output import _tmp_beside, atomic_replace, versions, write_h5
+from ..scene.run import SIGNS
+
+log = logging.getLogger(__name__)
+
+__all__ = ["fit_summary", "write_fit"]
+
+
+def fit_summary(out: dict, data, scene, options: dict) -> dict:
+    """The JSON-able record of a rigid fit (``out`` from :func:`~cryptinfer.inference.rigid.fit_rigid`)."""
+    fit = out["fit"]
+    return {
+        "gamma_max_mN_per_m": fit.pooled,
+        "gamma_max_sd_mN_per_m": fit.sd,
+        "gamma_max_se_mN_per_m": fit.se,
+        "gamma_max_se_gauss_newton_mN_per_m": fit.se_gauss_newton,
+        "bootstrap": fit.bootstrap,
+        "per_crypt": [{"name": n, "gamma_max_mN_per_m": float(g)} for n, g in zip(data.names, fit.per_crypt)],
+        "parameters": {"gamma_max": {"value": fit.pooled, "se": fit.se, "unit": "mN/m",
+                                     "se_method": "standard error of the mean of the per-crypt estimates"}},
+        "n_crypts": data.n_crypts,
+        "chi2_reduced": fit.chi2_reduced,
+        "substrate": "rigid",
+        "method": "weighted linear least squares (tractions are proportional to gamma_max on a rigid substrate)",
+        "filter_width_um": out["filter_width_um"],
+        "patch_radius_um": out["patch_radius_um"],
+        "data_files": sorted(set(data.sources)),
+        "relax": {"success": bool(out["sim"]["result"].success), "message": out["sim"]["result"].message,
+                  "outer_steps": int(out["sim"]["result"].n_outer), "wall_time_s": float(out["sim"]["result"].wall_time)},
+        "scene": scene.to_dict(),
+        "options": options,
+        "units": {"gamma_max": "mN/m (= nN/um)", "traction": "kPa (= nN/um^2)", "length": "um"},
+        "signs": {"normal_traction": SIGNS["normal_traction"]},
+        "versions": versions(),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+
+
+def _png(path, data, fit) -> str | None:
+    try:
+        from ..plots import _figure
+        fig = _figure(figsize=(6.4, 4.2))
+    except RuntimeError as exc:
+        log.warning("%s: no fit.png", exc)
+        return None
+    tmp = _tmp_beside(path, ".png")
+    try:
+        ax = fig.add_subplot(111)
+        r, T = data.r, 1e3 * data.T
+        for t in T:
+            ax.plot(r, t, color="0.75", lw=0.8)
+        mean, sd = T.mean(0), T.std(0, ddof=1) if T.shape[0] > 1 else np.zeros(T.shape[1])
+        ax.fill_between(r, mean - sd, mean + sd, color="C0", alpha=0.25, label="data mean +- SD")
+        ax.plot(r, mean, color="C0", lw=2, label=f"data mean ({data.n_crypts} crypts)")
+        ax.plot(r, 1e3 * fit.pooled * fit.model_profile, color="C3", lw=2,
+                label=f"model, gamma_max = {fit.pooled:.3g} mN/m")
+        ax.axhline(0, color="k", lw=0.5)
+        ax.set_xlabel("r (um)")
+        ax.set_ylabel("normal traction (Pa), + = pushing")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(tmp, dpi=110, format="png")
+    except Exception:
+        os.unlink(tmp)
+        raise
+    return tmp
+
+
+def write_fit(out_dir, out: dict, data, summary: dict, png: bool = True) -> list[str]:
+    """Write ``fit.json``, ``fit.h5`` (and ``fit.png``) into ``out_dir`` atomically; returns the paths."""
+    os.makedirs(out_dir, exist_ok=True)
+    fit, sim = out["fit"], out["sim"]
+    res = sim["result"]
+    paths = {k: os.path.join(out_dir, f"fit.{k}") for k in ("json", "h5", "png")}
+    hist = res.history
+    ds = {"data/r": data.r, "data/T": data.T, "data/sd": data.sd, "data/names": np.array(data.names),
+          "data/sources": np.array(data.sources), "model/profile_per_mN_per_m": fit.model_profile,
+          "fit/per_crypt": fit.per_crypt, "fit/fitted": fit.fitted, "fit/residuals": fit.residuals,
+          "equilibrium/reference_positions": np.asarray(sim["mono"].X),
+          "equilibrium/final_positions": res.x.detach().cpu().double().numpy(),
+          "optimiser/energy": np.array([h["energy"] for h in hist]),
+          "optimiser/grad_max": np.array([h["grad_max"] for h in hist]),
+          "optimiser/step_max": np.array([h["step_max"] for h in hist])}
+    units = {"data/r": "um", "data/T": "kPa", "data/sd": "kPa", "model/profile_per_mN_per_m": "kPa per mN/m",
+             "fit/per_crypt": "mN/m", "fit/fitted": "kPa", "fit/residuals": "kPa",
+             "equilibrium/reference_positions": "um", "equilibrium/final_positions": "um",
+             "optimiser/energy": "nN um", "optimiser/grad_max": "nN", "optimiser/step_max": "um"}
+    attrs = {"software": "cryptinfer.inference", "summary": json.dumps(summary, default=float)}
+    tmp_json = _tmp_beside(paths["json"], ".json")
+    with open(tmp_json, "w", encoding="utf-8") as fh:
+        json.dump(summary, fh, indent=2, default=float)
+    pairs = [(tmp_json, paths["json"])]
+    try:
+        pairs.append((write_h5(paths["h5"], ds, attrs, units), paths["h5"]))
+        if png:
+            pairs.append((_png(paths["png"], data, fit), paths["png"]))
+    except BaseException:
+        for t, _ in pairs:
+            if t is not None and os.path.exists(t):
+                os.unlink(t)
+        raise
+    atomic_replace(pairs)
+    if not any(p == paths["png"] and t is not None for t, p in pairs) and os.path.exists(paths["png"]):
+        os.unlink(paths["png"])   # a figure of an earlier fit must not sit beside this one
+    return [p for t, p in pairs if t is not None]
