@@ -29,7 +29,7 @@ from ..patterns import radial_pattern
 from .config import Scene, SceneError, TensionConfig
 
 __all__ = ["ParametricProfile", "MeasuredProfile", "read_profile_csv", "scene_profile", "tension_pattern",
-           "neumann_margin"]
+           "neumann_margin", "margin_tension"]
 
 
 def _gauss_bump(r, baseline, peak, r0, sigma):
@@ -305,3 +305,30 @@ def neumann_margin(mono: Monolayer, gamma) -> dict:
     out.update(min_margin=float(M[j, s]), face=int(lat[j]), cells=(int(c1[j]), int(c2[j])),
                kind=("apical", "basal")[s], margins=M)
     return out
+
+
+def margin_tension(scene: Scene, profile=None) -> dict:
+    """In-plane tension of the margin (far from the crypt) in its reference shape.
+
+    A regular hexagonal prism of centre-to-centre width ``w`` and height ``h`` with apical,
+    basal and (per owner) lateral tensions ``g_a, g_b, g_l`` has, at fixed volume,
+
+    ``dE/dA = g_a + g_b - 2 g_l h / w``
+
+    per unit basal area: the 2D tension of the tissue (units of gamma_max). Zero means the
+    margin is in equilibrium in its reference shape (stress-free, at ``h* = (g_a + g_b) w /
+    (2 g_l)``); negative means the cells would spread, so a clamped rim holds the margin in
+    compression and loads the crypt with it. The margin's tensions are the profile's
+    far-field values (parametric: the baselines; measured: the last sample).
+
+    Returns
+    -------
+    dict with ``tension`` (dE/dA, gamma_max), ``stress_free_height_um`` (``h*``, inf for
+    ``g_l = 0``), ``apical``, ``basal``, ``lateral`` (the far-field tensions, gamma_max).
+    """
+    prof = scene_profile(scene) if profile is None else profile
+    far = 1e6
+    ga, gb, gl = (float(np.asarray(f(np.array([far])))[0]) for f in (prof.apical, prof.basal, prof.lateral))
+    w, h = scene.tissue.cell_width_um, scene.tissue.cell_height_um
+    return {"tension": ga + gb - 2.0 * gl * h / w, "apical": ga, "basal": gb, "lateral": gl,
+            "stress_free_height_um": (ga + gb) * w / (2.0 * gl) if gl > 0 else math.inf}

@@ -45,7 +45,7 @@ from ..gel import TissueOnGel
 from ..gel.interface import gel_force_balance, interface_tractions
 from ..traction import force_balance, normal_traction, radial_profile
 from .config import Scene
-from .profiles import neumann_margin, tension_pattern
+from .profiles import margin_tension, neumann_margin, tension_pattern
 
 __all__ = ["build_monolayer_from_scene", "run_scene", "UNITS", "SIGNS"]
 
@@ -103,6 +103,15 @@ def simulate(scene: Scene, device=None, callback=None, profile=None, rigid_start
         log.warning("the tension pattern violates the Neumann triangle inequality at %s junction of cells %s "
                     "(margin %.3g gamma_max): no regular equilibrium exists there, expect a collapse report",
                     margin["kind"], margin["cells"], margin["min_margin"])
+    mt = margin_tension(scene, profile)
+    log.info("margin (far-field) in-plane tension dE/dA = %.3g gamma_max (0 = stress-free at cell height %.3g um; "
+             "this scene: %.3g um)", mt["tension"], mt["stress_free_height_um"], scene.tissue.cell_height_um)
+    if abs(mt["tension"]) > 0.1 * (mt["apical"] + mt["basal"]):
+        log.warning("the margin is %s in its reference shape (dE/dA = %.3g gamma_max): the clamped rim %s it, and the "
+                    "crypt's tractions then depend on the patch size (docs/robustness.md); a stress-free margin needs "
+                    "cell_height_um = %.3g or lateral = %.3g", "compressed" if mt["tension"] < 0 else "stretched",
+                    mt["tension"], "holds" if mt["tension"] < 0 else "pulls", mt["stress_free_height_um"],
+                    (mt["apical"] + mt["basal"]) * scene.tissue.cell_width_um / (2 * scene.tissue.cell_height_um))
     eff = scene.effects
     model = VertexModel(mono, line_tension=eff.line_tension, volume=eff.volume, device=device, dtype=dtype)
     kappa = eff.kappa * gmax / w**4
@@ -110,7 +119,8 @@ def simulate(scene: Scene, device=None, callback=None, profile=None, rigid_start
     opts = RelaxOptions(gtol=scene.solver.gtol, xtol=scene.solver.xtol, max_outer=scene.solver.max_outer,
                         gamma_ref=gmax, width=w)
     sub = scene.substrate
-    base = {"scene": scene, "mono": mono, "model": model, "gamma": gamma, "neumann": margin, "kappa_phys": kappa}
+    base = {"scene": scene, "mono": mono, "model": model, "gamma": gamma, "neumann": margin, "kappa_phys": kappa,
+            "margin_tension": mt}
     if sub.kind == "neo-hookean":
         return _simulate_gel(base, params, opts, callback, rigid_start)
     res = _relax_rigid(model, params, opts, scene.solver.continuation, callback)
@@ -196,6 +206,7 @@ def _summary(sim, wall):
         "max_volume_error": float(res.volume_rel_error.max()),
         "force_balance_relative_residual": float(bal["relative"]),
         "neumann_margin": float(sim["neumann"]["min_margin"]),
+        "margin_tension": float(sim["margin_tension"]["tension"]),
         "energy_terms": list(res.breakdown),
         "profile_max_sector_spread_kPa": float(np.nanmax(np.asarray(prof["sector_spread"]))),
     }
