@@ -155,6 +155,8 @@ def test_cli_fit_writes_the_documented_outputs(tmp_path, small_scene, pair, caps
         assert h["data/T"].shape == (2, R_SMALL.size) and h["data/T"].attrs["units"] == "kPa"
         assert h["equilibrium/final_positions"].shape[1] == 3 and len(h["optimiser/energy"]) > 0
     assert (out / "fit.png").stat().st_size > 0
+    modes = {(out / f).stat().st_mode & 0o777 for f in ("fit.json", "fit.h5", "fit.png")}
+    assert len(modes) == 1 and modes.pop() & 0o044, "results must share one mode, readable by the group" 
     assert "relax outer" in capsys.readouterr().out
 
 
