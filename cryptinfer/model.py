@@ -13,7 +13,10 @@ from .geometry import cell_volumes, edge_lengths, triangle_areas, triangle_norma
 from .mesh import FACE_KIND_NAMES, Monolayer
 from .solver.objective import DofMap
 
-__all__ = ["VertexModel", "mesh_quality"]
+__all__ = ["VertexModel", "mesh_quality", "RIMS"]
+
+#: boundary conditions of the patch's outer rim on a rigid substrate
+RIMS = ("clamped", "rollers", "free")
 
 
 class VertexModel:
@@ -97,16 +100,31 @@ class VertexModel:
         """Every DOF free (a cell in suspension)."""
         return DofMap.from_masks(self.mono.n_nodes, device=self.device)
 
-    def rigid_substrate_dofs(self, fix_boundary: bool = True) -> DofMap:
-        """Basal nodes held at z = 0 (sliding in x, y); outer lateral boundary nodes fixed."""
-        fixed = self.mono.boundary if fix_boundary else None
-        return DofMap.from_masks(self.mono.n_nodes, fixed=fixed, pinned_z=self.mono.basal, device=self.device)
+    def rigid_substrate_dofs(self, fix_boundary: bool = True, rim: str = "clamped") -> DofMap:
+        """Basal nodes held at z = 0 (sliding in x, y) and the outer rim (the nodes of the
+        patch's outer lateral faces) held by ``rim``:
+
+        * ``"clamped"``: every rim node fixed;
+        * ``"rollers"``: rim nodes held in x and y and free in z (the surrounding tissue
+          keeps the rim in place in the plane but lets it rise or sink; basal rim nodes are
+          then fixed, since they are also on the substrate);
+        * ``fix_boundary=False`` (or ``rim="free"``): the rim is free.
+        """
+        if rim not in RIMS:
+            raise ValueError(f"rim must be one of {RIMS}, got {rim!r}")
+        b, n = self.mono.boundary, self.mono.n_nodes
+        if not fix_boundary or rim == "free":
+            return DofMap.from_masks(n, pinned_z=self.mono.basal, device=self.device)
+        if rim == "rollers":
+            return DofMap.from_masks(n, fixed=b & self.mono.basal, pinned_z=self.mono.basal, held_xy=b,
+                                     device=self.device)
+        return DofMap.from_masks(n, fixed=b, pinned_z=self.mono.basal, device=self.device)
 
 
     def reduced_dofs(self, x: torch.Tensor, dofs: DofMap):
         """The slaved parametrisation around ``x`` under the constraints of ``dofs``."""
         from .solver.slaved import slaved_dofs
-        return slaved_dofs(self.mono, x, dofs.fixed, dofs.pinned_z)
+        return slaved_dofs(self.mono, x, dofs.fixed, dofs.pinned_z, held_xy=dofs.held_xy)
 
     def quality(self, x, x_init, area_tol: float = 1e-3, edge_tol: float = 1e-2) -> dict:
         """Degeneracy report of the tissue mesh (:func:`mesh_quality`)."""

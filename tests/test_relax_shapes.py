@@ -212,7 +212,9 @@ def test_continuation_fine_level_without_preconditioner():
     assert lu.levels[-1]["nprecond"] > 0
     assert none.options["newton"]["precond"] == "none" and lu.options["newton"]["precond"] == "lu"
     a_lu, a_none = lu.breakdown["surface_tension"], none.breakdown["surface_tension"]
-    assert abs(a_none - a_lu) <= 1e-7 * a_lu
+    # the tangential layout of junction nodes (and of the lateral-face nodes that follow them)
+    # depends on the path at the 1e-7 level; the discretisation error of the area is 1e-4
+    assert abs(a_none - a_lu) <= 1e-6 * a_lu
     assert torch.allclose(none.volumes, lu.volumes, rtol=1e-7)
     with pytest.raises(ValueError, match="precond"):
         relax_coarse_to_fine(vm, p, "free", levels=1, fine_precond="ilu")

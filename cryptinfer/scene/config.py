@@ -163,6 +163,9 @@ class SubstrateConfig:
 
     Attributes
     ----------
+    rim : the patch's outer rim on the rigid substrate: ``"clamped"`` (every rim node fixed),
+        ``"rollers"`` (held in the plane, free to rise or sink) or ``"free"``; see
+        docs/robustness.md for what each does to the tractions. A gel run clamps the rim.
     E_kPa : float > 0, the gel's Young's modulus (kPa); ``mu = E / (2 (1 + nu))``.
     nu : float in (-1, 0.5), Poisson's ratio.
     thickness_um : float > 0, gel thickness (um).
@@ -176,6 +179,7 @@ class SubstrateConfig:
     """
 
     kind: str = _choice("rigid", ("rigid", "neo-hookean"))
+    rim: str = _choice("clamped", ("clamped", "rollers", "free"))
     E_kPa: float = _num(1.0, _pos)
     nu: float = _f(0.45, "float", "a number in (-1, 0.5)", lambda v: -1.0 < v < 0.5)
     thickness_um: float = _num(30.0, _pos)
@@ -428,6 +432,10 @@ def parse_scene(data: Mapping[str, Any], source: str = "<string>", base_dir: str
     if levels and parts["effects"].get("line_tension", False):
         raise SceneError(f"{src}: [solver] continuation = {levels} cannot carry [effects] line_tension across "
                          f"refinements; set continuation = 0 or line_tension = false")
+    sub = parts["substrate"]
+    if sub.get("kind", "rigid") == "neo-hookean" and sub.get("rim", "clamped") != "clamped":
+        raise SceneError(f"{src}: [substrate] rim = {sub['rim']!r} is available on the rigid substrate only; "
+                         f"a gel run clamps the rim (set rim = 'clamped' or kind = 'rigid')")
     out = parts["output"]
     if out.get("traction_filter_width_um") is None:
         out["traction_filter_width_um"] = tissue.cell_width_um

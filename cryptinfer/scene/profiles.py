@@ -29,7 +29,7 @@ from ..patterns import radial_pattern
 from .config import Scene, SceneError, TensionConfig
 
 __all__ = ["ParametricProfile", "MeasuredProfile", "read_profile_csv", "scene_profile", "tension_pattern",
-           "neumann_margin", "margin_tension"]
+           "neumann_margin", "margin_tension", "pattern_clearance"]
 
 
 def _gauss_bump(r, baseline, peak, r0, sigma):
@@ -332,3 +332,37 @@ def margin_tension(scene: Scene, profile=None) -> dict:
     w, h = scene.tissue.cell_width_um, scene.tissue.cell_height_um
     return {"tension": ga + gb - 2.0 * gl * h / w, "apical": ga, "basal": gb, "lateral": gl,
             "stress_free_height_um": (ga + gb) * w / (2.0 * gl) if gl > 0 else math.inf}
+
+
+def pattern_clearance(scene: Scene, mono: Monolayer, rows: float = 1.0) -> dict:
+    """Whether the tension pattern's features lie inside the patch, clear of the rim.
+
+    The radius of the basal ring and of the apical peak (``*_peak_radius``, cell widths)
+    must lie at least ``rows`` cell rows inside the outermost cell centres. On a patch where the basal ring sits on the outermost ring, the
+    ring's basal faces shrink against the rim until a basal junction between two outermost
+    cells vanishes (a T1 the fixed topology cannot make): measured at refinements 1-4, with
+    every coordinate free and with a clamped or rolling rim (docs/robustness.md). Parametric
+    profiles only (a measured profile returns ``ok = True``).
+
+    Returns
+    -------
+    dict with ``ok`` (bool), ``reach`` (cell widths: the outermost feature's radius), ``patch``
+    (cell widths: the outermost cell centre), ``feature`` (``"basal ring"`` or ``"apical
+    peak"``) and ``rim_cells`` (the cells on the rim, among which the collapse happens).
+    """
+    t = scene.tension
+    r = np.linalg.norm(mono.cell_centres, axis=1) / mono.width
+    patch = float(r.max())
+    if t.source != "parametric":
+        return {"ok": True, "reach": 0.0, "patch": patch, "feature": None, "rim_cells": []}
+    feats = {"basal ring": t.basal_peak_radius, "apical peak": t.apical_peak_radius}
+    if t.basal_peak <= t.basal_baseline:
+        feats.pop("basal ring")
+    if t.apical_peak <= t.apical_baseline:
+        feats.pop("apical peak")
+    feature = max(feats, key=feats.get) if feats else None
+    reach = feats.get(feature, 0.0)
+    from ..mesh import BOUNDARY
+    rim = np.unique(mono.face_cells[mono.face_kind == BOUNDARY, 0])
+    return {"ok": reach <= patch - rows or feature is None, "reach": float(reach), "patch": patch,
+            "feature": feature, "rim_cells": rim.tolist()}

@@ -45,7 +45,7 @@ from ..gel import TissueOnGel
 from ..gel.interface import gel_force_balance, interface_tractions
 from ..traction import force_balance, normal_traction, radial_profile
 from .config import Scene
-from .profiles import margin_tension, neumann_margin, tension_pattern
+from .profiles import margin_tension, neumann_margin, pattern_clearance, tension_pattern
 
 __all__ = ["build_monolayer_from_scene", "run_scene", "UNITS", "SIGNS"]
 
@@ -112,6 +112,12 @@ def simulate(scene: Scene, device=None, callback=None, profile=None, rigid_start
                     "cell_height_um = %.3g or lateral = %.3g", "compressed" if mt["tension"] < 0 else "stretched",
                     mt["tension"], "holds" if mt["tension"] < 0 else "pulls", mt["stress_free_height_um"],
                     (mt["apical"] + mt["basal"]) * scene.tissue.cell_width_um / (2 * scene.tissue.cell_height_um))
+    clear = pattern_clearance(scene, mono)
+    if not clear["ok"]:
+        log.warning("the %s (radius %.3g cell widths) lies within one cell row of the rim (outermost cell centres at "
+                    "%.3g cell widths): the outermost cells %s may lose a junction against the rim, a T1 the fixed "
+                    "topology cannot make (docs/robustness.md); use more rings", clear["feature"], clear["reach"],
+                    clear["patch"], clear["rim_cells"])
     eff = scene.effects
     model = VertexModel(mono, line_tension=eff.line_tension, volume=eff.volume, device=device, dtype=dtype)
     kappa = eff.kappa * gmax / w**4
@@ -123,7 +129,7 @@ def simulate(scene: Scene, device=None, callback=None, profile=None, rigid_start
             "margin_tension": mt}
     if sub.kind == "neo-hookean":
         return _simulate_gel(base, params, opts, callback, rigid_start)
-    res = _relax_rigid(model, params, opts, scene.solver.continuation, callback)
+    res = _relax_rigid(model, params, opts, scene.solver.continuation, callback, rim=sub.rim)
     xx = res.x.detach().clone().requires_grad_(True)
     (grad,) = torch.autograd.grad(model.energy(xx, res.params), xx)
     fw = scene.output.traction_filter_width_um or w
@@ -135,12 +141,12 @@ def simulate(scene: Scene, device=None, callback=None, profile=None, rigid_start
     return dict(base, result=res, grad=grad, traction=tr, profile=prof, balance=bal)
 
 
-def _relax_rigid(model, params, opts: RelaxOptions, levels: int, callback):
-    """The tissue on the rigid substrate (basal z = 0, sliding; outer rim fixed): a direct
-    relax, or continuation over ``levels`` coarser refinements."""
+def _relax_rigid(model, params, opts: RelaxOptions, levels: int, callback, rim: str = "clamped"):
+    """The tissue on the rigid substrate (basal z = 0, sliding; outer rim held by ``rim``):
+    a direct relax, or continuation over ``levels`` coarser refinements."""
     if levels:
-        return relax_coarse_to_fine(model, params, "rigid", opts, levels=levels, callback=callback)
-    return relax(model, params, model.rigid_substrate_dofs(fix_boundary=True), options=opts, callback=callback)
+        return relax_coarse_to_fine(model, params, "rigid", opts, levels=levels, callback=callback, rim=rim)
+    return relax(model, params, model.rigid_substrate_dofs(rim=rim), options=opts, callback=callback)
 
 
 def _simulate_gel(base: dict, params: dict, opts: RelaxOptions, callback, rigid=None) -> dict:

@@ -43,7 +43,7 @@ log = logging.getLogger(__name__)
 
 def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options: RelaxOptions = RelaxOptions(),
                          levels: int = 1, coarse_tol: float = 1e-4, fine_reg_eta: float = 0.01,
-                         fine_precond: str | None = None, callback=None):
+                         fine_precond: str | None = None, callback=None, rim: str = "clamped"):
     """Relax ``model`` (a :class:`~cryptinfer.model.VertexModel` at refinement ``n``) by
     continuation from ``n / 2**levels``.
 
@@ -51,6 +51,7 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
     ----------
     model, params : the fine model and its parameters (``model.params(...)``).
     constraint : "rigid" (:meth:`VertexModel.rigid_substrate_dofs`) or "free".
+    rim : the rim condition of a "rigid" constraint (``"clamped"``, ``"rollers"``, ``"free"``).
     options : :class:`RelaxOptions` of the fine level (coarse levels use them with
         ``gtol = xtol = coarse_tol``).
     levels : coarse levels (``n`` must be divisible by ``2**levels``); 0 is a plain relax.
@@ -86,7 +87,7 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
         m = chain[-1]
         chain.append(build_monolayer(m.tessellation, m.height, m.n // 2, m.width))
     chain = chain[::-1]  # coarse to fine
-    dofs_of = (lambda vm: vm.rigid_substrate_dofs()) if constraint == "rigid" else (lambda vm: vm.free_dofs())
+    dofs_of = (lambda vm: vm.rigid_substrate_dofs(rim=rim)) if constraint == "rigid" else (lambda vm: vm.free_dofs())
     x, summary, counts = None, [], dict(nit=0, nhvp=0, ncg=0, nfev=0, ngev=0, nprecond=0)
     mult = params.get("vol_multiplier")  # per cell: the same at every level
     for i, m in enumerate(chain):

@@ -33,16 +33,21 @@ class DofMap:
     n_nodes: int
     fixed: np.ndarray | None = None
     pinned_z: np.ndarray | None = None
+    held_xy: np.ndarray | None = None
 
     @classmethod
-    def from_masks(cls, n_nodes: int, fixed=None, pinned_z=None, device=None, held=None) -> "DofMap":
+    def from_masks(cls, n_nodes: int, fixed=None, pinned_z=None, device=None, held=None,
+                   held_xy=None) -> "DofMap":
         """``fixed`` (N,) bool: all three coordinates held; ``pinned_z`` (N,) bool: z held;
-        ``held`` (N, 3) bool: any other coordinates held (e.g. rollers)."""
+        ``held_xy`` (N,) bool: x and y held, z free (a rim on rollers); ``held`` (N, 3) bool:
+        any other coordinates held (not carried into the slaved parametrisation)."""
         keep = np.ones((n_nodes, 3), dtype=bool)
         if fixed is not None:
             keep[np.asarray(fixed, dtype=bool)] = False
         if pinned_z is not None:
             keep[np.asarray(pinned_z, dtype=bool), 2] = False
+        if held_xy is not None:
+            keep[np.asarray(held_xy, dtype=bool), :2] = False
         if held is not None:
             held = np.asarray(held, dtype=bool)
             if held.shape != (n_nodes, 3):
@@ -53,7 +58,8 @@ class DofMap:
         d2f[flat] = np.arange(len(flat))
         fx = None if fixed is None else np.asarray(fixed, dtype=bool).copy()
         pz = None if pinned_z is None else np.asarray(pinned_z, dtype=bool).copy()
-        return cls(torch.as_tensor(flat, dtype=torch.int64, device=device), d2f, n_nodes, fx, pz)
+        hxy = None if held_xy is None else np.asarray(held_xy, dtype=bool).copy()
+        return cls(torch.as_tensor(flat, dtype=torch.int64, device=device), d2f, n_nodes, fx, pz, hxy)
 
     @property
     def n_free(self) -> int:

@@ -11,8 +11,9 @@ outer step, positions are ``x = x_k + B_k q`` with reduced coordinates ``q``:
 * junction nodes: the linear interpolation of their junction's two end vertices plus an
   offset perpendicular to the junction (two coordinates);
 * face-interior nodes: the barycentric (lattice) interpolation of their base triangle's
-  corners plus an offset along the face normal (one coordinate); a face centre follows the
-  mean of its polygon's vertices plus a normal offset.
+  corners (inside a lateral face: the Coons interpolation of the face's four boundary
+  curves, :func:`_lateral_coons`) plus an offset along the face normal (one coordinate); a
+  face centre follows the mean of its polygon's vertices plus a normal offset.
 
 Constraints are applied per node: fixed nodes do not move; nodes on a rigid plane keep
 their z (offsets are projected onto the plane). ``W`` is evaluated on the actual mesh, so
@@ -104,7 +105,7 @@ class _Template:
     set (:func:`_template`), so an outer step only recomputes normals, offset directions
     and the sparse product."""
 
-    def __init__(self, mono: Monolayer, fixed: np.ndarray, pinned: np.ndarray):
+    def __init__(self, mono: Monolayer, fixed: np.ndarray, pinned: np.ndarray, held_xy: np.ndarray | None = None):
         N, n = mono.n_nodes, mono.n
         tri, tf, F = mono.tri, mono.tri_face, mono.n_faces
         # (node, face) normal accumulation: one row per key, one column per triangle
@@ -143,11 +144,14 @@ class _Template:
             self.hosts = np.take_along_axis(bt[j], order, axis=1)
         else:
             self.hosts = np.zeros((0, 2), np.int64)
-        self.fixed, self.pinned = fixed.copy(), pinned.copy()  # the caller may change its masks later
+        held_xy = np.zeros(N, bool) if held_xy is None else held_xy
+        fixed = fixed | (held_xy & pinned)   # x, y and z held
+        self.fixed, self.pinned, self.held_xy = fixed.copy(), pinned.copy(), held_xy.copy()  # the caller may change its masks
         # columns: vertex coordinates, then offsets
         cmask = np.zeros((N, 3), bool)
         cmask[corner & ~fixed] = True
         cmask[corner & pinned, 2] = False
+        cmask[corner & held_xy, :2] = False
         ccol = -np.ones((N, 3), np.int64)
         ccol[cmask] = np.arange(cmask.sum())
         self.nc = int(cmask.sum())
@@ -173,20 +177,91 @@ class _Template:
             wr.append(other[m]); wc.append(bt[other[m], k]); wv.append(w[other[m], k])
         W = sp.csr_matrix((np.concatenate(wv), (np.concatenate(wr), np.concatenate(wc))), shape=(N, N))
         base_rows = sp.diags(np.repeat(is_base.astype(float), 3))
-        self.P = (sp.kron(W, sp.identity(3), format="csr") @ base_rows + sp.identity(3 * N, format="csr")).tocsr()
+        P0 = (sp.kron(W, sp.identity(3), format="csr") @ base_rows + sp.identity(3 * N, format="csr")).tocsr()
+        # lateral-face interiors follow their boundary curves (Coons): row_i <- sum_j c_j row_j + e_i,
+        # i.e. B = G (P0 D) + O D with G the stencils (identity elsewhere) and O the interiors' own rows
+        qn, qs, qw = _lateral_coons(mono, ht, self.one & ~fixed)
+        keep = np.ones(N)
+        keep[qn] = 0.0
+        G = sp.csr_matrix((qw.ravel(), (np.repeat(qn, 8), qs.ravel())), shape=(N, N)) + sp.diags(keep)
+        self.G = sp.kron(G, sp.identity(3), format="csr")
+        self.own = sp.kron(sp.diags(1.0 - keep), sp.identity(3), format="csr")
+        self.P = (self.G @ P0 + self.own).tocsr()
+        self.P0 = P0
+
+
+def _lateral_coons(mono: Monolayer, host: np.ndarray, interior: np.ndarray):
+    """Coons-patch stencils of the nodes inside lateral and boundary faces.
+
+    A lateral face is a quad (two bottom corners ``b0, b1``, two top corners ``a0, a1``)
+    split along one diagonal into two base triangles. Interpolated on their own base
+    triangle (the refinement lattice), its interior nodes are tied to that diagonal and to
+    the straight chords between the corners: when the quad becomes a trapezoid, or its
+    vertical edges bow, they crowd towards one edge and their triangles degenerate while
+    the face itself keeps its shape. A node at reference parameters ``(s, t)`` (``s`` along
+    the junction, ``t = z / h``) instead follows the transfinite (Coons) interpolation of
+    the face's four boundary curves,
+
+    ``u(s, t) = (1-s) L(t) + s R(t) + (1-t) D(s) + t U(s) - bilinear(u_b0, u_b1, u_a0, u_a1)``,
+
+    with ``L, R, D, U`` the displacements of the boundary nodes at the same lattice
+    parameters (vertical edges and bottom and top junctions). It reproduces the reference
+    rectangle exactly.
+
+    Returns (nodes (K,), stencil (K, 8) node indices, weights (K, 8)) for the nodes with
+    ``interior`` set whose host base triangle ``host`` belongs to a lateral or boundary face.
+    """
+    from scipy.spatial import cKDTree
+
+    from ..mesh import BOUNDARY, LATERAL
+
+    tface = mono.tri_face[np.searchsorted(mono.tri_parent, np.arange(len(mono.base_tri)))]
+    lat = np.isin(mono.face_kind[tface], (LATERAL, BOUNDARY))
+    nodes = np.nonzero(interior & lat[host])[0]
+    if not len(nodes):
+        return nodes, np.zeros((0, 8), np.int64), np.zeros((0, 8))
+    X = np.asarray(mono.X)
+    corners = -np.ones((len(mono.face_kind), 4), np.int64)
+    for t in np.nonzero(lat)[0]:   # the two base triangles of a face share a diagonal
+        f = tface[t]
+        c = set(corners[f][corners[f] >= 0].tolist()) | set(mono.base_tri[t].tolist())
+        corners[f, :len(c)] = sorted(c)
+    C = corners[tface[host[nodes]]]                                   # (K, 4), unordered
+    C = np.take_along_axis(C, np.argsort(X[C, 2], axis=1), axis=1)    # two bottom, two top
+    b0, b1, a0, a1 = C.T
+    swap = np.linalg.norm(X[a0, :2] - X[b0, :2], axis=1) > np.linalg.norm(X[a1, :2] - X[b0, :2], axis=1)
+    a0, a1 = np.where(swap, a1, a0), np.where(swap, a0, a1)
+    e = X[b1, :2] - X[b0, :2]
+    sp = (((X[nodes, :2] - X[b0, :2]) * e).sum(1) / (e * e).sum(1))[:, None]
+    tz = ((X[nodes, 2] - X[b0, 2]) / (X[a0, 2] - X[b0, 2]))[:, None]
+    pts = [X[b0] + tz * (X[a0] - X[b0]), X[b1] + tz * (X[a1] - X[b1]),
+           X[b0] + sp * (X[b1] - X[b0]), X[a0] + sp * (X[a1] - X[a0])]
+    tree = cKDTree(X)
+    tol = 1e-6 * max(mono.width, mono.height)
+    edge = []
+    for q in pts:
+        d, i = tree.query(q)
+        if (d > tol).any():
+            raise RuntimeError("lateral face without a boundary node at an interior node's lattice parameters")
+        edge.append(i)
+    s, t = sp[:, 0], tz[:, 0]
+    stencil = np.stack(edge + [b0, b1, a0, a1], 1)
+    W = np.stack([1 - s, s, 1 - t, t, -(1 - s) * (1 - t), -s * (1 - t), -(1 - s) * t, -s * t], 1)
+    return nodes, stencil, W
 
 
 _TEMPLATES: "weakref.WeakKeyDictionary[Monolayer, dict]" = weakref.WeakKeyDictionary()
 
 
-def _template(mono: Monolayer, fixed: np.ndarray, pinned: np.ndarray) -> _Template:
-    """The template of ``mono`` under the masks ``fixed``, ``pinned`` (N,) bool; the four
-    most recently used constraint sets of each monolayer are kept."""
+def _template(mono: Monolayer, fixed: np.ndarray, pinned: np.ndarray, held_xy: np.ndarray | None = None) -> _Template:
+    """The template of ``mono`` under the masks ``fixed``, ``pinned``, ``held_xy`` (N,) bool;
+    the four most recently used constraint sets of each monolayer are kept."""
     per = _TEMPLATES.setdefault(mono, {})
-    key = (fixed.tobytes(), pinned.tobytes())
+    held_xy = np.zeros(len(fixed), bool) if held_xy is None else held_xy
+    key = (fixed.tobytes(), pinned.tobytes(), held_xy.tobytes())
     t = per.pop(key, None)
     if t is None:
-        t = _Template(mono, fixed, pinned)
+        t = _Template(mono, fixed, pinned, held_xy)
         if len(per) >= 4:
             per.pop(next(iter(per)))
     per[key] = t   # (re)inserted last: the dict's order is the order of use
@@ -223,13 +298,22 @@ def _offset_basis(X, unit, t: _Template):
         b = np.where(kb[:, None], b / np.maximum(nb, 1e-300)[:, None], 0.0)
         V[p, 0], V[p, 1] = a, b
         ok[p, 0], ok[p, 1] = ka, kb
+    r = np.nonzero(t.held_xy & ~fixed & ok[:, 0])[0]
+    if len(r):   # x, y held: one offset along z, if either direction has a z component
+        k = np.argmax(np.abs(V[r, :, 2]), axis=1)
+        vz = np.take_along_axis(V[r, :, 2], k[:, None], 1)[:, 0]
+        kz = (np.abs(vz) > 1e-6) & np.take_along_axis(ok[r], k[:, None], 1)[:, 0]
+        V[r] = 0.0
+        V[r, 0, 2] = np.where(kz, 1.0, 0.0)
+        ok[r, 0], ok[r, 1] = kz, False
     return V, ok
 
 
-def slaved_dofs(mono: Monolayer, x: torch.Tensor, fixed=None, pinned_z=None, full=None) -> LinearDofs:
+def slaved_dofs(mono: Monolayer, x: torch.Tensor, fixed=None, pinned_z=None, full=None, held_xy=None) -> LinearDofs:
     """The slaved parametrisation around positions ``x`` (N, 3); see the module docstring.
 
     ``fixed`` (N,) bool: nodes held in place; ``pinned_z`` (N,) bool: nodes held at their z;
+    ``held_xy`` (N,) bool: nodes held in x and y, free in z (a rim on rollers);
     ``full`` (N,) bool: nodes that keep all three coordinates as unknowns of their own
     (e.g. basal nodes bonded to a gel, whose elasticity fixes their tangential position).
     Vertices already have three; for other ``full`` nodes the slaved row is replaced.
@@ -243,7 +327,8 @@ def slaved_dofs(mono: Monolayer, x: torch.Tensor, fixed=None, pinned_z=None, ful
     X = x.detach().cpu().numpy().astype(np.float64)
     fixed = np.zeros(N, bool) if fixed is None else np.asarray(fixed, bool)
     pinned = np.zeros(N, bool) if pinned_z is None else np.asarray(pinned_z, bool)
-    t = _template(mono, fixed, pinned)
+    t = _template(mono, fixed, pinned, None if held_xy is None else np.asarray(held_xy, bool))
+    fixed = t.fixed
     tri = mono.tri
     cr = np.cross(X[tri[:, 1]] - X[tri[:, 0]], X[tri[:, 2]] - X[tri[:, 0]])
     unit = _unit(t.S @ cr)
@@ -270,7 +355,9 @@ def slaved_dofs(mono: Monolayer, x: torch.Tensor, fixed=None, pinned_z=None, ful
             m[own & pinned, 2] = False
             oi, od = np.nonzero(m)
             E = sp.csr_matrix((np.ones(len(oi)), (3 * oi + od, np.arange(len(oi)))), shape=(3 * N, len(oi)))
-            B = sp.hstack([keep @ B, E]).tocsc()
+            # the replaced rows enter the lateral-face stencils with their own coordinates
+            B1 = sp.hstack([keep @ (t.P0 @ D), E]).tocsr()
+            B = (t.G @ B1 + sp.hstack([t.own @ D, sp.csr_matrix((3 * N, len(oi)))])).tocsc()
             B.eliminate_zeros()
             B = B[:, np.nonzero(np.diff(B.indptr) > 0)[0]]  # drop the replaced nodes' offset columns
     B = B.tocsr()
