@@ -74,7 +74,7 @@ def test_start_from_the_flat_monolayer_reaches_an_equilibrium():
 def test_very_soft_gel_with_large_indentation_stays_stable():
     sim = _gel(E_kPa=0.02, thickness_um=8.0, layers=3)
     _check_stable(sim)
-    assert float(-sim["interface"]["indentation"].min()) > 0.2 * 8.0
+    assert float(-sim["interface"]["indentation"].min()) > 0.15 * 8.0    # 18% of the gel: saturated (E / 2: +2%)
 
 
 def test_float32_gel_run():

@@ -69,3 +69,11 @@ def test_bench_fit_smoke(tmp_path):
     assert (tmp_path / "f.json").exists() and res["relax_success"]
     assert res["rows"][0]["wall_s"] > 0 and res["rows"][1]["ratio"] > 0
     assert res["machine"]["dtype"] == "float64"
+
+
+def test_robustness_map_smoke(tmp_path):
+    res = _load("robustness_map").main(tmp_path, smoke=True)
+    assert (tmp_path / "robustness_map.json").exists() and (tmp_path / "robustness_map.png").exists()
+    rows = {r["rings"]: r for r in res["rows"]}
+    assert rows[4]["outcome"] == "converged" and not rows[4]["warned"]
+    assert rows[3]["warned"]

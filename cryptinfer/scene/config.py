@@ -134,7 +134,8 @@ class TensionConfig:
     Equilibrium needs the Neumann triangle inequality at every apical and basal junction,
     ``|gamma(c1) - gamma(c2)| <= lateral(c1) + lateral(c2)``; check a pattern with
     :func:`cryptinfer.scene.profiles.neumann_margin`. The defaults satisfy it on the default
-    6-ring hexagonal patch with a margin of about 0.16 gamma_max.
+    6-ring hexagonal patch with a margin of 0.063 gamma_max, and make the margin far from the
+    crypt stress-free at the default cell size (:func:`cryptinfer.scene.profiles.margin_tension`).
     """
 
     gamma_max_mN_per_m: float = _num(4.6, _pos)
@@ -148,7 +149,7 @@ class TensionConfig:
     basal_peak: float = _num(0.45)
     basal_peak_radius: float = _num(3.0)
     basal_width: float = _num(1.5, _pos)
-    lateral: float = _num(0.25)
+    lateral: float = _num(0.1)
     broadening: float = _num(0.0)
 
 
@@ -165,7 +166,8 @@ class SubstrateConfig:
     ----------
     rim : the patch's outer rim on the rigid substrate: ``"clamped"`` (every rim node fixed),
         ``"rollers"`` (held in the plane, free to rise or sink) or ``"free"``; see
-        docs/robustness.md for what each does to the tractions. A gel run clamps the rim.
+        docs/robustness.md for what each does to the tractions. A gel run uses it for its
+        rigid-substrate start and clamps the tissue's rim in the joint tissue-gel solve.
     E_kPa : float > 0, the gel's Young's modulus (kPa); ``mu = E / (2 (1 + nu))``.
     nu : float in (-1, 0.5), Poisson's ratio.
     thickness_um : float > 0, gel thickness (um).
@@ -179,7 +181,7 @@ class SubstrateConfig:
     """
 
     kind: str = _choice("rigid", ("rigid", "neo-hookean"))
-    rim: str = _choice("clamped", ("clamped", "rollers", "free"))
+    rim: str = _choice("rollers", ("clamped", "rollers", "free"))
     E_kPa: float = _num(1.0, _pos)
     nu: float = _f(0.45, "float", "a number in (-1, 0.5)", lambda v: -1.0 < v < 0.5)
     thickness_um: float = _num(30.0, _pos)
@@ -432,10 +434,6 @@ def parse_scene(data: Mapping[str, Any], source: str = "<string>", base_dir: str
     if levels and parts["effects"].get("line_tension", False):
         raise SceneError(f"{src}: [solver] continuation = {levels} cannot carry [effects] line_tension across "
                          f"refinements; set continuation = 0 or line_tension = false")
-    sub = parts["substrate"]
-    if sub.get("kind", "rigid") == "neo-hookean" and sub.get("rim", "clamped") != "clamped":
-        raise SceneError(f"{src}: [substrate] rim = {sub['rim']!r} is available on the rigid substrate only; "
-                         f"a gel run clamps the rim (set rim = 'clamped' or kind = 'rigid')")
     out = parts["output"]
     if out.get("traction_filter_width_um") is None:
         out["traction_filter_width_um"] = tissue.cell_width_um

@@ -53,7 +53,7 @@ class ParametricProfile:
     basal_peak: float = 0.45
     basal_peak_radius: float = 3.0
     basal_width: float = 1.5
-    lateral_tension: float = 0.25
+    lateral_tension: float = 0.1
     broadening: float = 0.0
 
     @classmethod

@@ -164,7 +164,7 @@ def _simulate_gel(base: dict, params: dict, opts: RelaxOptions, callback, rigid=
         log.info("start: the given rigid-substrate equilibrium")
     else:
         log.info("start: relaxing on the rigid substrate")
-        rigid = _relax_rigid(model, params, opts, scene.solver.continuation, callback)
+        rigid = _relax_rigid(model, params, opts, scene.solver.continuation, callback, rim=sub.rim)
     if rigid is not None:
         if rigid.success:
             x_start, params = rigid.x, rigid.params  # (with converged volume multipliers, if any)

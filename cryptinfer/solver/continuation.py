@@ -35,6 +35,7 @@ import torch
 
 from ..mesh import build_monolayer, prolongation
 from .relax import RelaxOptions, relax
+from .slaved import lateral_layout
 
 __all__ = ["relax_coarse_to_fine"]
 
@@ -114,7 +115,11 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
         if not fine:
             P = prolongation(m, chain[i + 1])
             xc = res.x.detach().cpu().numpy().astype(np.float64)
-            x = torch.as_tensor(P @ xc, dtype=model.dtype, device=model.device)
+            xf = P @ xc
+            if options.parametrisation == "slaved":   # lateral-face interiors where the fine level keeps them
+                nxt = model if i + 1 == len(chain) - 1 else VertexModel(chain[i + 1], volume=model.volume_mode)
+                xf = lateral_layout(chain[i + 1], xf, dofs_of(nxt))
+            x = torch.as_tensor(xf, dtype=model.dtype, device=model.device)
     res.update(counts)
     res["levels"] = summary
     res["wall_time"] = time.perf_counter() - t0

@@ -32,7 +32,7 @@ import torch
 
 from ..mesh import Monolayer
 
-__all__ = ["LinearDofs", "slaved_dofs"]
+__all__ = ["LinearDofs", "slaved_dofs", "lateral_layout"]
 
 
 def _csr(indptr, indices, data, shape, dtype, device):
@@ -307,6 +307,21 @@ def _offset_basis(X, unit, t: _Template):
         V[r, 0, 2] = np.where(kz, 1.0, 0.0)
         ok[r, 0], ok[r, 1] = kz, False
     return V, ok
+
+
+def lateral_layout(mono: Monolayer, x: np.ndarray, dofs=None) -> np.ndarray:
+    """(N, 3) positions ``x`` with every free node inside a lateral face moved to the Coons
+    interpolation of its face's boundary nodes (:func:`_lateral_coons`): the layout the
+    slaved parametrisation keeps. Used after prolongation, which places those nodes on the
+    coarse face's diagonal instead. ``dofs``: the constraints (their fixed nodes stay).
+    """
+    N = mono.n_nodes
+    fixed = np.zeros(N, bool) if dofs is None or dofs.fixed is None else dofs.fixed
+    pinned = np.zeros(N, bool) if dofs is None or dofs.pinned_z is None else dofs.pinned_z
+    held = None if dofs is None else getattr(dofs, "held_xy", None)
+    t = _template(mono, np.asarray(fixed, bool), np.asarray(pinned, bool), held)
+    x = np.asarray(x, dtype=np.float64)
+    return (t.G @ x.reshape(-1)).reshape(N, 3)
 
 
 def slaved_dofs(mono: Monolayer, x: torch.Tensor, fixed=None, pinned_z=None, full=None, held_xy=None) -> LinearDofs:

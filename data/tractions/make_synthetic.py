@@ -3,7 +3,8 @@
     python data/tractions/make_synthetic.py          # about 3-5 minutes on 2 cores
 
 20 crypts, each a jittered-Voronoi tissue (seed = crypt index) with a jittered tension
-pattern, relaxed on a rigid substrate at gamma_max = 1 mN/m (refinement 1, 6 rings); the
+pattern (lateral tension 0.25 gamma_max), relaxed on a rigid substrate with a clamped rim at
+gamma_max = 1 mN/m (refinement 1, 6 rings); the
 model's normal traction per unit tension is observed at r = 2, 4, ..., 30 um with the
 6 um filter; per-crypt gamma_max ~ N(4.6, 1.7) mN/m (redrawn below 0.5); plus TFM-like noise
 (20 Pa pointwise, correlated over 4 um). Seed: numpy SeedSequence(20261218).
@@ -34,7 +35,7 @@ def jittered_overrides(i: int, rng: np.random.Generator) -> dict:
     """Scene overrides of crypt ``i``: its Voronoi seed and a jittered pattern."""
     z = rng.standard_normal(4)
     return {"tissue.tessellation": "voronoi", "tissue.seed": i, "tissue.refinement": 1,
-            "tension.gamma_max_mN_per_m": 1.0,
+            "tension.gamma_max_mN_per_m": 1.0, "tension.lateral": 0.25, "substrate.rim": "clamped",
             "tension.apical_width": round(3.0 * (1 + 0.10 * z[0]), 4),
             "tension.apical_peak": round(1.0 * (1 + 0.05 * z[1]), 4),
             "tension.basal_peak": round(0.45 * (1 + 0.05 * z[2]), 4),

@@ -1,0 +1,59 @@
+"""The forward model across patch sizes and in the study's tension regime (docs/robustness.md):
+the stress-free default margin, patch-size convergence of the profile with the rolling rim,
+the 8-ring patch at refinement 2, and the pre-run warning for a pattern that reaches the rim."""
+import logging
+
+import numpy as np
+
+from cryptinfer.inference import unit_profile
+from cryptinfer.scene import default_scene
+from cryptinfer.scene.profiles import margin_tension
+from cryptinfer.scene.run import simulate
+
+R = np.arange(2.0, 30.0 + 1e-9, 2.0)     # um, inside a 6-ring patch (36 um)
+
+
+def test_default_is_the_study_regime_with_a_stress_free_margin():
+    s = default_scene()
+    assert s.tension.lateral <= 0.15 * s.tension.apical_peak and s.substrate.rim == "rollers"
+    mt = margin_tension(s)
+    assert abs(mt["tension"]) < 1e-12 and abs(mt["stress_free_height_um"] - s.tissue.cell_height_um) < 1e-9
+    assert margin_tension(s.updated({"tension.lateral": 0.25}))["tension"] < -0.8   # the old default: compressed
+
+
+def test_profile_converges_with_patch_size():
+    """Refinement 1, rolling rim: the profile inside r < 4 cell widths changes less from 8 to
+    10 rings than from 6 to 8 (by more than half), and the transit-amplifying zone pulls in all."""
+    prof = {}
+    for rings in (6, 8, 10):
+        sim = simulate(default_scene().updated({"tissue.rings": rings, "tissue.refinement": 1}))
+        assert sim["result"].success, (rings, sim["result"].message)
+        prof[rings] = 1e3 * unit_profile(sim, R, 6.0).numpy() * 4.6
+    inside = R < 24.0
+    d68 = np.abs(prof[8] - prof[6])[inside].max()
+    d810 = np.abs(prof[10] - prof[8])[inside].max()
+    assert d810 < 0.5 * d68, (d68, d810)
+    assert d810 < 0.04 * prof[10].max(), (d810, prof[10].max())
+    pull = {k: p[(R > 20) & (R < 30)].min() for k, p in prof.items()}
+    assert all(v < 0 for v in pull.values()), pull
+    assert max(pull.values()) - min(pull.values()) < 0.25 * abs(np.mean(list(pull.values()))), pull
+
+
+def test_eight_rings_at_refinement_two():
+    sim = simulate(default_scene().updated({"tissue.rings": 8}))
+    assert sim["result"].success, sim["result"].message
+    assert float(sim["result"].volume_rel_error.max()) < 1e-3
+
+
+def test_pattern_on_the_rim_is_warned_about_before_the_run(caplog):
+    """On 3 rings the basal ring (radius 3 cell widths) lies on the outermost ring: the run
+    warns before relaxing, naming the rim cells, and the collapse it predicts is among them."""
+    with caplog.at_level(logging.WARNING, logger="cryptinfer.scene.run"):
+        sim = simulate(default_scene().updated({"tissue.rings": 3, "output.vtu": False}))
+    warn = [r.getMessage() for r in caplog.records if "within one cell row of the rim" in r.getMessage()]
+    assert warn and "basal ring" in warn[0]
+    rim = set(range(19, 37))                         # ring 3 of a 37-cell patch
+    assert str(sorted(rim))[:20] in warn[0].replace(" ", "").replace(",", ", ") or "19" in warn[0]
+    res = sim["result"]
+    if not res.success:
+        assert set(res.quality["collapsed_cells"]) <= rim, res.message
