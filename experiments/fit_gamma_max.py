@@ -4,8 +4,9 @@ The dataset holds 20 crypts made by the model itself (jittered Voronoi tissues a
 patterns, per-crypt gamma_max drawn around 4.6 mN/m, TFM-like correlated noise; see
 data/tractions/README.md). This script
 
-1. fits the dataset with the scene's model (default: the built-in crypt, or ``--smoke``'s
-   6-ring refinement-1 patch), printing truth against estimate for each uncertainty method
+1. fits the dataset with the built-in crypt given the lateral tension and rim the data were
+   made with (``--smoke``: at refinement 1), printing truth against estimate for each
+   uncertainty method
    (spread of per-crypt fits, bootstrap over crypts, Gauss-Newton);
 2. repeats the fit on ``--repeats`` new datasets (new gamma_max draws and noise on the same
    20 tissues, fitted with the tissues' mean model profile, no relax) and reports how often
@@ -45,7 +46,9 @@ def main(out: str | Path | None = None, smoke: bool = False, repeats: int = 40, 
     units = read_traction_dataset(DATA / "unit_profiles.csv")
     truth = json.loads((DATA / "truth.json").read_text())
     g_true = np.array([truth["gamma_max_mN_per_m"][n.split(":")[1]] for n in data.names])
-    scene = default_scene().updated({"tissue.refinement": 1} if smoke else {})
+    made = next(iter(truth["scene_overrides"].values()))        # the tissue physics the data came from
+    ov = {k: made[k] for k in ("tension.lateral", "substrate.rim")}
+    scene = default_scene().updated({**ov, **({"tissue.refinement": 1} if smoke else {})})
     fw = truth["observation"]["filter_width_um"]
     res = fit_rigid(scene, data, filter_width=fw, bootstrap=bootstrap, seed=seed)
     f = res["fit"]
