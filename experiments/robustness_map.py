@@ -4,7 +4,8 @@ height and tessellation, on the rigid substrate with the default rolling rim.
 Each case is the default scene with overrides, relaxed in this process; it is classified as
 ``converged``, ``collapse`` (with the mechanism: the kinds of the faces that collapsed and
 whether the collapsed cells are rim cells) or ``failed`` (another solver failure), and
-records whether the pre-run pattern check warned. Writes ``robustness_map.json``, a markdown
+records whether a pre-run check warned (the Neumann margin is negative, or the pattern
+reaches the rim: :func:`cryptinfer.scene.profiles.pattern_clearance`). Writes ``robustness_map.json``, a markdown
 table and ``robustness_map.png`` (one panel per tessellation: lateral tension against rings,
 marker per refinement). docs/robustness.md shows the result.
 
@@ -28,7 +29,7 @@ import torch
 from cryptinfer.benchmark import markdown_table
 from cryptinfer.mesh import BOUNDARY
 from cryptinfer.scene import default_scene
-from cryptinfer.scene.profiles import pattern_clearance
+from cryptinfer.scene.profiles import neumann_margin, pattern_clearance, tension_pattern
 from cryptinfer.scene.run import build_monolayer_from_scene, simulate
 
 FULL = {"rings": (3, 4, 6, 8), "refinement": (1, 2), "lateral": (0.05, 0.1, 0.15),
@@ -66,12 +67,15 @@ def main(out=None, smoke: bool = False, grid: dict | None = None) -> dict:
     for rings, n, lat, bp, tess in itertools.product(g["rings"], g["refinement"], g["lateral"], g["basal_peak"],
                                                      g["tessellation"]):
         scene = default_scene().updated(case_overrides(rings, n, lat, bp, tess))
-        warned = not pattern_clearance(scene, build_monolayer_from_scene(scene))["ok"]
+        mono = build_monolayer_from_scene(scene)
+        neumann = float(neumann_margin(mono, tension_pattern(mono, scene))["min_margin"])
+        warned = (not pattern_clearance(scene, mono)["ok"]) or neumann < 0
         t0 = time.perf_counter()
         sim = simulate(scene)
         outcome, mech = classify(sim)
         rows.append({"rings": rings, "refinement": n, "lateral": lat, "basal_peak": bp, "tessellation": tess,
-                     "outcome": outcome, "mechanism": mech, "warned": warned, "outer": int(sim["result"].n_outer),
+                     "outcome": outcome, "mechanism": mech, "warned": warned, "neumann_margin": neumann,
+                     "outer": int(sim["result"].n_outer),
                      "wall_s": time.perf_counter() - t0})
         print(f"{rings:2d} rings n={n} lateral={lat:g} basal={bp:g} {tess:11s}: {outcome} {mech}"
               f"{' (warned)' if warned else ''} in {rows[-1]['wall_s']:.1f} s", flush=True)
@@ -90,7 +94,7 @@ def main(out=None, smoke: bool = False, grid: dict | None = None) -> dict:
 
 def _figure(path, rows, g):
     from cryptinfer.plots import _figure as figure
-    fig = figure(figsize=(3.2 * len(g["tessellation"]), 3.2))
+    fig = figure(figsize=(max(5.0, 3.2 * len(g["tessellation"])), 3.6))
     marker = {1: "o", 2: "s", 3: "^"}
     color = {"converged": "C2", "collapse": "C3", "failed": "k"}
     for k, tess in enumerate(g["tessellation"]):
@@ -105,7 +109,8 @@ def _figure(path, rows, g):
         ax.set_xlabel("rings")
         if k == 0:
             ax.set_ylabel("lateral tension (gamma_max)")
-    fig.suptitle("green: converged, red: collapse; o/s/^: refinement 1/2/3; black edge: warned", fontsize=8)
+    fig.suptitle("green: converged, red: collapse\no / s / ^: refinement 1 / 2 / 3; black edge: warned before the run",
+                 fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
