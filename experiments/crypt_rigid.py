@@ -4,9 +4,9 @@ cell shapes and its normal-traction profile (DESIGN.md §1.4, §1.6).
 A 127-cell hexagonal patch (6 rings, cells 6 um wide and 18 um tall) carries an apical
 tension peak at the crypt centre and a basal tension ring in the transit-amplifying zone
 (``cryptinfer/scenes/default.toml``), scaled by gamma_max = 4.6 mN/m. Basal nodes slide on
-z = 0, the outer rim is fixed. The normal traction (positive = pushing into the substrate)
-is the basal reaction per lumped area, Gaussian filtered over one cell width and averaged in
-radial bins around the crypt axis.
+z = 0, the outer rim is on rollers (held in the plane, free in z). The normal traction
+(positive = pushing into the substrate) is the basal reaction per lumped area, Gaussian
+filtered over one cell width and averaged in radial bins around the crypt axis.
 
 Reproduce::
 
