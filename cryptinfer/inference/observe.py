@@ -21,7 +21,7 @@ import torch
 from ..mesh import Monolayer
 from ..traction import gaussian_filter_nodes, normal_traction
 
-__all__ = ["bin_edges", "observe_normal_traction", "model_radius"]
+__all__ = ["bin_edges", "observe_normal_traction", "observe_gel_normal_traction", "model_radius"]
 
 
 def bin_edges(r) -> np.ndarray:
@@ -76,16 +76,61 @@ def observe_normal_traction(grad: torch.Tensor, x: torch.Tensor, mono: Monolayer
     (M,) tensor, dtype/device of ``grad`` (positive = pushing into the substrate),
     differentiable in ``grad`` and ``x``. Bins beyond the patch raise ValueError.
     """
+    tr = normal_traction(grad, x, mono, on_support=on_support)
+    return bin_average(tr["points"], tr["traction"], tr["weight"], r_data, filter_width, model_radius(mono))
+
+
+def bin_average(points: torch.Tensor, values: torch.Tensor, weight: torch.Tensor, r_data, filter_width: float,
+                patch_radius: float) -> torch.Tensor:
+    """(M,) bin means at the data radii of a nodal field smoothed at ``filter_width`` (um).
+
+    points : (K, 2) in-plane node positions (um); values : (K,) the field; weight : (K,)
+    area weights (um^2; zero for nodes on a support). The area-weighted Gaussian
+    (:func:`cryptinfer.traction.gaussian_filter_nodes`) is evaluated on polar sample points
+    of every bin (4 radii x 36 angles, midpoint rule) and averaged with weights ``r dr
+    dtheta``. Bins beyond ``patch_radius`` raise ValueError.
+    """
     if not (math.isfinite(filter_width) and filter_width > 0):
         raise ValueError(f"filter_width must be positive and finite (um), got {filter_width!r}")
     edges = bin_edges(r_data)
-    R = model_radius(mono)
-    if edges[-1] > R:
-        raise ValueError(f"the data bins reach r = {edges[-1]:.4g} um, beyond the modelled patch (radius {R:.4g} um)")
-    tr = normal_traction(grad, x, mono, on_support=on_support)
+    if edges[-1] > patch_radius:
+        raise ValueError(f"the data bins reach r = {edges[-1]:.4g} um, beyond the modelled patch (radius "
+                         f"{patch_radius:.4g} um)")
     pts, w = _bin_samples(edges)
     K, S = w.shape
-    q = torch.as_tensor(pts.reshape(-1, 2), dtype=grad.dtype, device=grad.device)
-    s = gaussian_filter_nodes(tr["points"], tr["traction"], tr["weight"], filter_width, at=q).reshape(K, S)
-    wt = torch.as_tensor(w, dtype=grad.dtype, device=grad.device)
+    q = torch.as_tensor(pts.reshape(-1, 2), dtype=values.dtype, device=values.device)
+    s = gaussian_filter_nodes(points, values, weight, filter_width, at=q).reshape(K, S)
+    wt = torch.as_tensor(w, dtype=values.dtype, device=values.device)
     return (s * wt).sum(1) / wt.sum(1)
+
+
+def observe_gel_normal_traction(grad_g: torch.Tensor, x: torch.Tensor, coupled, r_data, filter_width: float
+                                ) -> torch.Tensor:
+    """The normal traction on a gel (kPa) at the data radii, as the instrument sees it.
+
+    The load on interface node ``i`` is ``f_i = grad_g[i]`` (the gel energy's gradient, nN;
+    :mod:`cryptinfer.gel.interface`), the normal traction ``t_n = -f_i . n_i / A_i`` with the
+    deformed lumped area ``A_i`` and area-weighted normal ``n_i`` out of the gel (positive
+    when the tissue pushes into the gel), placed at the node's reference position; nodes of
+    the tissue's held rim carry no weight. Smoothed and bin-averaged as in
+    :func:`bin_average`; differentiable in ``grad_g`` and ``x``.
+
+    grad_g, x : (N, 3) joint vectors (tissue then gel nodes); coupled : the
+    :class:`~cryptinfer.gel.TissueOnGel`; r_data : (M,) um. Returns (M,) kPa.
+    """
+    from ..geometry import triangle_cross
+    from ..traction import lumped_areas
+    gel, mono = coupled.gel, coupled.mono
+    nodes = torch.as_tensor(np.array(gel.top_nodes), dtype=torch.int64, device=x.device)
+    tri = torch.as_tensor(np.array(gel.top_tri), dtype=torch.int64, device=x.device)
+    c = triangle_cross(x, tri)
+    c = c * torch.sign(c[:, 2:3]).detach()
+    nsum = torch.zeros_like(x).index_add(0, tri.reshape(-1), c.repeat_interleave(3, 0))[nodes]
+    n = nsum / torch.linalg.vector_norm(nsum, dim=-1, keepdim=True)
+    A = lumped_areas(x, tri)[nodes]
+    tn = -(grad_g[nodes] * n).sum(-1) / A
+    X = torch.as_tensor(np.asarray(gel.X)[np.asarray(gel.top_nodes), :2], dtype=x.dtype, device=x.device)
+    sup = np.zeros(gel.n_nodes, bool)
+    sup[: mono.n_nodes] = mono.boundary
+    wgt = torch.where(torch.as_tensor(sup[np.asarray(gel.top_nodes)], device=x.device), torch.zeros_like(A), A)
+    return bin_average(X, tn, wgt, r_data, filter_width, model_radius(mono))

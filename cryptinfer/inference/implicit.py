@@ -1,0 +1,243 @@
+"""Gradients of an equilibrium with respect to the scene's parameters (implicit function theorem).
+
+An equilibrium ``x*(theta)`` of the energy ``W(x; theta)`` satisfies, in the reduced
+coordinates ``q`` of the solver (``x = x* + B q``, :mod:`cryptinfer.solver.slaved`),
+
+    r(x*, theta) = B^T grad_x W(x*; theta) = 0.
+
+Differentiating, ``K dq = -B^T (d grad_x W / d theta) dtheta`` with ``K = B^T H B`` and ``H``
+the Hessian of ``W`` alone (no regulariser: it vanishes at the fixed point of the proximal
+loop) at the equilibrium, so ``dx*/dtheta = B dq``:
+
+* **forward sensitivities** (:meth:`Equilibrium.sensitivity`): one solve ``K s = -B^T
+  g_theta`` per parameter; the Jacobian of any observable follows by the chain rule
+  (:meth:`Equilibrium.jacobian`);
+* **adjoint** (:meth:`Equilibrium.vjp`): for a scalar ``L(x*)``, one solve ``K lam = B^T
+  dL/dx`` and ``dL/dtheta = -(B lam)^T g_theta``; :func:`equilibrium_positions` wraps it
+  as a ``torch.autograd.Function`` so that ``loss.backward()`` reaches ``theta``.
+
+``g_theta = d(grad_x W)/d theta`` is never formed: each product with it is one mixed
+second derivative by autograd. The solves are preconditioned CG with the sparse-LU
+preconditioner of the relax's own kind (Gauss-Newton element blocks when nodes are held,
+projected exact blocks otherwise) at the equilibrium, to a relative residual of ``rtol``.
+
+The slaved basis ``B`` depends on the positions (the offset directions follow the face
+normals). It is frozen at the equilibrium: the derivative is the one of the equilibrium
+within the parametrisation the relax converged in. The neglected term, ``(dB)^T grad W``,
+pairs the tangential nodal forces (the part of ``grad W`` outside the span of ``B``, small)
+with the rotation of the offset directions; measured against central finite differences of
+full relaxes it stays below 1e-4 relative (``tests/test_implicit.py``). On a gel the gel's
+stress-free reference (the rigid-substrate start) is data, not a function of ``theta``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Mapping
+
+import torch
+
+from ..solver.newton_cg import pcg
+from ..solver.objective import Objective
+from ..solver.precond import build_preconditioner
+from .parameters import SceneParameters
+
+__all__ = ["Equilibrium", "equilibrium_positions", "AdjointError"]
+
+
+class AdjointError(RuntimeError):
+    """A sensitivity or adjoint solve did not converge (the equilibrium is not a strict minimum)."""
+
+
+@dataclass
+class Equilibrium:
+    """A converged equilibrium with what its derivatives need.
+
+    Attributes
+    ----------
+    x : (N, 3) equilibrium positions (um), detached; on a gel the joint tissue + gel vector.
+    model : the model whose ``energy`` is ``W`` (a VertexModel, or a TissueOnGel).
+    parameters : the ``theta -> params`` map (:class:`~.parameters.SceneParameters`).
+    theta0 : the parameter values at which ``x`` is the equilibrium (floats).
+    basis : the reduced coordinates at ``x`` (``LinearDofs`` or ``DofMap``).
+    precond_blocks : "gauss-newton" or "projected", the preconditioner's element blocks.
+    rtol, maxiter : CG stopping rule of every solve.
+    """
+
+    x: torch.Tensor
+    model: object
+    parameters: SceneParameters
+    theta0: dict
+    basis: object
+    precond_blocks: str = "gauss-newton"
+    rtol: float = 1e-10
+    maxiter: int = 2000
+    stats: dict = field(default_factory=lambda: {"solves": 0, "cg": 0})
+
+    @classmethod
+    def from_simulation(cls, sim: dict, theta0: Mapping[str, float] | None = None, **kw) -> "Equilibrium":
+        """The equilibrium of a :func:`cryptinfer.scene.run.simulate` result (converged).
+
+        ``theta0``: the parameter values the relax used, if not the scene's own.
+        """
+        res = sim["result"]
+        if not res.success:
+            raise ValueError(f"the relax did not converge ({res.message}): no equilibrium to differentiate")
+        coupled = sim.get("coupled")
+        model = coupled if coupled is not None else sim["model"]
+        pm = SceneParameters(sim["scene"], sim["mono"], sim["model"], coupled)
+        th = {k: float(v) for k, v in pm.theta(theta0).items()}
+        if coupled is not None:
+            dofs = coupled.dofs()
+        else:
+            dofs = sim["model"].rigid_substrate_dofs(rim=sim["scene"].substrate.rim)
+        x = res.x.detach().clone()
+        par = res.options.get("parametrisation", "slaved") if isinstance(res.options, dict) else "slaved"
+        basis = dofs if par == "full" else model.reduced_dofs(x, dofs)
+        blocks = (res.options.get("newton", {}) or {}).get("precond_blocks", "gauss-newton")
+        return cls(x=x, model=model, parameters=pm, theta0=th, basis=basis,
+                   precond_blocks=blocks if blocks in ("gauss-newton", "projected") else "gauss-newton", **kw)
+
+    # -- building blocks ----------------------------------------------------------------------
+    def theta(self, requires_grad: bool = False) -> dict[str, torch.Tensor]:
+        """``theta0`` as 0-d tensors."""
+        return self.parameters.theta(self.theta0, requires_grad=requires_grad)
+
+    def force(self, x: torch.Tensor, theta: Mapping[str, torch.Tensor], energy=None) -> torch.Tensor:
+        """(N, 3) ``grad_x W(x; theta)`` (nN), differentiable in ``x`` and ``theta``.
+
+        ``energy``: a term (or energy) other than the model's whole ``W``, e.g. the tissue's
+        energy alone on a gel; it is given the same parameter mapping.
+        """
+        E = self.model.energy if energy is None else energy
+        if not callable(E):
+            E = E.energy  # a single term
+        if not x.requires_grad:
+            x = x.detach().requires_grad_(True)
+        params = self.parameters(theta)
+        (g,) = torch.autograd.grad(E(x, params), x, create_graph=True)
+        return g
+
+    def _operator(self):
+        if getattr(self, "_op", None) is None:
+            params = self.parameters(self.theta())
+            W = self.model.energy
+            obj = Objective(W, params, self.basis, self.x, hvp_mode="reverse")
+            obj.set_point(torch.zeros(self.basis.n_free, dtype=self.x.dtype, device=self.x.device))
+            M = build_preconditioner("lu", W, self.x, params, self.basis, block_kind=self.precond_blocks)
+            self._op = (obj, M)
+        return self._op
+
+    def solve(self, b: torch.Tensor) -> torch.Tensor:
+        """(n_q,) solution of ``K y = b`` (``K = B^T H B``, the reduced Hessian of ``W``)."""
+        obj, M = self._operator()
+        if float(b.abs().max()) == 0.0:
+            return torch.zeros_like(b)
+        y, it, status = pcg(obj.hvp, b, M, self.rtol, self.maxiter)
+        self.stats["solves"] += 1
+        self.stats["cg"] += it
+        if status != "converged":
+            raise AdjointError(f"the linear solve with the equilibrium's Hessian ended with {status} after {it} CG "
+                               f"iterations (rtol {self.rtol:g}): the equilibrium is not a strict minimum of W in "
+                               f"its reduced coordinates")
+        return y
+
+    def _mixed(self, u: torch.Tensor, theta: Mapping[str, torch.Tensor]) -> tuple:
+        """``u . grad_x W(x*; theta)`` and its gradient w.r.t. ``theta`` (tuple in key order)."""
+        g = self.force(self.x, theta)
+        s = torch.dot(g.reshape(-1), u.reshape(-1))
+        keys = list(theta)
+        gr = torch.autograd.grad(s, [theta[k] for k in keys], allow_unused=True)
+        return tuple(torch.zeros_like(theta[k]) if v is None else v for k, v in zip(keys, gr))
+
+    # -- derivatives ----------------------------------------------------------------------------
+    def vjp(self, v: torch.Tensor, names=None) -> dict[str, torch.Tensor]:
+        """Adjoint: ``dL/dtheta`` for ``dL/dx* = v`` (N, 3); one solve for every parameter.
+
+        Returns a dict over ``names`` (default all) of 0-d tensors (units of L per unit of
+        the parameter, :data:`~.parameters.UNITS`).
+        """
+        names = list(self.parameters.names if names is None else names)
+        lam = self.solve(self.basis.restrict(v.detach().reshape(-1)))
+        u = self.basis.lift(lam).reshape(-1, 3)
+        th = {k: val for k, val in self.theta(requires_grad=True).items() if k in names}
+        gr = self._mixed(u, th)
+        return {k: -g for k, g in zip(th, gr)}
+
+    def sensitivity(self, name: str) -> torch.Tensor:
+        """Forward sensitivity ``dx*/dtheta_name`` (N, 3), um per unit of the parameter; one solve.
+
+        ``-B^T g_theta`` is the gradient with respect to ``t`` of ``-B^T grad W(x*; theta0 +
+        t e_name)`` at ``t = 0``, i.e. an HVP-like mixed product by double backward.
+        """
+        th = self.theta()
+        t = torch.zeros((), dtype=self.x.dtype, device=self.x.device, requires_grad=True)
+        th = dict(th, **{name: th[name] + t})
+        g = self.force(self.x, th).reshape(-1)
+        w = torch.zeros_like(g, requires_grad=True)
+        (gt,) = torch.autograd.grad(torch.autograd.grad(torch.dot(g, w), t, create_graph=True)[0], w)
+        dq = self.solve(-self.basis.restrict(gt.detach()))
+        return self.basis.lift(dq).reshape(-1, 3)
+
+    def jacobian(self, observable: Callable, names) -> torch.Tensor:
+        """(M, P) Jacobian of ``observable(x, theta) -> (M,)`` along the equilibrium, by
+        forward sensitivities (one solve per parameter in ``names``).
+
+        ``observable`` may use :meth:`force` (reactions, tractions); it is differentiated in
+        both its arguments: ``dy/dtheta = dy/dx . dx*/dtheta + (partial dy/dtheta)``.
+        """
+        names = list(names)
+        cols = []
+        for k in names:
+            dx = self.sensitivity(k)
+            x = self.x.detach().clone().requires_grad_(True)
+            th = self.theta(requires_grad=True)
+            y = observable(x, th).reshape(-1)
+            u = torch.zeros_like(y, requires_grad=True)
+            gx, gk = torch.autograd.grad(y, [x, th[k]], u, create_graph=True, allow_unused=True)
+            s = 0.0
+            if gx is not None:
+                s = s + (gx * dx).sum()
+            if gk is not None:
+                s = s + gk
+            if not torch.is_tensor(s) or not s.requires_grad:
+                cols.append(torch.zeros_like(y.detach()))
+                continue
+            (col,) = torch.autograd.grad(s, u, allow_unused=True)
+            cols.append(torch.zeros_like(y.detach()) if col is None else col.detach())
+        return torch.stack(cols, 1)
+
+
+class _EquilibriumPositions(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, eq, keys, *values):
+        ctx.eq, ctx.keys = eq, keys
+        return eq.x.clone()
+
+    @staticmethod
+    def backward(ctx, gx):
+        with torch.enable_grad():
+            d = ctx.eq.vjp(gx, names=ctx.keys)
+        return (None, None, *[d[k] for k in ctx.keys])
+
+
+def equilibrium_positions(eq: Equilibrium, theta: Mapping[str, torch.Tensor]) -> torch.Tensor:
+    """(N, 3) equilibrium positions as a differentiable function of ``theta``.
+
+    ``theta`` must hold the values the equilibrium was computed at (checked to 1e-12
+    relative); its tensors that require grad receive ``dL/dtheta`` from ``loss.backward()``
+    through one adjoint solve. Use it with :meth:`Equilibrium.force` for observables that
+    involve reactions::
+
+        th = eq.theta(requires_grad=True)
+        x = equilibrium_positions(eq, th)
+        loss = observable(x, eq.force(x, th))
+        loss.backward()          # th["gamma_max"].grad, th["lateral"].grad, ...
+    """
+    keys = tuple(theta)
+    for k in keys:
+        v, v0 = float(torch.as_tensor(theta[k]).detach()), eq.theta0[k]
+        if not math.isclose(v, v0, rel_tol=1e-12, abs_tol=1e-300):
+            raise ValueError(f"theta[{k!r}] = {v!r} is not the value the equilibrium was computed at ({v0!r}); relax "
+                             f"again at the new parameters")
+    return _EquilibriumPositions.apply(eq, keys, *[theta[k] for k in keys])

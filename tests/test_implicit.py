@@ -1,0 +1,148 @@
+"""Implicit gradients of the equilibrium (adjoint and forward sensitivities) against central
+finite differences of full relaxes, on a rigid substrate and on a gel, with the slaved
+parametrisation; the nonlinear fits built on them (exact inverse problems, identifiability)."""
+import numpy as np
+import pytest
+import torch
+
+from cryptinfer.inference import TractionDataset
+from cryptinfer.inference.forward import ForwardModel
+from cryptinfer.inference.implicit import Equilibrium, equilibrium_positions
+from cryptinfer.inference.nonlinear import fit_nonlinear
+from cryptinfer.scene import default_scene
+from cryptinfer.scene.run import simulate
+from cryptinfer.solver import RelaxOptions, relax
+
+R = np.arange(1.0, 17.0, 2.0)                       # data radii (um) inside the 4-ring patch
+TIGHT = {"solver.gtol": 1e-10, "solver.xtol": 1e-10, "solver.continuation": 0}
+SMALL = {"tissue.rings": 4, "tissue.refinement": 1, "tension.lateral": 0.15, **TIGHT}
+GEL = {"substrate.kind": "neo-hookean", "substrate.E_kPa": 1.0, "substrate.layers": 3}
+
+
+@pytest.fixture(scope="module")
+def rigid():
+    sim = simulate(default_scene().updated(SMALL))
+    assert sim["result"].success
+    return sim
+
+
+@pytest.fixture(scope="module")
+def gel():
+    sim = simulate(default_scene().updated({**SMALL, **GEL}))
+    assert sim["result"].success
+    return sim
+
+
+def _relax_at(sim, eq, values):
+    """A full relax at the perturbed parameters, from the equilibrium (same model and gel)."""
+    th = eq.parameters.theta(dict(eq.theta0, **values))
+    model = sim.get("coupled") or sim["model"]
+    dofs = model.dofs() if "coupled" in sim else model.rigid_substrate_dofs(rim=sim["scene"].substrate.rim)
+    opts = RelaxOptions(gtol=1e-10, xtol=1e-10, gamma_ref=sim["scene"].tension.gamma_max_mN_per_m, width=6.0)
+    res = relax(model, eq.parameters(th), dofs, x0=sim["result"].x, options=opts)
+    assert res.success, res.message
+    return res.x, th
+
+
+def _check_against_fd(sim, eq, obs, names, rel=1e-4):
+    th = eq.theta(requires_grad=True)
+    x = equilibrium_positions(eq, th)
+    wts = torch.linspace(1.0, 2.0, obs(x, th).numel(), dtype=x.dtype)
+    loss = (obs(x, th) * wts).sum()
+    loss.backward()
+    J = eq.jacobian(obs, names)
+    for j, k in enumerate(names):
+        h = 1e-4 * abs(eq.theta0[k])
+        (xp, tp), (xm, tm) = _relax_at(sim, eq, {k: eq.theta0[k] + h}), _relax_at(sim, eq, {k: eq.theta0[k] - h})
+        fd = ((obs(xp, tp) - obs(xm, tm)) / (2 * h)).detach()
+        adj = float(th[k].grad)
+        assert abs(adj - float((fd * wts).sum())) <= rel * abs(float((fd * wts).sum())), (k, adj, fd)
+        assert float((J[:, j] - fd).abs().max()) <= rel * float(fd.abs().max()), (k, J[:, j], fd)
+
+
+def test_parameter_map_reproduces_the_scene(rigid, gel):
+    for sim in (rigid, gel):
+        eq = Equilibrium.from_simulation(sim)
+        p = eq.parameters(eq.theta())
+        ref = sim["gel_params"] if "coupled" in sim else sim["result"].params
+        for k in ("gamma", "kappa", "V0") + (("gel_lam", "gel_mu") if "coupled" in sim else ()):
+            assert torch.allclose(torch.as_tensor(p[k]), torch.as_tensor(ref[k]), rtol=1e-13, atol=0), k
+
+
+def test_rigid_gradients_match_finite_differences(rigid):
+    """A weighted sum of the filtered normal-traction profile: gamma_max, a pattern parameter
+    and the lateral tension, adjoint and forward sensitivities, both within 1e-4 of FD."""
+    eq = Equilibrium.from_simulation(rigid)
+    mono, tissue = rigid["mono"], rigid["model"].energy
+    from cryptinfer.inference.observe import observe_normal_traction
+
+    def obs(x, th):
+        return observe_normal_traction(eq.force(x, th, energy=tissue), x, mono, R, 6.0, on_support=mono.boundary)
+
+    _check_against_fd(rigid, eq, obs, ["gamma_max", "apical_peak", "lateral"])
+    assert eq.stats["solves"] == 4   # one adjoint for all parameters, one forward solve per parameter
+
+
+def test_shape_does_not_depend_on_gamma_max(rigid):
+    """Everything scales with gamma_max on a rigid substrate: dx*/dgamma_max = 0."""
+    eq = Equilibrium.from_simulation(rigid)
+    assert float(eq.sensitivity("gamma_max").abs().max()) <= 1e-8
+    assert float(eq.sensitivity("lateral").abs().max()) > 1.0
+
+
+def test_gel_gradients_match_finite_differences(gel):
+    """Indentation and the load under the centre on a 1 kPa gel: gamma_max, E and the lateral tension."""
+    eq = Equilibrium.from_simulation(gel)
+    co = gel["coupled"]
+    top = torch.as_tensor(np.array(co.gel.top_nodes))
+    X = torch.as_tensor(np.asarray(co.gel.X))
+    w = torch.exp(-(torch.linalg.vector_norm(X[top, :2], dim=1) / 8.0) ** 2)
+
+    def obs(x, th):
+        uz = x[top, 2] - X[top, 2]
+        f = eq.force(x, th, energy=co.gel_term)[top, 2]
+        return torch.stack([(uz * w).sum() / w.sum(), (f * w).sum()])
+
+    _check_against_fd(gel, eq, obs, ["gamma_max", "E_kPa", "lateral"])
+
+
+def test_equilibrium_positions_refuses_other_parameters(rigid):
+    eq = Equilibrium.from_simulation(rigid)
+    th = eq.theta()
+    th["lateral"] = th["lateral"] * 1.1
+    with pytest.raises(ValueError, match="relax again"):
+        equilibrium_positions(eq, th)
+    with pytest.raises(ValueError, match="unknown parameter"):
+        eq.parameters({"E_kPa": torch.tensor(1.0)})
+
+
+def _data(fm, values):
+    T = fm.profile(values)
+    return TractionDataset(R, np.stack([T, T]), None, ["a", "b"], ["<mem>", "<mem>"])
+
+
+def test_exact_inverse_two_parameters_rigid(rigid):
+    fm = ForwardModel(rigid["scene"], R, 6.0, sim=rigid)
+    truth = {"gamma_max": 3.1, "lateral": 0.18}
+    fit = fit_nonlinear(fm, _data(fm, truth), list(truth), start={k: 1.5 * v for k, v in truth.items()},
+                        per_crypt=False)
+    assert fit.success
+    assert np.allclose(fit.pooled, list(truth.values()), rtol=1e-3)
+    assert fit.identifiable and fit.condition < 1e3
+
+
+def test_exact_inverse_gamma_max_on_a_gel(gel):
+    fm = ForwardModel(gel["scene"], R, 6.0, sim=gel)
+    fit = fit_nonlinear(fm, _data(fm, {"gamma_max": 3.1}), ["gamma_max"], start={"gamma_max": 4.65}, per_crypt=False)
+    assert fit.success and abs(fit.pooled[0] / 3.1 - 1) < 1e-6
+
+
+def test_gamma_max_and_E_on_a_stiff_gel_are_not_identifiable():
+    """On a 100 kPa gel the normal traction hardly depends on E: reported, not returned as confident."""
+    sc = default_scene().updated({**SMALL, **GEL, "substrate.E_kPa": 100.0})
+    fm = ForwardModel(sc, R, 6.0)
+    truth = {"gamma_max": 3.1, "E_kPa": 100.0}
+    fit = fit_nonlinear(fm, _data(fm, truth), list(truth), start={"gamma_max": 4.0, "E_kPa": 50.0}, per_crypt=False,
+                        max_nfev=8)
+    assert not fit.identifiable and "not identifiable" in fit.identifiability
+    assert fit.condition > 1e3
