@@ -146,3 +146,41 @@ def test_gamma_max_and_E_on_a_stiff_gel_are_not_identifiable():
                         max_nfev=8)
     assert not fit.identifiable and "not identifiable" in fit.identifiability
     assert fit.condition > 1e3
+
+
+def test_cli_fit_two_parameters_writes_the_documented_outputs(tmp_path, rigid, capsys):
+    """``cryptinfer fit --fit gamma_max,lateral`` on two crypts made by the model (lateral 0.15):
+    pooled and per-crypt estimates, Gauss-Newton errors, correlation, identifiability."""
+    import json
+
+    from cryptinfer.cli import main as cli_main
+    fm = ForwardModel(rigid["scene"], R, 6.0, sim=rigid)
+    T1 = 1e3 * fm.profile({"gamma_max": 3.1})
+    T2 = 1e3 * fm.profile({"gamma_max": 3.4})
+    f = tmp_path / "t.csv"
+    f.write_text("# length_unit: um\n# traction_unit: Pa\nr,T_c1,T_c2\n"
+                 + "".join(f"{r:g},{a:.17g},{b:.17g}\n" for r, a, b in zip(R, T1, T2)))
+    scene = tmp_path / "s.toml"
+    scene.write_text("[tissue]\nrings = 4\nrefinement = 1\n[tension]\nlateral = 0.15\n[solver]\ncontinuation = 0\n"
+                     "[output]\nvtu = false\npng = false\n")
+    out = tmp_path / "fit"
+    assert cli_main(["fit", str(f), "--scene", str(scene), "--out", str(out), "--fit", "gamma_max,lateral",
+                     "--bootstrap", "50"]) == 0
+    j = json.loads((out / "fit.json").read_text())
+    assert abs(j["per_crypt"][0]["gamma_max_mN_per_m"] / 3.1 - 1) < 1e-3
+    assert abs(j["per_crypt"][1]["gamma_max_mN_per_m"] / 3.4 - 1) < 1e-3
+    assert abs(j["per_crypt"][1]["lateral"] / 0.15 - 1) < 1e-3
+    assert set(j["parameters"]) == {"gamma_max", "lateral"} and j["parameters"]["lateral"]["unit"] == "gamma_max"
+    assert j["gamma_max_sd_mN_per_m"] > 0.1 and len(j["correlation"]) == 2 and "identifiable" in j
+    assert set(j["bootstrap"]) >= {"low", "high", "level", "n"}
+    assert (out / "fit.h5").exists() and (out / "fit.png").exists()
+    assert "pooled eval" in capsys.readouterr().out
+
+
+def test_cli_fit_E_on_a_rigid_scene_is_bad_input(tmp_path, capsys):
+    from cryptinfer.cli import main as cli_main
+    f = tmp_path / "t.csv"
+    f.write_text("# length_unit: um\n# traction_unit: Pa\nr,T_c1\n1,100\n3,50\n5,0\n")
+    out = tmp_path / "fit"
+    assert cli_main(["fit", str(f), "--out", str(out), "--fit", "gamma_max,E_kPa"]) == 2
+    assert "gel scene" in capsys.readouterr().err and not out.exists()

@@ -1,7 +1,11 @@
-"""``cryptinfer fit DATA... --out DIR``: gamma_max from normal-traction profiles.
+"""``cryptinfer fit DATA... --out DIR``: gamma_max (and optionally more) from normal-traction profiles.
 
-Exit status: 0 converged fit, 1 the forward model did not converge (saying why), 2 bad input
-(scene, data, options, output directory), with nothing written.
+On a rigid substrate ``--fit gamma_max`` is a closed-form linear fit (one relax); on a gel, or
+with more parameters (``--fit gamma_max,lateral``), a nonlinear least-squares fit with
+gradients of the equilibrium. Exit status: 0 converged fit (a fit whose parameters the data
+cannot determine says so in its output and on stderr), 1 the forward model or the optimiser
+did not converge (saying why), 2 bad input (scene, data, options, output directory), with
+nothing written.
 """
 from __future__ import annotations
 
@@ -16,17 +20,22 @@ log = logging.getLogger(__name__)
 
 __all__ = ["add_parser", "run"]
 
-FITTABLE = ("gamma_max",)
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser("fit", help="fit gamma_max to measured normal-traction profiles (rigid substrate)",
+    p = subparsers.add_parser("fit", help="fit gamma_max (and other scene parameters) to measured normal-traction profiles",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("data", nargs="+", help="traction files: radial-profile CSV (r, T_<crypt>[, sd_<crypt>]) "
                                            "or h5/npz/mat with arrays r, T[, T_sd]; normal traction, + = pushing")
     p.add_argument("--scene", default=None, help="scene TOML (default: the built-in default crypt)")
     p.add_argument("--out", required=True, help="output directory (fit.json, fit.h5, fit.png)")
-    p.add_argument("--fit", default="gamma_max", help="parameters to fit, comma separated (available: gamma_max)")
+    p.add_argument("--fit", default="gamma_max", help="parameters to fit, comma separated: gamma_max, the [tension] "
+                                                      "pattern fields (apical_peak, basal_width, lateral, ...), E_kPa "
+                                                      "on a gel")
+    p.add_argument("--no-per-crypt", action="store_true",
+                   help="nonlinear fits: skip the single-crypt fits (no across-crypt spread; one fit instead of P + 1)")
+    p.add_argument("--max-evaluations", type=int, default=30, metavar="N",
+                   help="nonlinear fits: model evaluations per fit (default 30)")
     p.add_argument("--filter-width", type=float, default=None, metavar="UM",
                    help="Gaussian resolution of the measurement (um; default: the scene's traction filter width)")
     p.add_argument("--bootstrap", type=int, default=1000, metavar="N", help="bootstrap resamples over crypts (0: none)")
@@ -56,11 +65,14 @@ def _check_out(out: str) -> None:
 
 
 def _validate(args) -> list[str]:
+    from .parameters import PARAMETERS
     names = [s.strip() for s in args.fit.split(",") if s.strip()]
-    bad = [n for n in names if n not in FITTABLE]
-    if not names or bad:
-        raise _Bad(f"--fit: {', '.join(bad) or '(empty)'} cannot be fitted; available: {', '.join(FITTABLE)} "
-                   f"(on a rigid substrate gamma_max alone has a closed form)")
+    bad = [n for n in names if n not in PARAMETERS]
+    if not names or bad or len(set(names)) != len(names):
+        raise _Bad(f"--fit: {', '.join(bad) or '(empty or repeated)'} cannot be fitted; available: "
+                   f"{', '.join(PARAMETERS)}")
+    if args.max_evaluations < 1:
+        raise _Bad(f"--max-evaluations must be >= 1, got {args.max_evaluations}")
     if args.filter_width is not None and not (math.isfinite(args.filter_width) and args.filter_width > 0):
         raise _Bad(f"--filter-width must be a positive number of um, got {args.filter_width}")
     if args.bootstrap < 0:
@@ -78,16 +90,24 @@ def run(args) -> int:
     from ..msm.io import MSMInputError
     from ..scene import SceneError, default_scene, load_scene
     from .datasets import read_traction_dataset
-    from .output import fit_summary, write_fit
+    from .output import fit_summary, rigid_arrays, write_fit
     from .rigid import RigidFitError, check_data_against_model, fit_rigid
 
     t0 = time.perf_counter()
     try:
         names = _validate(args)
         scene = default_scene() if args.scene is None else load_scene(args.scene)
-        if scene.substrate.kind != "rigid":
-            raise _Bad(f"{scene.source}: [substrate] kind = {scene.substrate.kind!r}: the fit needs a rigid substrate "
-                       f"(on a gel the tractions are not proportional to gamma_max)")
+        gel = scene.substrate.kind != "rigid"
+        if "E_kPa" in names and not gel:
+            raise _Bad(f"{scene.source}: --fit E_kPa needs a gel scene ([substrate] kind = 'neo-hookean')")
+        linear = names == ["gamma_max"] and not gel
+        if not linear:
+            if scene.effects.volume != "penalty":
+                raise _Bad(f"{scene.source}: [effects] volume = {scene.effects.volume!r}: a nonlinear fit needs "
+                           f"'penalty' (the gradients of the equilibrium are those of an unconstrained minimum)")
+            pattern = [n for n in names if n not in ("gamma_max", "E_kPa")]
+            if pattern and scene.tension.source != "parametric":
+                raise _Bad(f"{scene.source}: --fit {', '.join(pattern)} needs [tension] source = 'parametric'")
         if args.threads_given:
             scene = scene.updated({"solver.threads": args.threads})
         data = read_traction_dataset(args.data, length_unit=args.length_unit, traction_unit=args.traction_unit)
@@ -96,28 +116,66 @@ def run(args) -> int:
         print(f"cryptinfer fit: error: {exc}", file=sys.stderr)
         return 2
     print(f"cryptinfer fit: {data.n_crypts} crypt(s) from {len(args.data)} file(s), {data.r.size} radii up to "
-          f"{data.r[-1]:.4g} um; model: {scene.tissue.rings} rings, refinement {scene.tissue.refinement}, rigid substrate",
+          f"{data.r[-1]:.4g} um; model: {scene.tissue.rings} rings, refinement {scene.tissue.refinement}, "
+          f"{'gel (E = %g kPa)' % scene.substrate.E_kPa if gel else 'rigid substrate'}; fitting {', '.join(names)}",
           flush=True)
 
     def progress(info):
         print(f"  relax outer {info['outer']:3d}: max|grad W| = {info['grad_max']:.3e} nN, "
               f"step = {info['step_max']:.3e} um", flush=True)
 
+    options = {"fit": names, "bootstrap": args.bootstrap, "seed": args.seed, "level": args.level,
+               "data": [str(d) for d in args.data], "length_unit": args.length_unit,
+               "traction_unit": args.traction_unit}
+    if linear:
+        try:
+            out = fit_rigid(scene, data, filter_width=args.filter_width, bootstrap=args.bootstrap, seed=args.seed,
+                            level=args.level, callback=progress)
+        except RigidFitError as exc:
+            print(f"cryptinfer fit: {exc}", file=sys.stderr)
+            return 1
+        options["filter_width_um"] = out["filter_width_um"]
+        summary = fit_summary(out, data, scene, options)
+        files = write_fit(args.out, data, summary, rigid_arrays(out, data), png=not args.no_png)
+        f = out["fit"]
+        b = f.bootstrap
+        print(f"  gamma_max = {f.pooled:.4g} mN/m (pooled); across crypts: SD {f.sd:.3g}, SE {f.se:.3g} mN/m; "
+              f"Gauss-Newton SE {f.se_gauss_newton:.3g} mN/m"
+              + (f"; bootstrap {100 * b['level']:.0f}% [{b['low']:.4g}, {b['high']:.4g}] mN/m (n = {b['n']})" if b else ""))
+        print(f"  files: {', '.join(files)} ({time.perf_counter() - t0:.1f} s)")
+        return 0
+    return _run_nonlinear(args, scene, data, names, options, progress, t0)
+
+
+def _run_nonlinear(args, scene, data, names, options, progress, t0) -> int:
+    from .forward import ForwardError, ForwardModel
+    from .nonlinear import fit_nonlinear
+    from .observe import model_radius
+    from .output import nonlinear_arrays, nonlinear_summary, write_fit
+
+    fw = float(args.filter_width if args.filter_width is not None else scene.output.traction_filter_width_um)
+    options["filter_width_um"] = fw
     try:
-        out = fit_rigid(scene, data, filter_width=args.filter_width, bootstrap=args.bootstrap, seed=args.seed,
-                        level=args.level, callback=progress)
-    except RigidFitError as exc:
+        fm = ForwardModel(scene, data.r, fw, callback=progress)
+        fit = fit_nonlinear(fm, data, names, per_crypt=not args.no_per_crypt, bootstrap=args.bootstrap,
+                            seed=args.seed, level=args.level, max_nfev=args.max_evaluations,
+                            progress=lambda line: print("  " + line, flush=True))
+    except ForwardError as exc:
         print(f"cryptinfer fit: {exc}", file=sys.stderr)
         return 1
-    options = {"fit": names, "filter_width_um": out["filter_width_um"], "bootstrap": args.bootstrap,
-               "seed": args.seed, "level": args.level, "data": [str(d) for d in args.data],
-               "length_unit": args.length_unit, "traction_unit": args.traction_unit}
-    summary = fit_summary(out, data, scene, options)
-    files = write_fit(args.out, out, data, summary, png=not args.no_png)
-    f = out["fit"]
-    b = f.bootstrap
-    print(f"  gamma_max = {f.pooled:.4g} mN/m (pooled); across crypts: SD {f.sd:.3g}, SE {f.se:.3g} mN/m; "
-          f"Gauss-Newton SE {f.se_gauss_newton:.3g} mN/m"
-          + (f"; bootstrap {100 * b['level']:.0f}% [{b['low']:.4g}, {b['high']:.4g}] mN/m (n = {b['n']})" if b else ""))
-    print(f"  files: {', '.join(files)} ({time.perf_counter() - t0:.1f} s)")
+    if not fit.success:
+        print(f"cryptinfer fit: the optimiser did not converge: {fit.message} (after {fit.nfev} evaluations; "
+              f"raise --max-evaluations or start closer)", file=sys.stderr)
+        return 1
+    summary = nonlinear_summary(fm, fit, data, scene, options, fw, model_radius(fm.sim["mono"]))
+    files = write_fit(args.out, data, summary, nonlinear_arrays(fm, fit), png=not args.no_png)
+    for k, p in summary["parameters"].items():
+        sd = p["sd_across_crypts"]
+        print(f"  {k} = {p['value']:.5g} {p['unit']} (pooled); Gauss-Newton SE {p['se']:.3g}"
+              + (f"; across crypts SD {sd:.3g}, SE {p['se_of_mean_across_crypts']:.3g}" if sd is not None else "")
+              + (f"; bootstrap {100 * fit.bootstrap[k]['level']:.0f}% [{fit.bootstrap[k]['low']:.4g}, "
+                 f"{fit.bootstrap[k]['high']:.4g}]" if fit.bootstrap else ""))
+    if not fit.identifiable:
+        print(f"cryptinfer fit: warning: {fit.identifiability}", file=sys.stderr)
+    print(f"  {fit.nfev} evaluations, {fm.n_relax} relaxes; files: {', '.join(files)} ({time.perf_counter() - t0:.1f} s)")
     return 0

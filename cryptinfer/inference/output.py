@@ -6,9 +6,13 @@ Layout (docs/inference.md):
   ``gamma_max_se_mN_per_m`` (their standard error of the mean), ``gamma_max_se_gauss_newton_mN_per_m``,
   ``bootstrap`` (``low``, ``high``, ``level``, ``n``, ``seed``), ``per_crypt`` (``name``,
   ``gamma_max_mN_per_m``), ``parameters``, the resolved scene, data files, units, signs and versions;
-* ``fit.h5`` -- ``data/{r, T, sd, names, sources}``, ``model/profile_per_mN_per_m``,
-  ``fit/{per_crypt, fitted, residuals}``, ``equilibrium/{reference_positions, final_positions}``
-  and the relax's outer-step history (``optimiser/*``); units as dataset attributes;
+  a nonlinear fit adds ``correlation``, ``condition_number``, ``identifiable`` and ``identifiability``;
+* ``fit.h5`` -- ``data/{r, T, sd, names, sources}``; a rigid ``gamma_max`` fit:
+  ``model/profile_per_mN_per_m``, ``fit/{per_crypt, fitted, residuals}`` and the relax's
+  outer-step history (``optimiser/*``); a nonlinear fit: ``model/profile``, ``fit/{names,
+  pooled, se_gauss_newton, covariance, correlation, residuals, per_crypt}`` and every
+  evaluation of the optimiser (``optimiser/{fit, values, cost}``); both
+  ``equilibrium/{reference_positions, final_positions}``; units as dataset attributes;
 * ``fit.png`` -- data (mean and SD band over crypts), each crypt, and the fitted model.
 
 All three are written to temporary files beside their targets and moved into place together.
@@ -27,7 +31,7 @@ from ..scene.run import SIGNS
 
 log = logging.getLogger(__name__)
 
-__all__ = ["fit_summary", "write_fit"]
+__all__ = ["fit_summary", "nonlinear_summary", "rigid_arrays", "nonlinear_arrays", "write_fit"]
 
 
 def fit_summary(out: dict, data, scene, options: dict) -> dict:
@@ -60,7 +64,60 @@ def fit_summary(out: dict, data, scene, options: dict) -> dict:
     }
 
 
-def _png(path, data, fit) -> str | None:
+def nonlinear_summary(fm, fit, data, scene, options: dict, filter_width: float, patch_radius: float) -> dict:
+    """The JSON-able record of a nonlinear fit (:func:`~cryptinfer.inference.nonlinear.fit_nonlinear`)."""
+    from .parameters import UNITS
+    names, j = fit.names, {k: i for i, k in enumerate(fit.names)}
+    fixed = fm.parameters.values()
+
+    def col(a, k):
+        return None if a is None or k not in j else float(np.asarray(a)[j[k]])
+
+    params = {k: {"value": float(fit.pooled[j[k]]), "se": float(fit.se_gauss_newton[j[k]]),
+                  "se_method": "Gauss-Newton (Laplace)", "sd_across_crypts": col(fit.sd, k),
+                  "se_of_mean_across_crypts": col(fit.se, k), "unit": UNITS[k]} for k in names}
+    g = "gamma_max" in j
+    per = []
+    for i, n in enumerate(data.names):
+        row = {"name": n}
+        if fit.per_crypt is not None:
+            row.update({k if k != "gamma_max" else "gamma_max_mN_per_m": float(fit.per_crypt[i, j[k]]) for k in names})
+        per.append(row)
+    return {
+        "gamma_max_mN_per_m": float(fit.pooled[j["gamma_max"]]) if g else float(fixed["gamma_max"]),
+        "gamma_max_fitted": g,
+        "gamma_max_sd_mN_per_m": col(fit.sd, "gamma_max"),
+        "gamma_max_se_mN_per_m": col(fit.se, "gamma_max"),
+        "gamma_max_se_gauss_newton_mN_per_m": col(fit.se_gauss_newton, "gamma_max"),
+        "bootstrap": None if fit.bootstrap is None or not g else fit.bootstrap["gamma_max"],
+        "bootstrap_all": fit.bootstrap,
+        "per_crypt": per,
+        "parameters": params,
+        "correlation": np.asarray(fit.correlation).tolist(),
+        "condition_number": fit.condition,
+        "identifiable": fit.identifiable,
+        "identifiability": fit.identifiability,
+        "n_crypts": data.n_crypts,
+        "chi2_reduced": fit.chi2_reduced,
+        "substrate": scene.substrate.kind,
+        "method": "nonlinear least squares (scipy least_squares, trust-region reflective) with the Jacobian from "
+                  "forward sensitivities of the equilibrium",
+        "optimiser": {"success": fit.success, "message": fit.message, "evaluations": fit.nfev,
+                      "relaxes": fit.n_relax},
+        "filter_width_um": filter_width,
+        "patch_radius_um": patch_radius,
+        "data_files": sorted(set(data.sources)),
+        "scene": scene.to_dict(),
+        "options": options,
+        "units": {"gamma_max": "mN/m (= nN/um)", "traction": "kPa (= nN/um^2)", "length": "um",
+                  **{k: UNITS[k] for k in names}},
+        "signs": {"normal_traction": SIGNS["normal_traction"]},
+        "versions": versions(),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+
+
+def _png(path, data, model, label, note="") -> str | None:
     try:
         from ..plots import _figure
         fig = _figure(figsize=(6.4, 4.2))
@@ -76,11 +133,12 @@ def _png(path, data, fit) -> str | None:
         mean, sd = T.mean(0), T.std(0, ddof=1) if T.shape[0] > 1 else np.zeros(T.shape[1])
         ax.fill_between(r, mean - sd, mean + sd, color="C0", alpha=0.25, label="data mean +- SD")
         ax.plot(r, mean, color="C0", lw=2, label=f"data mean ({data.n_crypts} crypts)")
-        ax.plot(r, 1e3 * fit.pooled * fit.model_profile, color="C3", lw=2,
-                label=f"model, gamma_max = {fit.pooled:.3g} mN/m")
+        ax.plot(r, 1e3 * np.asarray(model), color="C3", lw=2, label=label)
         ax.axhline(0, color="k", lw=0.5)
         ax.set_xlabel("r (um)")
         ax.set_ylabel("normal traction (Pa), + = pushing")
+        if note:
+            ax.set_title(note, fontsize=8, color="C3")
         ax.legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(tmp, dpi=110, format="png")
@@ -90,26 +148,58 @@ def _png(path, data, fit) -> str | None:
     return tmp
 
 
-def write_fit(out_dir, out: dict, data, summary: dict, png: bool = True) -> list[str]:
-    """Write ``fit.json``, ``fit.h5`` (and ``fit.png``) into ``out_dir`` atomically; returns the paths."""
-    os.makedirs(out_dir, exist_ok=True)
+def rigid_arrays(out: dict, data) -> tuple[dict, dict, np.ndarray, str]:
+    """``(datasets, units, model profile, label)`` of a rigid linear fit for :func:`write_fit`."""
     fit, sim = out["fit"], out["sim"]
     res = sim["result"]
-    paths = {k: os.path.join(out_dir, f"fit.{k}") for k in ("json", "h5", "png")}
     hist = res.history
-    ds = {"data/r": data.r, "data/T": data.T, "data/sd": data.sd, "data/names": np.array(data.names),
-          "data/sources": np.array(data.sources), "model/profile_per_mN_per_m": fit.model_profile,
+    ds = {"model/profile_per_mN_per_m": fit.model_profile,
           "fit/per_crypt": fit.per_crypt, "fit/fitted": fit.fitted, "fit/residuals": fit.residuals,
           "equilibrium/reference_positions": np.asarray(sim["mono"].X),
           "equilibrium/final_positions": res.x.detach().cpu().double().numpy(),
           "optimiser/energy": np.array([h["energy"] for h in hist]),
           "optimiser/grad_max": np.array([h["grad_max"] for h in hist]),
           "optimiser/step_max": np.array([h["step_max"] for h in hist])}
-    units = {"data/r": "um", "data/T": "kPa", "data/sd": "kPa", "model/profile_per_mN_per_m": "kPa per mN/m",
-             "fit/per_crypt": "mN/m", "fit/fitted": "kPa", "fit/residuals": "kPa",
-             "equilibrium/reference_positions": "um", "equilibrium/final_positions": "um",
+    units = {"model/profile_per_mN_per_m": "kPa per mN/m", "fit/per_crypt": "mN/m", "fit/fitted": "kPa",
+             "fit/residuals": "kPa", "equilibrium/reference_positions": "um", "equilibrium/final_positions": "um",
              "optimiser/energy": "nN um", "optimiser/grad_max": "nN", "optimiser/step_max": "um"}
+    return ds, units, fit.pooled * fit.model_profile, f"model, gamma_max = {fit.pooled:.3g} mN/m"
+
+
+def nonlinear_arrays(fm, fit) -> tuple[dict, dict, np.ndarray, str]:
+    """``(datasets, units, model profile, label)`` of a nonlinear fit for :func:`write_fit`."""
+    eq = fm.equilibrium(dict(zip(fit.names, fit.pooled)))
+    x0 = fm.model.x0().detach().cpu().double().numpy() if fm.gel else np.asarray(fm.sim["mono"].X)
+    ds = {"model/profile": fit.model_profile, "fit/names": np.array(fit.names), "fit/pooled": fit.pooled,
+          "fit/se_gauss_newton": fit.se_gauss_newton, "fit/covariance": fit.covariance,
+          "fit/correlation": fit.correlation, "fit/residuals": fit.residuals,
+          "equilibrium/reference_positions": x0, "equilibrium/final_positions": eq.x.detach().cpu().double().numpy(),
+          "optimiser/cost": np.array([h["cost"] for h in fit.history]),
+          "optimiser/fit": np.array([h["fit"] for h in fit.history]),
+          "optimiser/values": np.array([[h["values"][k] for k in fit.names] for h in fit.history])}
+    if fit.per_crypt is not None:
+        ds["fit/per_crypt"] = fit.per_crypt
+    units = {"model/profile": "kPa", "fit/residuals": "kPa", "equilibrium/reference_positions": "um",
+             "equilibrium/final_positions": "um", "optimiser/cost": "1 (0.5 sum w r^2)",
+             "fit/pooled": "see /fit/names and fit.json units"}
+    label = "model, " + ", ".join(f"{k} = {v:.3g}" for k, v in zip(fit.names, fit.pooled))
+    return ds, units, fit.model_profile, label
+
+
+def write_fit(out_dir, data, summary: dict, arrays, png: bool = True) -> list[str]:
+    """Write ``fit.json``, ``fit.h5`` (and ``fit.png``) into ``out_dir`` atomically; returns the paths.
+
+    ``arrays``: ``(datasets, units, model profile (M,) kPa, legend label)`` from
+    :func:`rigid_arrays` or :func:`nonlinear_arrays`.
+    """
+    os.makedirs(out_dir, exist_ok=True)
+    extra, extra_units, model, label = arrays
+    paths = {k: os.path.join(out_dir, f"fit.{k}") for k in ("json", "h5", "png")}
+    ds = {"data/r": data.r, "data/T": data.T, "data/sd": data.sd, "data/names": np.array(data.names),
+          "data/sources": np.array(data.sources), **extra}
+    units = {"data/r": "um", "data/T": "kPa", "data/sd": "kPa", **extra_units}
     attrs = {"software": "cryptinfer.inference", "summary": json.dumps(summary, default=float)}
+    note = "" if summary.get("identifiable", True) else "NOT IDENTIFIABLE: " + summary.get("identifiability", "")[:90]
     tmp_json = _tmp_beside(paths["json"], ".json")
     with open(tmp_json, "w", encoding="utf-8") as fh:
         json.dump(summary, fh, indent=2, default=float)
@@ -117,7 +207,7 @@ def write_fit(out_dir, out: dict, data, summary: dict, png: bool = True) -> list
     try:
         pairs.append((write_h5(paths["h5"], ds, attrs, units), paths["h5"]))
         if png:
-            pairs.append((_png(paths["png"], data, fit), paths["png"]))
+            pairs.append((_png(paths["png"], data, model, label, note), paths["png"]))
     except BaseException:
         for t, _ in pairs:
             if t is not None and os.path.exists(t):
