@@ -2,6 +2,6 @@
 
 3D vertex model with triangulated cell faces relaxed by a preconditioned Newton-CG solver,
 and axisymmetric monolayer stress microscopy. Units: micrometres, nanonewtons (tension in
-mN/m = nN/um, stress in kPa = nN/um^2). See README.md and DESIGN notes.
+mN/m = nN/um, stress in kPa = nN/um^2). See README.md and docs/physics.md.
 """
 __version__ = "0.1.0"

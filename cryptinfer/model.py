@@ -20,7 +20,7 @@ RIMS = ("clamped", "rollers", "free")
 
 
 class VertexModel:
-    """Energy ``W`` of a monolayer (DESIGN.md §1.2) and its constraints.
+    """Energy ``W`` of a monolayer (docs/physics.md §2) and its constraints.
 
     Parameters
     ----------

@@ -7,7 +7,7 @@ and written as PNG, no global pyplot state is touched. Without matplotlib the fu
 raise ``RuntimeError``; :func:`have_matplotlib` tells in advance.
 
 Sign convention of the plotted normal traction: positive when the tissue pushes into the
-substrate (-z), DESIGN.md §2.
+substrate (-z), docs/physics.md §1.
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Substrate reactions, normal tractions, Gaussian filtering and radial profiles.
 
-DESIGN.md §1.4 and §2. Units: lengths in um, forces in nN, so tractions are nN/um^2 = kPa
+docs/physics.md §4 and §1. Units: lengths in um, forces in nN, so tractions are nN/um^2 = kPa
 (in a dimensionless scene, force / length^2 of that scene).
 
 Sign conventions

@@ -1,5 +1,5 @@
 """The default crypt on a rigid substrate: from the regular monolayer to equilibrium, its
-cell shapes and its normal-traction profile (DESIGN.md §1.4, §1.6).
+cell shapes and its normal-traction profile (docs/physics.md §4, §6).
 
 A 127-cell hexagonal patch (6 rings, cells 6 um wide and 18 um tall) carries an apical
 tension peak at the crypt centre and a basal tension ring in the transit-amplifying zone

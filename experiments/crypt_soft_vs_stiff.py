@@ -1,5 +1,5 @@
 """The default crypt on a soft and on a stiff neo-Hookean gel, next to the rigid substrate
-(DESIGN.md §1.5, §1.8).
+(docs/physics.md §5, §8).
 
 The crypt of ``cryptinfer/scenes/default.toml`` (gamma_max = 4.6 mN/m, cells 6 x 18 um) is
 relaxed on the rigid substrate, then bonded to a gel block (30 um thick, nu = 0.45,

@@ -1,6 +1,6 @@
 """Sensitivity of axisymmetric MSM tensions to the elastic constants (note, Suppl. 2).
 
-Physics: eq. (9) of Supplementary note 2 (DESIGN.md §1.10, §6) is solved for a crypt-like
+Physics: eq. (9) of Supplementary note 2 (docs/msm.md) is solved for a crypt-like
 radial traction profile T_r(r) (kPa; exerted by the cells on the substrate, positive
 outward): an inward pull inside the crypt and an outward ring around it.  The note reports
 that the tensions (sigma_0 chosen so that min sigma_rr = 0) are insensitive to lam/mu once

@@ -3,7 +3,7 @@ import warnings
 import pytest
 import torch
 
-# Shared 2-core machines: one intra-op thread is faster and reproducible (DESIGN.md §4).
+# Shared 2-core machines: one intra-op thread is faster and reproducible (docs/solver.md).
 torch.set_num_threads(1)
 warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
 

@@ -67,7 +67,8 @@ def test_fit_gamma_max_smoke(tmp_path):
 def test_bench_fit_smoke(tmp_path):
     res = _load("bench_fit").main(smoke=True, reps=1, out=tmp_path / "f.json")
     assert (tmp_path / "f.json").exists() and res["relax_success"]
-    assert res["rows"][0]["wall_s"] > 0 and res["rows"][1]["ratio"] > 0
+    assert res["rows"][0]["wall_s"] > 0 and all(r["ratio"] > 0 for r in res["rows"])
+    assert res["gradient"]["max_rel_difference"] < 1e-2 and abs(res["gel_fit"]["estimate"] / 3.4 - 1) < 0.2
     assert res["machine"]["dtype"] == "float64"
 
 

@@ -1,7 +1,7 @@
 """MSM layer: manufactured solutions, convergence rates, modulus steps, gradients, batching.
 
 Exact solutions are chosen for ``u(r)``; ``T_r`` follows from eq. (9) of the note
-(DESIGN.md §1.10), computed by autograd of the analytic expressions.
+(docs/msm.md), computed by autograd of the analytic expressions.
 """
 import math
 

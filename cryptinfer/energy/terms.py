@@ -1,4 +1,4 @@
-"""The energy terms of the vertex model (DESIGN.md §1.2-1.3).
+"""The energy terms of the vertex model (docs/physics.md §2-3).
 
 Every term reads its parameters from the ``params`` mapping at call time:
 
@@ -45,7 +45,7 @@ def _area_local(xe, G):
 
 
 class SurfaceTension(EnergyTerm):
-    """Surface tension times area over all triangles (DESIGN.md §1.2, eq. (2) of the note)."""
+    """Surface tension times area over all triangles (docs/physics.md §2)."""
 
     hessian_from_elements = True
     shares_geometry = True
@@ -198,7 +198,7 @@ def _membrane_local(xe, H, detG, A_ref, mu, lam):
 
 
 class MembraneRegulariser(EnergyTerm):
-    """Fictitious surface hyperelastic energy controlling the mesh (DESIGN.md §1.3).
+    """Fictitious surface hyperelastic energy controlling the mesh (docs/physics.md §3).
 
     The reference is ``params["X_ref"]``, the previous converged configuration; the energy
     and its gradient vanish at ``x = X_ref``, so a fixed point of the proximal iteration

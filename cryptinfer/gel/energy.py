@@ -1,11 +1,11 @@
-"""Compressible neo-Hookean energy of linear tetrahedra (DESIGN.md §1.5).
+"""Compressible neo-Hookean energy of linear tetrahedra (docs/physics.md §5).
 
 Per unit reference volume
 
     psi(F) = mu/2 (tr C - 3) - mu ln J + lam/2 (ln J)^2,    C = F^T F,  J = det F,
 
-with ``lam = E nu / ((1 + nu)(1 - 2 nu))`` and ``mu = E / (2 (1 + nu))`` (the note's
-``mu = E/(1+nu)`` is a typo, DESIGN.md §7). Units: E, lam, mu in kPa = nN/um^2, lengths in
+with ``lam = E nu / ((1 + nu)(1 - 2 nu))`` and ``mu = E / (2 (1 + nu))`` (the source study's
+``mu = E/(1+nu)`` is a typo, docs/physics.md §5). Units: E, lam, mu in kPa = nN/um^2, lengths in
 um, energies in nN um. An inverted or degenerate tetrahedron (``J <= 0``) has energy
 ``+inf`` (``ln|J|`` would let a solver "converge" on an inverted mesh); nothing is NaN.
 

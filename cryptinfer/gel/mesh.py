@@ -1,4 +1,4 @@
-"""Tetrahedral gel block extruded from a surface triangulation (DESIGN.md §1.5).
+"""Tetrahedral gel block extruded from a surface triangulation (docs/physics.md §5).
 
 The gel's top surface is exactly a given triangulation of the plane ``z = 0`` (for a crypt:
 the tissue's basal triangles, with the same node numbers), and the block is built by

@@ -4,7 +4,7 @@ From radially averaged radial tractions ``T_r(r)`` (kPa, exerted by the cells on
 substrate, positive outward +e_r, eq. (8) of Supplementary note 2) this package infers the
 radial and hoop tensions ``sigma_rr``, ``sigma_tt`` (mN/m) of the monolayer by solving
 ``d(sigma_rr)/dr + (sigma_rr - sigma_tt)/r = T_r`` with linear elasticity and 1D linear finite
-elements (DESIGN.md §1.10, §6: ``K u = -F``, ``K`` SPD tridiagonal).  See docs/msm.md.
+elements (docs/msm.md: ``K u = -F``, ``K`` SPD tridiagonal).  See docs/msm.md.
 
 Public API
 ----------

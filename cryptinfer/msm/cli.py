@@ -58,7 +58,7 @@ def _configure(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
                         "(default: grids must be equal)")
     m = p.add_argument_group("material (2D Lamé moduli, mN/m; tensions depend on ratios only)")
     m.add_argument("--mu", type=float, default=1.0, help="shear modulus outside the crypt (1.0)")
-    m.add_argument("--lam-mu-ratio", type=float, default=10.0, help="lam/mu (10, as in the note)")
+    m.add_argument("--lam-mu-ratio", type=float, default=10.0, help="lam/mu (10, as in the study)")
     m.add_argument("--crypt-radius", type=float,
                    help="crypt radius in um: moduli inside are scaled by --crypt-factor; a node "
                         "is inserted there if needed (values interpolated)")

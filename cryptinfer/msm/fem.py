@@ -1,6 +1,6 @@
 """1D linear finite elements for axisymmetric MSM: geometry, assembly, loads, stress recovery.
 
-Physics (DESIGN.md §1.10, §6; note Supplementary 2, eqs. (6)-(12)).  On nodes
+Physics (docs/msm.md; note Supplementary 2, eqs. (6)-(12)).  On nodes
 ``0 = r_0 < r_1 < ... < r_{M-1} = R_out`` with linear hat functions ``N_I`` and Lamé moduli
 ``lam_e``, ``mu_e`` constant on each element ``e = [r_e, r_{e+1}]`` (``C_e = 2 mu_e + lam_e``):
 

@@ -1,9 +1,9 @@
 """Batched, differentiable axisymmetric MSM: :func:`msm_solve` and :class:`MSMLayer`.
 
-Solves eq. (9) of the note (DESIGN.md §1.10, §6 corrected weak form ``K u = -F``) for a batch
+Solves the axisymmetric equilibrium (docs/msm.md, corrected weak form ``K u = -F``) for a batch
 of radial traction profiles and returns the tensions of eqs. (11), (12).
 
-Units (DESIGN.md §2): ``r`` in um, ``T_r`` in kPa (= nN/um^2), tensions in mN/m (= nN/um),
+Units (docs/physics.md §1): ``r`` in um, ``T_r`` in kPa (= nN/um^2), tensions in mN/m (= nN/um),
 ``u`` in um, Lamé moduli ``lam``, ``mu`` as 2D (membrane) moduli in mN/m.  With ``U = 0`` the
 tensions depend on the moduli only through their ratios (scaling both scales ``u`` inversely).
 

@@ -65,7 +65,7 @@ def element_moduli(r, mu: float = 1.0, lam_mu_ratio: float = 10.0,
     mu : float
         Shear modulus outside the crypt (2D, mN/m; with ``U = 0`` only ratios matter).
     lam_mu_ratio : float
-        ``lam = lam_mu_ratio * mu`` outside (default 10, as in the note).
+        ``lam = lam_mu_ratio * mu`` outside (default 10, as in the study).
     crypt_radius : float, optional
         Crypt radius (um). Must coincide with a node (within ``rtol * r_max``), else
         ValueError: use :func:`radial_grid` or :func:`insert_node` first.

@@ -1,6 +1,6 @@
 """Batched symmetric tridiagonal solver (odd-even cyclic reduction) with an adjoint backward.
 
-The MSM stiffness matrix ``K`` (DESIGN.md §6) is symmetric positive definite and
+The MSM stiffness matrix ``K`` (docs/msm.md) is symmetric positive definite and
 tridiagonal.  This module solves ``K x = b`` for many right-hand sides in ``O(B * n)`` work
 and ``O(log n)`` sequential steps, which keeps the number of (Python-level) torch kernel
 launches small for both regimes that matter: many short systems (``B = 10 000, n = 200``)

@@ -1,11 +1,11 @@
 """Scene files: a TOML description of one crypt simulation, read into frozen dataclasses.
 
 A scene declares the tissue, its tension pattern, the substrate, the optional effects, the
-solver options and the outputs (DESIGN.md §1.4, §1.6). Every field has a default, so an
+solver options and the outputs (docs/physics.md §4, §6). Every field has a default, so an
 empty file is a valid scene (:func:`default_scene`); the shipped, fully commented default
 is ``cryptinfer/scenes/default.toml`` (:data:`DEFAULT_SCENE_PATH`).
 
-Units (DESIGN.md §2): lengths in micrometres (``*_um``), tensions in mN/m (= nN/um). The
+Units (docs/physics.md §1): lengths in micrometres (``*_um``), tensions in mN/m (= nN/um). The
 tension pattern itself is dimensionless: tensions are in units of ``gamma_max`` and
 positions/widths of the pattern in cell widths (``cell_width_um``); the runner multiplies
 tensions by ``gamma_max_mN_per_m``.
@@ -99,7 +99,7 @@ class TissueConfig:
 
 @dataclass(frozen=True)
 class TensionConfig:
-    """``[tension]``: the surface-tension pattern (DESIGN.md §1.6).
+    """``[tension]``: the surface-tension pattern (docs/physics.md §6).
 
     Tensions are in units of ``gamma_max``; radii and widths in cell widths. The parametric
     profiles are Gaussian bumps over a baseline,
@@ -160,7 +160,7 @@ class SubstrateConfig:
     ``kind = "rigid"`` (default) pins the basal nodes to ``z = 0`` (they slide in x, y) and
     fixes the outer lateral boundary; no substrate is meshed and the gel keys below are
     not used. ``kind = "neo-hookean"`` bonds the basal nodes to a compressible neo-Hookean
-    gel block (DESIGN.md §1.5) meshed by extruding the basal triangulation downward.
+    gel block (docs/physics.md §5) meshed by extruding the basal triangulation downward.
 
     Attributes
     ----------

@@ -2,7 +2,7 @@
 
 A profile maps the distance ``r`` of a cell centre from the crypt axis (in **cell widths**)
 to the apical, basal and lateral surface tension of that cell (in units of
-**gamma_max**). Two kinds (DESIGN.md §1.6):
+**gamma_max**). Two kinds (docs/physics.md §6):
 
 * :class:`ParametricProfile` -- Gaussian peaks over baselines, from ``[tension]`` fields;
 * :class:`MeasuredProfile` -- piecewise-linear interpolation of a radial F-actin intensity

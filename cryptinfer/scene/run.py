@@ -150,7 +150,7 @@ def _relax_rigid(model, params, opts: RelaxOptions, levels: int, callback, rim: 
 
 
 def _simulate_gel(base: dict, params: dict, opts: RelaxOptions, callback, rigid=None) -> dict:
-    """The tissue on the neo-Hookean gel (DESIGN.md §1.5): optional rigid start, joint relax,
+    """The tissue on the neo-Hookean gel (docs/physics.md §5): optional rigid start, joint relax,
     interface tractions, indentation, the gel's force balance."""
     scene, mono, model = base["scene"], base["mono"], base["model"]
     sub, w = scene.substrate, scene.tissue.cell_width_um

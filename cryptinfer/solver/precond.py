@@ -213,7 +213,7 @@ class ElementHessian:
     """Exact Hessian operator from element blocks plus the low-rank volume part.
 
     ``H v = sum_e P_e^T H_e P_e v + sum_c w_c g_c (g_c . v)`` on the free DOFs: one batched
-    small mat-vec and a scatter per product (DESIGN.md §4, "element-by-element" HVP).
+    small mat-vec and a scatter per product (docs/solver.md, "element-by-element" HVP).
     The blocks are exact autograd Hessians of the element energies, so this is the same
     operator as a double-backward HVP of the whole energy, at a fraction of the cost.
     """

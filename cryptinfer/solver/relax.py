@@ -1,6 +1,6 @@
 """Relaxation to the equilibrium of ``W``: the proximal (updated-reference) outer loop.
 
-``x_{k+1} = argmin_x W(x) + R(x; x_k)`` (DESIGN.md §1.3), where ``R`` is the fictitious
+``x_{k+1} = argmin_x W(x) + R(x; x_k)`` (docs/physics.md §3), where ``R`` is the fictitious
 membrane :class:`~cryptinfer.energy.MembraneRegulariser` with reference ``x_k`` and moduli
 ``reg_mu = reg_eta * gamma_ref``. Each inner problem is solved by Newton-CG (or, for
 comparison, scipy ``trust-krylov`` or ``L-BFGS-B`` on the same torch energy).
