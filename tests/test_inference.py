@@ -190,3 +190,25 @@ def test_cli_fit_bad_input_exit_2_nothing_written(tmp_path, small_scene, case, c
     assert expect in err, err
     assert (out.is_file() and case == "out_is_file") or not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["t.csv"] + (["fit"] if case == "out_is_file" else []))
+
+
+def test_normal_traction_map_is_averaged_around_the_axis(tmp_path):
+    """A 2D map ``x y tz`` (pixels, Pa) of an axisymmetric field t(rho) = 100 exp(-rho^2 / 200) Pa,
+    centred off the pixel grid's middle, reads back as its radial profile in um and kPa; the
+    same reader's MSM command refuses it (MSM needs the in-plane traction)."""
+    from cryptinfer.inference import read_traction_dataset
+    ps, c = 0.5, (61.0, 57.0)                                   # um per pixel, centre in pixels
+    ix, iy = np.meshgrid(np.arange(121), np.arange(121))
+    rho = ps * np.hypot(ix - c[0], iy - c[1])
+    tz = 100.0 * np.exp(-rho**2 / 200.0)
+    f = tmp_path / "map.txt"
+    f.write_text("# length_unit: um\n# traction_unit: Pa\nx y tz\n"
+                 + "".join(f"{a} {b} {v:.17g}\n" for a, b, v in zip(ix.ravel(), iy.ravel(), tz.ravel())))
+    d = read_traction_dataset([f], pixel_size=ps, center=c, bin_width=2.0, r_max=20.0)
+    assert d.T.shape == (1, 11) and np.allclose(d.r, np.arange(0, 21, 2.0))
+    a, b = d.r[1:] - 1.0, d.r[1:] + 1.0                          # each ring's exact area mean
+    exact = 0.1 * 100.0 * (np.exp(-a**2 / 200.0) - np.exp(-b**2 / 200.0)) / ((b**2 - a**2) / 2)
+    assert np.abs(d.T[0, 1:] - exact).max() < 5e-3 * 0.1                # pixel-lattice sampling of each ring
+    assert abs(d.T[0, 0] - 0.1) < 2e-3 * 0.1                       # the axis disc (radius 1 um)
+    assert cli_main(["msm", str(f), "--out", str(tmp_path / "m.h5"), "--pixel-size", "0.5"]) == 2
+    assert not (tmp_path / "m.h5").exists()

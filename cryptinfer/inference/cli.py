@@ -25,8 +25,9 @@ __all__ = ["add_parser", "run"]
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("fit", help="fit gamma_max (and other scene parameters) to measured normal-traction profiles",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("data", nargs="+", help="traction files: radial-profile CSV (r, T_<crypt>[, sd_<crypt>]) "
-                                           "or h5/npz/mat with arrays r, T[, T_sd]; normal traction, + = pushing")
+    p.add_argument("data", nargs="+", help="normal-traction files (+ = pushing): radial-profile CSV (r, T_<crypt>"
+                                           "[, sd_<crypt>]), h5/npz/mat with arrays r, T[, T_sd], or 2D maps "
+                                           "(x y tz text, or arrays x, y, tz)")
     p.add_argument("--scene", default=None, help="scene TOML (default: the built-in default crypt)")
     p.add_argument("--out", required=True, help="output directory (fit.json, fit.h5, fit.png)")
     p.add_argument("--fit", default="gamma_max", help="parameters to fit, comma separated: gamma_max, the [tension] "
@@ -43,6 +44,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--level", type=float, default=0.95, help="bootstrap interval level")
     p.add_argument("--length-unit", default=None, help="unit of r when the file does not say (um, mm, m, nm)")
     p.add_argument("--traction-unit", default=None, help="unit of T when the file does not say (Pa, kPa, ...)")
+    m = p.add_argument_group("2D maps of the normal traction (x y tz): azimuthal averaging")
+    m.add_argument("--pixel-size", type=float, default=None, help="x, y are pixels of this size (in --length-unit)")
+    m.add_argument("--center", type=float, nargs=2, default=None, metavar=("X", "Y"),
+                   help="crypt axis in file coordinates (default: the file's center, else the map's centre)")
+    m.add_argument("--bin-width", type=float, default=None, metavar="UM", help="ring width in um (default: grid spacing)")
+    m.add_argument("--r-max", type=float, default=None, metavar="UM", help="largest radius in um")
     p.add_argument("--no-png", action="store_true", help="do not write fit.png")
     p.set_defaults(func=run)
     return p
@@ -110,7 +117,13 @@ def run(args) -> int:
                 raise _Bad(f"{scene.source}: --fit {', '.join(pattern)} needs [tension] source = 'parametric'")
         if args.threads_given:
             scene = scene.updated({"solver.threads": args.threads})
-        data = read_traction_dataset(args.data, length_unit=args.length_unit, traction_unit=args.traction_unit)
+        for k in ("pixel_size", "bin_width", "r_max"):
+            v = getattr(args, k)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise _Bad(f"--{k.replace('_', '-')} must be a positive number, got {v}")
+        data = read_traction_dataset(args.data, length_unit=args.length_unit, traction_unit=args.traction_unit,
+                                     pixel_size=args.pixel_size, center=args.center, bin_width=args.bin_width,
+                                     r_max=args.r_max)
         check_data_against_model(data, scene)
     except (MSMInputError, SceneError, _Bad, ValueError) as exc:
         print(f"cryptinfer fit: error: {exc}", file=sys.stderr)

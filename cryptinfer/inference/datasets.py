@@ -3,7 +3,9 @@
 The files are read by the same readers as ``cryptinfer msm`` (:func:`cryptinfer.msm.io.read_profiles`):
 a radial-profile CSV with a column ``r`` and one column ``T_<crypt>`` per crypt, optional
 ``sd_<crypt>`` standard deviations, and ``# length_unit:`` / ``# traction_unit:`` lines (or
-the same arrays ``r``, ``T``, ``T_sd`` in HDF5, npz or .mat). Here the columns hold the
+the same arrays ``r``, ``T``, ``T_sd`` in HDF5, npz or .mat), or a 2D map of the normal
+traction (``x y tz`` text or arrays, with pixel size and centre), averaged around the crypt
+axis. Here the columns hold the
 **normal** traction, positive when the tissue pushes into the substrate. Units are never
 guessed (a missing unit is an error naming the file). The MSM reader adds an axis node
 ``r = 0`` with zero traction to a profile that starts at ``r > 0`` (the radial traction is odd
@@ -53,11 +55,11 @@ class TractionDataset:
                                [self.names[i] for i in idx], [self.sources[i] for i in idx], self.meta)
 
 
-def _one(path, length_unit, traction_unit):
-    p = read_profiles(path, length_unit=length_unit, traction_unit=traction_unit)
-    if p.meta.get("format", "").startswith("field"):
-        raise MSMInputError(path, "a 2D map of the in-plane traction (x y tx ty): the fit needs the normal traction "
-                                  "as a radial profile (columns r, T_<crypt>)", column="T_<crypt>")
+def _one(path, length_unit, traction_unit, **field_kw):
+    p = read_profiles(path, length_unit=length_unit, traction_unit=traction_unit, **field_kw)
+    if p.meta.get("format", "").startswith("field") and p.meta.get("quantity") != "normal":
+        raise MSMInputError(path, "a 2D map of the in-plane traction (x y tx ty): the fit needs the normal traction, "
+                                  "as a radial profile (columns r, T_<crypt>) or a map (columns x y tz)", column="tz")
     r, T, sd = p.r, p.T, p.sd
     if p.meta.get("prepended_axis_node"):
         r, T, sd = r[1:], T[:, 1:], None if sd is None else sd[:, 1:]
@@ -73,7 +75,8 @@ def _one(path, length_unit, traction_unit):
     return r, T, sd, [f"{base}:{n}" for n in p.names], p.meta
 
 
-def read_traction_dataset(paths, *, length_unit=None, traction_unit=None) -> TractionDataset:
+def read_traction_dataset(paths, *, length_unit=None, traction_unit=None, pixel_size=None, center=None,
+                          bin_width=None, r_max=None) -> TractionDataset:
     """Read one or more normal-traction profile files into one :class:`TractionDataset`.
 
     Parameters
@@ -81,6 +84,10 @@ def read_traction_dataset(paths, *, length_unit=None, traction_unit=None) -> Tra
     paths : a path or a sequence of paths (radial-profile CSV, or h5/npz/mat arrays r, T).
     length_unit, traction_unit : units for files that do not declare them (``um|mm|m|nm``;
         ``Pa|kPa|...``); a file that declares a different one is an error.
+    pixel_size, center, bin_width, r_max : for 2D maps of the normal traction (``x y tz``),
+        averaged around the crypt axis into rings of ``bin_width`` um
+        (:func:`cryptinfer.msm.io.read_profiles`); maps without a pixel size are in
+        ``length_unit``.
 
     Returns
     -------
@@ -92,7 +99,8 @@ def read_traction_dataset(paths, *, length_unit=None, traction_unit=None) -> Tra
     paths = [str(p) for p in paths]
     if not paths:
         raise ValueError("no traction files given")
-    parts = [_one(p, length_unit, traction_unit) for p in paths]
+    kw = dict(pixel_size=pixel_size, center=center, bin_width=bin_width, r_max=r_max)
+    parts = [_one(p, length_unit, traction_unit, **kw) for p in paths]
     r0 = parts[0][0]
     for p, (r, _, sd, _, _) in zip(paths, parts):
         if r.shape != r0.shape or not np.allclose(r, r0, rtol=1e-9, atol=1e-12):

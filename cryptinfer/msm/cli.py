@@ -139,6 +139,11 @@ def run(args) -> int:
                                traction_unit=args.traction_unit, pixel_size=args.pixel_size,
                                center=args.center, bin_width=args.bin_width, r_max=args.r_max)
                  for f in args.files]
+        for p_ in profs:
+            if p_.meta.get("quantity") == "normal":
+                raise MSMInputError(p_.source, "a map of the normal traction (x y tz): MSM needs the radial "
+                                               "(in-plane) traction, x y tx ty; normal tractions are what "
+                                               "'cryptinfer fit' reads", column="tz")
         r, T, sd, names, sources = common_grid(profs, resample=args.resample)
         inserted = False
         if args.crypt_radius is not None:

@@ -8,6 +8,9 @@ Supported inputs (see docs/msm.md for the full specification):
   with 4 or 5 columns in that order), or HDF5 / ``.npz`` / MATLAB ``.mat`` with arrays
   ``x, y, tx, ty`` (same shape; optional ``magnitude``).  HDF5/npz/mat may instead hold a
   radial profile: ``r`` (M,), ``T`` (M,) or (P, M), optional ``T_sd``.
+* 2D map of the **normal** traction: text with header ``x y tz`` (or ``t_z``), or arrays
+  ``x, y, tz``; azimuthally averaged as a scalar (``Profiles.meta["quantity"] ==
+  "normal"``). ``cryptinfer fit`` reads it; ``cryptinfer msm`` (which needs ``T_r``) refuses it.
 * Metadata in text files as comment lines ``# key: value`` (or ``key = value``); in HDF5 as
   attributes of the root group; in npz/mat as extra variables.  Keys: ``length_unit``,
   ``traction_unit``, ``center`` ("X Y"), ``pixel_size``.
@@ -32,7 +35,8 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 __all__ = ["MSMInputError", "Profiles", "read_profiles", "LENGTH_UNITS", "TRACTION_UNITS",
-           "length_factor", "traction_factor", "azimuthal_average", "common_grid"]
+           "length_factor", "traction_factor", "azimuthal_average", "azimuthal_average_scalar",
+           "common_grid"]
 
 #: factor to micrometres
 LENGTH_UNITS = {"um": 1.0, "micron": 1.0, "m": 1e6, "mm": 1e3, "nm": 1e-3}
@@ -257,7 +261,23 @@ def _read_radial_text(path, meta, header, rows, lu, tu):
 _FIELD = ("x", "y", "tx", "ty")
 
 
+_FIELD_Z = ("x", "y", "tz")
+
+
 def _read_field_text(path, meta, header, rows, lu, tu, **kw):
+    if header is not None and any(c.lower() in ("tz", "t_z") for c in header[1]):
+        names = ["tz" if c.lower() == "t_z" else c.lower() for c in header[1]]
+        for c in _FIELD_Z:
+            if c not in names:
+                raise MSMInputError(path, "missing column for a 2D normal-traction map (x y tz)", column=c,
+                                    row="header")
+        extra = [c for c in names if c not in _FIELD_Z]
+        if extra:
+            raise MSMInputError(path, "unexpected column in a normal-traction map (x y tz)", column=extra[0],
+                                row="header")
+        data = _parse_table(path, names, rows)
+        cols = {c: data[:, names.index(c)] for c in _FIELD_Z}
+        return _field_to_profile(path, cols, None, meta, lu, tu, fmt="field-text", **kw)
     if header is None:
         n = len(rows[0][1]) if rows else 0
         if n not in (4, 5):
@@ -359,19 +379,23 @@ def _read_array_file(path, lu_opt, tu_opt, **kw):
         names = [f"{os.path.basename(str(path))}[{i}]" for i in range(T.shape[0])]
         m = {"format": "radial-array", "length_unit": lu, "traction_unit": tu}
         return _finish_radial(path, r, T, sd, names, LENGTH_UNITS[lu], TRACTION_UNITS[tu], m)
+    if "t_z" in keys and "tz" not in keys:
+        keys["tz"] = keys["t_z"]
+    names = _FIELD_Z if ("tz" in keys and "tx" not in keys) else _FIELD
     cols = {}
-    for c in _FIELD:
+    for c in names:
         if c not in keys:
-            raise MSMInputError(path, "missing array for a 2D traction field (x, y, tx, ty) "
-                                      "or a radial profile (r, T)", column=c)
+            raise MSMInputError(path, "missing array for a 2D traction field (x, y, tx, ty), a normal-traction "
+                                      "map (x, y, tz) or a radial profile (r, T)", column=c)
         cols[c] = _check_finite(path, keys[c], arrays[keys[c]])
-    if "x" in keys and cols["x"].ndim == 1 and cols["tx"].ndim == 2 and \
-            cols["tx"].shape == (cols["y"].size, cols["x"].size):
+    val = names[2]
+    if "x" in keys and cols["x"].ndim == 1 and cols[val].ndim == 2 and \
+            cols[val].shape == (cols["y"].size, cols["x"].size):
         cols["x"], cols["y"] = np.meshgrid(cols["x"], cols["y"])  # axes + (ny, nx) grids
-    shp = cols["tx"].shape
-    for c in _FIELD:
+    shp = cols[val].shape
+    for c in names:
         if cols[c].shape != shp:
-            raise MSMInputError(path, f"shape {cols[c].shape} differs from tx {shp}", column=c)
+            raise MSMInputError(path, f"shape {cols[c].shape} differs from {val} {shp}", column=c)
         cols[c] = cols[c].ravel()
     mag = None
     for c in ("magnitude", "mag"):
@@ -415,6 +439,26 @@ def azimuthal_average(x, y, tx, ty, center, bin_width, r_max):
     return np.arange(K + 1) * bin_width, mean, np.sqrt(np.maximum(var, 0)), n
 
 
+def azimuthal_average_scalar(x, y, v, center, bin_width, r_max):
+    """Radial profile of a scalar field ``v`` (e.g. the normal traction, kPa) on nodes
+    ``r_k = k * bin_width``, ``k = 0..K``: the mean, azimuthal standard deviation and count
+    of the points with ``|rho - r_k| < bin_width / 2`` (node 0: ``rho < bin_width / 2``;
+    a scalar field is even in r, so the axis holds a value). Shapes as
+    :func:`azimuthal_average`.
+    """
+    rho = np.hypot(x - center[0], y - center[1])
+    K = int(math.floor(r_max / bin_width + 1e-9))
+    k = np.floor(rho / bin_width + 0.5).astype(int)
+    sel = k <= K
+    n = np.bincount(k[sel], minlength=K + 1).astype(float)
+    s1 = np.bincount(k[sel], weights=v[sel], minlength=K + 1)
+    s2 = np.bincount(k[sel], weights=v[sel] ** 2, minlength=K + 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(n > 0, s1 / np.maximum(n, 1), np.nan)
+        var = np.where(n > 1, (s2 - n * mean ** 2) / np.maximum(n - 1, 1), 0.0)
+    return np.arange(K + 1) * bin_width, mean, np.sqrt(np.maximum(var, 0)), n
+
+
 def _field_to_profile(path, cols, mag, meta, lu, tu, fmt, pixel_size=None, center=None,
                       bin_width=None, r_max=None):
     lf, tf = LENGTH_UNITS[lu], TRACTION_UNITS[tu]
@@ -422,7 +466,9 @@ def _field_to_profile(path, cols, mag, meta, lu, tu, fmt, pixel_size=None, cente
     ps_src = "option" if pixel_size is not None else ("file" if ps is not None else None)
     scale = lf * (float(ps) if ps is not None else 1.0)  # file coordinate -> um
     x, y = cols["x"] * scale, cols["y"] * scale
-    tx, ty = cols["tx"] * tf, cols["ty"] * tf
+    normal = "tz" in cols
+    if not normal:
+        tx, ty = cols["tx"] * tf, cols["ty"] * tf
     if mag is not None:
         rel = np.abs(np.hypot(cols["tx"], cols["ty"]) - mag) > 1e-3 * max(np.abs(mag).max(),
                                                                          1e-300)
@@ -458,20 +504,24 @@ def _field_to_profile(path, cols, mag, meta, lu, tu, fmt, pixel_size=None, cente
         raise MSMInputError(path, "cannot estimate the grid spacing; pass --bin-width")
     rm = min(c[0] - x.min(), x.max() - c[0], c[1] - y.min(), y.max() - c[1]) \
         if r_max is None else float(r_max)
-    r, T, sd_az, n = azimuthal_average(x, y, tx, ty, c, bin_width, rm)
+    if normal:
+        r, T, sd_az, n = azimuthal_average_scalar(x, y, cols["tz"] * tf, c, bin_width, rm)
+    else:
+        r, T, sd_az, n = azimuthal_average(x, y, tx, ty, c, bin_width, rm)
     if r.shape[0] < 3:
         raise MSMInputError(path, f"fewer than 3 radial nodes (bin width {bin_width:.4g} um, "
                                   f"r_max {rm:.4g} um)", column="r")
-    empty = np.nonzero(n[1:] == 0)[0]
+    empty = np.nonzero(n[(0 if normal else 1):] == 0)[0]
     if empty.size:
-        k = int(empty[0]) + 1
+        k = int(empty[0]) + (0 if normal else 1)
         raise MSMInputError(path, f"radial bin {k} (r = {r[k]:.4g} um) holds no points; use a "
                                   f"larger --bin-width", column="r", row=k + 1)
     m = {"format": fmt, "length_unit": lu, "traction_unit": tu, "center_um": c.tolist(),
          "center_source": src, "pixel_size": None if ps is None else float(ps),
          "pixel_size_source": ps_src, "bin_width_um": float(bin_width),
          "bin_width_source": bw_src, "r_max_um": float(rm), "n_points": int(x.size),
-         "bin_counts": n.tolist(), "T_azimuthal_sd_kPa": sd_az.tolist()}
+         "bin_counts": n.tolist(), "T_azimuthal_sd_kPa": sd_az.tolist(),
+         "quantity": "normal" if normal else "radial"}
     name = os.path.splitext(os.path.basename(str(path)))[0]
     return Profiles(r=r, T=T[None], sd=None, names=[name], source=str(path), meta=m)
 
@@ -518,7 +568,7 @@ def read_profiles(path, *, length_unit=None, traction_unit=None, pixel_size=None
     if header is not None:
         low = [c.lower() for c in header[1]]
         radial = "r" in low or any(re.fullmatch(r"(t|sd)(_.*)?", c) and c not in ("t", "tx",
-                                   "ty") or c == "t" and "x" not in low for c in low)
+                                   "ty", "t_z") or c == "t" and "x" not in low for c in low)
         if radial or "x" not in low:
             if not radial:
                 raise MSMInputError(path, "missing column: expected 'r' and 'T_<name>' (radial "
