@@ -16,7 +16,7 @@ from .solver.objective import DofMap
 __all__ = ["VertexModel", "mesh_quality", "RIMS"]
 
 #: boundary conditions of the patch's outer rim on a rigid substrate
-RIMS = ("clamped", "rollers", "free")
+RIMS = ("clamped", "rollers", "elastic", "sliding", "free")
 
 
 class VertexModel:
@@ -28,11 +28,13 @@ class VertexModel:
     line_tension : add the junction line-tension term.
     volume : "penalty" (``kappa/2 (V - V0)^2``) or "augmented" (augmented Lagrangian: the
         same term plus ``lambda (V - V0)``, with ``lambda`` updated by :func:`relax`).
+    elastic_rim : add the :class:`~cryptinfer.energy.rim.ElasticRim` term (the surrounding
+        tissue's springs and tension on a radially sliding rim; ``rim="elastic"``).
     device, dtype : where the tensors live (float64 default; float32 selectable).
     """
 
     def __init__(self, mono: Monolayer, *, line_tension: bool = False, volume: str = "penalty",
-                 device=None, dtype=torch.float64):
+                 elastic_rim: bool = False, device=None, dtype=torch.float64):
         if volume not in ("penalty", "augmented"):
             raise ValueError(f"volume must be 'penalty' or 'augmented', got {volume!r}")
         self.mono, self.device, self.dtype, self.volume_mode = mono, device, dtype, volume
@@ -40,6 +42,9 @@ class VertexModel:
         terms = [SurfaceTension(self.topo), VolumePenalty(self.topo)]
         if line_tension:
             terms.append(LineTension(self.topo))
+        if elastic_rim:
+            from .energy.rim import ElasticRim
+            terms.append(ElasticRim(mono, device=device, dtype=dtype))
         self.energy = Energy(terms)
         self.regulariser = MembraneRegulariser(self.topo)
 
@@ -61,12 +66,15 @@ class VertexModel:
         """(F, 2) tensions with every (face, owner) equal to ``value``."""
         return torch.full((self.mono.n_faces, 2), float(value), dtype=self.dtype, device=self.device)
 
-    def params(self, gamma, kappa: float, V0=None, line_tension=None) -> dict:
+    def params(self, gamma, kappa: float, V0=None, line_tension=None, rim_shear_modulus=None,
+               rim_tension=None) -> dict:
         """Validated parameter mapping for :attr:`energy`.
 
         gamma : (F, 2) tensions per (face, owner) (nN/um); kappa : volume modulus (nN/um^5);
         V0 : (C,) target volumes (default: the reference volumes); line_tension : (E,) or
-        scalar (nN), required iff the model has the line-tension term.
+        scalar (nN), required iff the model has the line-tension term; rim_shear_modulus,
+        rim_tension : the surroundings' 2D shear modulus and in-plane tension (nN/um),
+        required iff the model has the elastic-rim term.
         """
         F, C = self.mono.n_faces, self.mono.n_cells
         gamma = torch.as_tensor(gamma, dtype=self.dtype, device=self.device)
@@ -93,6 +101,16 @@ class VertexModel:
                 raise ValueError(f"line_tension must be scalar or ({len(self.mono.edges)},)")
         elif line_tension is not None:
             raise ValueError("line_tension given but the model was built without the line-tension term")
+        if "rim" in self.energy.names:
+            if rim_shear_modulus is None or rim_tension is None:
+                raise ValueError("the model has an elastic rim: give rim_shear_modulus and rim_tension (nN/um)")
+            for k, v in (("rim_shear_modulus", rim_shear_modulus), ("rim_tension", rim_tension)):
+                v = float(v)
+                if not np.isfinite(v) or (k == "rim_shear_modulus" and v < 0):
+                    raise ValueError(f"{k} must be finite{' and >= 0' if k == 'rim_shear_modulus' else ''}, got {v!r}")
+                p[k] = torch.tensor(v, dtype=self.dtype, device=self.device)
+        elif rim_shear_modulus is not None or rim_tension is not None:
+            raise ValueError("rim parameters given but the model was built without the elastic-rim term")
         return p
 
     # -- constraints -----------------------------------------------------------------------
@@ -108,6 +126,11 @@ class VertexModel:
         * ``"rollers"``: rim nodes held in x and y and free in z (the surrounding tissue
           keeps the rim in place in the plane but lets it rise or sink; basal rim nodes are
           then fixed, since they are also on the substrate);
+        * ``"elastic"`` and ``"sliding"``: rim nodes held azimuthally (around the crypt axis,
+          the z axis) and free radially and in z (basal rim nodes radially only; needs the
+          slaved parametrisation). With ``"elastic"`` the model's
+          :class:`~cryptinfer.energy.rim.ElasticRim` term holds the rim as the surrounding
+          tissue would; ``"sliding"`` alone leaves it free to slide;
         * ``fix_boundary=False`` (or ``rim="free"``): the rim is free.
         """
         if rim not in RIMS:
@@ -115,6 +138,8 @@ class VertexModel:
         b, n = self.mono.boundary, self.mono.n_nodes
         if not fix_boundary or rim == "free":
             return DofMap.from_masks(n, pinned_z=self.mono.basal, device=self.device)
+        if rim in ("sliding", "elastic"):
+            return DofMap.from_masks(n, pinned_z=self.mono.basal, radial=b, device=self.device)
         if rim == "rollers":
             return DofMap.from_masks(n, fixed=b & self.mono.basal, pinned_z=self.mono.basal, held_xy=b,
                                      device=self.device)
@@ -124,7 +149,7 @@ class VertexModel:
     def reduced_dofs(self, x: torch.Tensor, dofs: DofMap):
         """The slaved parametrisation around ``x`` under the constraints of ``dofs``."""
         from .solver.slaved import slaved_dofs
-        return slaved_dofs(self.mono, x, dofs.fixed, dofs.pinned_z, held_xy=dofs.held_xy)
+        return slaved_dofs(self.mono, x, dofs.fixed, dofs.pinned_z, held_xy=dofs.held_xy, radial=dofs.radial)
 
     def quality(self, x, x_init, area_tol: float = 1e-3, edge_tol: float = 1e-2) -> dict:
         """Degeneracy report of the tissue mesh (:func:`mesh_quality`)."""

@@ -21,22 +21,22 @@ def test_default_is_the_study_regime_with_a_stress_free_margin():
     assert margin_tension(s.updated({"tension.lateral": 0.25}))["tension"] < -0.8   # the old default: compressed
 
 
-def test_profile_converges_with_patch_size():
-    """Refinement 1, rolling rim: the profile inside r < 4 cell widths changes less from 8 to
-    10 rings than from 6 to 8 (by more than half), and the transit-amplifying zone pulls in all."""
+def test_profile_does_not_depend_on_the_patch_size():
+    """Refinement 1, the elastic rim: the profile inside r < 4 cell widths changes by less than
+    3% of its peak from 8 to 10 rings, and the transit-amplifying zone's pull has a stable sign
+    and magnitude (within 10%)."""
     prof = {}
-    for rings in (6, 8, 10):
-        sim = simulate(default_scene().updated({"tissue.rings": rings, "tissue.refinement": 1}))
+    for rings in (8, 10):
+        sim = simulate(default_scene().updated({"tissue.rings": rings, "tissue.refinement": 1,
+                                                "substrate.rim": "elastic"}))
         assert sim["result"].success, (rings, sim["result"].message)
         prof[rings] = 1e3 * unit_profile(sim, R, 6.0).numpy() * 4.6
     inside = R < 24.0
-    d68 = np.abs(prof[8] - prof[6])[inside].max()
     d810 = np.abs(prof[10] - prof[8])[inside].max()
-    assert d810 < 0.5 * d68, (d68, d810)
-    assert d810 < 0.04 * prof[10].max(), (d810, prof[10].max())
+    assert d810 < 0.03 * prof[10].max(), (d810, prof[10].max())
     pull = {k: p[(R > 20) & (R < 30)].min() for k, p in prof.items()}
-    assert all(v < 0 for v in pull.values()), pull
-    assert max(pull.values()) - min(pull.values()) < 0.25 * abs(np.mean(list(pull.values()))), pull
+    assert all(v < -5.0 for v in pull.values()), pull
+    assert abs(pull[8] - pull[10]) < 0.1 * abs(pull[10]), pull
 
 
 def test_eight_rings_at_refinement_two():

@@ -118,11 +118,13 @@ class TissueOnGel:
         if (held_t & ~fixed).any():
             raise ValueError("reduced_dofs: tissue nodes with some (not all) coordinates held are not supported "
                              f"(nodes {np.nonzero(held_t & ~fixed)[0][:5].tolist()}...); fix them fully")
-        Bt = slaved_dofs(self.mono, x[:Nt], fixed=fixed, full=self.mono.basal).B
+        lt = slaved_dofs(self.mono, x[:Nt], fixed=fixed, full=self.mono.basal)
         free_g = dofs.dof_to_free[3 * Nt:] >= 0
         idx = np.nonzero(free_g)[0]
         Bg = sp.csr_matrix((np.ones(len(idx)), (idx, np.arange(len(idx)))), shape=(3 * (N - Nt), len(idx)))
-        return LinearDofs(sp.block_diag([Bt, Bg], format="csr"), N, x.dtype, x.device)
+        out = LinearDofs(sp.block_diag([lt.B, Bg], format="csr"), N, x.dtype, x.device)
+        out.derivative_parts = lt.derivative_parts   # the tissue block: first nodes, first columns
+        return out
 
     def quality(self, x, x_init, area_tol: float = 1e-3, edge_tol: float = 1e-2) -> dict:
         """Tissue degeneracy report (:func:`~cryptinfer.model.mesh_quality`) plus the gel's

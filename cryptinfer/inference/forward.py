@@ -17,7 +17,7 @@ import torch
 from ..scene import Scene
 from ..scene.run import simulate
 from ..solver import RelaxOptions, relax
-from .implicit import Equilibrium
+from .implicit import AdjointError, Equilibrium
 from .observe import bin_edges, model_radius, observe_gel_normal_traction, observe_normal_traction
 
 __all__ = ["ForwardModel", "ForwardError"]
@@ -126,5 +126,8 @@ class ForwardModel:
         x = eq.x.detach().clone().requires_grad_(True)
         f = self.observable(eq)
         m = f(x, eq.theta()).detach().cpu().numpy()
-        J = eq.jacobian(f, list(names)).cpu().numpy()
+        try:
+            J = eq.jacobian(f, list(names)).cpu().numpy()
+        except AdjointError as exc:
+            raise ForwardError(f"the Jacobian at {self._fmt(values)} could not be computed: {exc}") from None
         return m, J

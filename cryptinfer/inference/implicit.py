@@ -3,31 +3,34 @@
 An equilibrium ``x*(theta)`` of the energy ``W(x; theta)`` satisfies, in the reduced
 coordinates ``q`` of the solver (``x = x* + B q``, :mod:`cryptinfer.solver.slaved`),
 
-    r(x*, theta) = B^T grad_x W(x*; theta) = 0.
+    r(x*, theta) = B(x*)^T grad_x W(x*; theta) = 0.
 
-Differentiating, ``K dq = -B^T (d grad_x W / d theta) dtheta`` with ``K = B^T H B`` and ``H``
-the Hessian of ``W`` alone (no regulariser: it vanishes at the fixed point of the proximal
-loop) at the equilibrium, so ``dx*/dtheta = B dq``:
+The basis ``B`` depends on the positions: the offset directions of the slaved nodes follow
+the face normals. Differentiating along ``dx = B dq``,
+
+    K dq = -B^T (d grad_x W / d theta) dtheta,    K = B^T H B + C,
+
+with ``H`` the Hessian of ``W`` alone (no regulariser: it vanishes at the fixed point of the
+proximal loop) and ``C dq = (dB[B dq])^T grad_x W``, the rotation of the offset directions
+paired with the part of ``grad_x W`` outside the span of ``B`` (the tangential residual of
+the discretisation). ``C`` is small but first order: without it the gradients of the
+default crypt at refinement 2 are off by 2e-3; with it they match central finite
+differences of full relaxes to 1e-6 (``tests/test_implicit.py``). ``C`` and ``C^T`` come
+from autograd of the offset directions (:meth:`cryptinfer.solver.slaved.LinearDofs.
+basis_derivative`); ``K`` is not symmetric, so every solve is GMRES
+(:func:`cryptinfer.solver.gmres.gmres`), preconditioned by the sparse-LU preconditioner of
+the relax's own kind at the equilibrium, to a relative residual of ``rtol``.
 
 * **forward sensitivities** (:meth:`Equilibrium.sensitivity`): one solve ``K s = -B^T
   g_theta`` per parameter; the Jacobian of any observable follows by the chain rule
   (:meth:`Equilibrium.jacobian`);
-* **adjoint** (:meth:`Equilibrium.vjp`): for a scalar ``L(x*)``, one solve ``K lam = B^T
-  dL/dx`` and ``dL/dtheta = -(B lam)^T g_theta``; :func:`equilibrium_positions` wraps it
+* **adjoint** (:meth:`Equilibrium.vjp`): for a scalar ``L(x*)``, one solve ``K^T lam = B^T
+  dL/dx`` and ``dL/dtheta = -lam^T B^T g_theta``; :func:`equilibrium_positions` wraps it
   as a ``torch.autograd.Function`` so that ``loss.backward()`` reaches ``theta``.
 
 ``g_theta = d(grad_x W)/d theta`` is never formed: each product with it is one mixed
-second derivative by autograd. The solves are preconditioned CG with the sparse-LU
-preconditioner of the relax's own kind (Gauss-Newton element blocks when nodes are held,
-projected exact blocks otherwise) at the equilibrium, to a relative residual of ``rtol``.
-
-The slaved basis ``B`` depends on the positions (the offset directions follow the face
-normals). It is frozen at the equilibrium: the derivative is the one of the equilibrium
-within the parametrisation the relax converged in. The neglected term, ``(dB)^T grad W``,
-pairs the tangential nodal forces (the part of ``grad W`` outside the span of ``B``, small)
-with the rotation of the offset directions; measured against central finite differences of
-full relaxes it stays below 1e-4 relative (``tests/test_implicit.py``). On a gel the gel's
-stress-free reference (the rigid-substrate start) is data, not a function of ``theta``.
+second derivative by autograd. On a gel the gel's stress-free reference (the
+rigid-substrate start) is data, not a function of ``theta``.
 """
 from __future__ import annotations
 
@@ -37,7 +40,7 @@ from typing import Callable, Mapping
 
 import torch
 
-from ..solver.newton_cg import pcg
+from ..solver.gmres import gmres
 from ..solver.objective import Objective
 from ..solver.precond import build_preconditioner
 from .parameters import SceneParameters
@@ -61,7 +64,7 @@ class Equilibrium:
     theta0 : the parameter values at which ``x`` is the equilibrium (floats).
     basis : the reduced coordinates at ``x`` (``LinearDofs`` or ``DofMap``).
     precond_blocks : "gauss-newton" or "projected", the preconditioner's element blocks.
-    rtol, maxiter : CG stopping rule of every solve.
+    rtol, maxiter : GMRES stopping rule of every solve.
     """
 
     x: torch.Tensor
@@ -72,7 +75,7 @@ class Equilibrium:
     precond_blocks: str = "gauss-newton"
     rtol: float = 1e-10
     maxiter: int = 2000
-    stats: dict = field(default_factory=lambda: {"solves": 0, "cg": 0})
+    stats: dict = field(default_factory=lambda: {"solves": 0, "iterations": 0})
 
     @classmethod
     def from_simulation(cls, sim: dict, theta0: Mapping[str, float] | None = None, **kw) -> "Equilibrium":
@@ -125,19 +128,41 @@ class Equilibrium:
             obj = Objective(W, params, self.basis, self.x, hvp_mode="reverse")
             obj.set_point(torch.zeros(self.basis.n_free, dtype=self.x.dtype, device=self.x.device))
             M = build_preconditioner("lu", W, self.x, params, self.basis, block_kind=self.precond_blocks)
-            self._op = (obj, M)
+            C = Ct = None
+            if getattr(self.basis, "derivative_parts", None):
+                xx = self.x.detach().clone().requires_grad_(True)
+                g0 = self.force(self.x, self.theta()).detach()
+                y = self.basis.basis_derivative(g0.reshape(-1))(xx)
+                u = torch.zeros_like(y, requires_grad=True)
+                (gx,) = torch.autograd.grad(y, xx, u, create_graph=True)
+                lift = lambda v: self.basis.lift(v).reshape(-1, 3)
+
+                def C(v):
+                    return torch.autograd.grad(gx, u, lift(v), retain_graph=True)[0]
+
+                def Ct(w):
+                    return self.basis.restrict(torch.autograd.grad(y, xx, w, retain_graph=True)[0].reshape(-1))
+            self._op = (obj, M, C, Ct)
         return self._op
 
-    def solve(self, b: torch.Tensor) -> torch.Tensor:
-        """(n_q,) solution of ``K y = b`` (``K = B^T H B``, the reduced Hessian of ``W``)."""
-        obj, M = self._operator()
+    def solve(self, b: torch.Tensor, transpose: bool = False, scale: float = 0.0) -> torch.Tensor:
+        """(n_q,) solution of ``K y = b`` (``K^T y = b`` with ``transpose``), ``K = B^T H B + C``.
+
+        Converged when the residual is below ``rtol`` times ``|b|`` or times ``scale``: the
+        norm of the full-space vector that ``b`` projects (a projection that nearly
+        vanishes, such as ``B^T d(grad W)/d gamma_max`` at an equilibrium, is solved to the
+        accuracy its full vector allows, not below round-off).
+        """
+        obj, M, C, Ct = self._operator()
         if float(b.abs().max()) == 0.0:
             return torch.zeros_like(b)
-        y, it, status = pcg(obj.hvp, b, M, self.rtol, self.maxiter)
+        extra = Ct if transpose else C
+        op = obj.hvp if extra is None else (lambda v: obj.hvp(v) + extra(v))
+        y, it, status = gmres(op, b, M, self.rtol, maxiter=self.maxiter, atol=self.rtol * float(scale))
         self.stats["solves"] += 1
-        self.stats["cg"] += it
+        self.stats["iterations"] += it
         if status != "converged":
-            raise AdjointError(f"the linear solve with the equilibrium's Hessian ended with {status} after {it} CG "
+            raise AdjointError(f"the linear solve with the equilibrium's Hessian ended with {status} after {it} GMRES "
                                f"iterations (rtol {self.rtol:g}): the equilibrium is not a strict minimum of W in "
                                f"its reduced coordinates")
         return y
@@ -158,7 +183,8 @@ class Equilibrium:
         the parameter, :data:`~.parameters.UNITS`).
         """
         names = list(self.parameters.names if names is None else names)
-        lam = self.solve(self.basis.restrict(v.detach().reshape(-1)))
+        v = v.detach().reshape(-1)
+        lam = self.solve(self.basis.restrict(v), transpose=True, scale=float(torch.linalg.vector_norm(v)))
         u = self.basis.lift(lam).reshape(-1, 3)
         th = {k: val for k, val in self.theta(requires_grad=True).items() if k in names}
         gr = self._mixed(u, th)
@@ -176,7 +202,7 @@ class Equilibrium:
         g = self.force(self.x, th).reshape(-1)
         w = torch.zeros_like(g, requires_grad=True)
         (gt,) = torch.autograd.grad(torch.autograd.grad(torch.dot(g, w), t, create_graph=True)[0], w)
-        dq = self.solve(-self.basis.restrict(gt.detach()))
+        dq = self.solve(-self.basis.restrict(gt.detach()), scale=float(torch.linalg.vector_norm(gt)))
         return self.basis.lift(dq).reshape(-1, 3)
 
     def jacobian(self, observable: Callable, names) -> torch.Tensor:

@@ -65,6 +65,10 @@ class SceneParameters:
         self._kind = {k: torch.as_tensor(np.isin(mono.face_kind, kinds), device=self.device)
                       for k, kinds in (("apical", (APICAL,)), ("basal", (BASAL,)), ("lateral", (LATERAL, BOUNDARY)))}
         self._V0 = model.volumes(model.x0()).detach()
+        self._rim_mu = None
+        if "rim" in model.energy.names:
+            from ..scene.surroundings import margin_shear_modulus
+            self._rim_mu = margin_shear_modulus(scene)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -132,7 +136,9 @@ class SceneParameters:
 
         Returns ``gamma`` (F, 2) nN/um, ``kappa`` (nN/um^5, ``kappa * gamma_max / w^4``),
         ``V0`` (C,) um^3 (the reference volumes), ``line_tension`` (E,) nN if the model has
-        it, and on a gel ``gel_lam``, ``gel_mu`` (kPa); every entry differentiable in ``theta``.
+        it, ``rim_shear_modulus`` and ``rim_tension`` (nN/um) with an elastic rim, and on a
+        gel ``gel_lam``, ``gel_mu`` (kPa); every entry differentiable in ``theta`` (the rim's
+        shear modulus only through ``gamma_max``).
         """
         th = self._full(theta)
         sc, w = self.scene, self.scene.tissue.cell_width_um
@@ -143,6 +149,18 @@ class SceneParameters:
                              "equilibrium is a constrained one whose multipliers are solver state)")
         if "line_tension" in self.model.energy.names:
             p["line_tension"] = (sc.effects.line_tension_value * w * gmax).expand(len(self.mono.edges))
+        if self._rim_mu is not None:
+            # the surroundings: their shear modulus measured once at the scene's tensions (a
+            # boundary condition, held fixed), their tension that of the margin, dE/dA of
+            # docs/physics.md §6 (parametric margins: the baselines and the lateral tension)
+            p["rim_shear_modulus"] = self._rim_mu * gmax
+            if sc.tension.source == "parametric":
+                h = sc.tissue.cell_height_um
+                sig = th["apical_baseline"] + th["basal_baseline"] - 2.0 * th["lateral"] * h / w
+            else:
+                from ..scene.profiles import margin_tension
+                sig = torch.as_tensor(margin_tension(sc)["tension"], dtype=self.dtype, device=self.device)
+            p["rim_tension"] = sig * gmax
         if self.coupled is not None:
             E, nu = th["E_kPa"], sc.substrate.nu
             if not math.isfinite(float(E.detach())) or float(E.detach()) <= 0:

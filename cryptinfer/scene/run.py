@@ -106,10 +106,10 @@ def simulate(scene: Scene, device=None, callback=None, profile=None, rigid_start
     mt = margin_tension(scene, profile)
     log.info("margin (far-field) in-plane tension dE/dA = %.3g gamma_max (0 = stress-free at cell height %.3g um; "
              "this scene: %.3g um)", mt["tension"], mt["stress_free_height_um"], scene.tissue.cell_height_um)
-    if abs(mt["tension"]) > 0.1 * (mt["apical"] + mt["basal"]):
-        log.warning("the margin is %s in its reference shape (dE/dA = %.3g gamma_max): the clamped rim %s it, and the "
+    if abs(mt["tension"]) > 0.1 * (mt["apical"] + mt["basal"]) and scene.substrate.rim != "elastic":
+        log.warning("the margin is %s in its reference shape (dE/dA = %.3g gamma_max): the held rim %s it, and the "
                     "crypt's tractions then depend on the patch size (docs/robustness.md); a stress-free margin needs "
-                    "cell_height_um = %.3g or lateral = %.3g", "compressed" if mt["tension"] < 0 else "stretched",
+                    "cell_height_um = %.3g or lateral = %.3g, or use rim = 'elastic'", "compressed" if mt["tension"] < 0 else "stretched",
                     mt["tension"], "holds" if mt["tension"] < 0 else "pulls", mt["stress_free_height_um"],
                     (mt["apical"] + mt["basal"]) * scene.tissue.cell_width_um / (2 * scene.tissue.cell_height_um))
     clear = pattern_clearance(scene, mono)
@@ -118,13 +118,22 @@ def simulate(scene: Scene, device=None, callback=None, profile=None, rigid_start
                     "%.3g cell widths): the outermost cells %s may lose a junction against the rim, a T1 the fixed "
                     "topology cannot make (docs/robustness.md); use more rings", clear["feature"], clear["reach"],
                     clear["patch"], clear["rim_cells"])
-    eff = scene.effects
-    model = VertexModel(mono, line_tension=eff.line_tension, volume=eff.volume, device=device, dtype=dtype)
+    eff, sub = scene.effects, scene.substrate
+    elastic = sub.rim == "elastic"
+    model = VertexModel(mono, line_tension=eff.line_tension, volume=eff.volume, elastic_rim=elastic, device=device,
+                        dtype=dtype)
     kappa = eff.kappa * gmax / w**4
-    params = model.params(gamma, kappa=kappa, line_tension=eff.line_tension_value * gmax * w if eff.line_tension else None)
+    rim_kw = {}
+    if elastic:
+        from .surroundings import margin_shear_modulus
+        mu = margin_shear_modulus(scene, profile)
+        rim_kw = {"rim_shear_modulus": mu * gmax, "rim_tension": mt["tension"] * gmax}
+        log.info("elastic rim: the surrounding margin's shear modulus %.4g gamma_max, tension %.3g gamma_max",
+                 mu, mt["tension"])
+    params = model.params(gamma, kappa=kappa, line_tension=eff.line_tension_value * gmax * w if eff.line_tension else None,
+                          **rim_kw)
     opts = RelaxOptions(gtol=scene.solver.gtol, xtol=scene.solver.xtol, max_outer=scene.solver.max_outer,
                         gamma_ref=gmax, width=w)
-    sub = scene.substrate
     base = {"scene": scene, "mono": mono, "model": model, "gamma": gamma, "neumann": margin, "kappa_phys": kappa,
             "margin_tension": mt}
     if sub.kind == "neo-hookean":

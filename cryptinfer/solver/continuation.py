@@ -52,7 +52,8 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
     ----------
     model, params : the fine model and its parameters (``model.params(...)``).
     constraint : "rigid" (:meth:`VertexModel.rigid_substrate_dofs`) or "free".
-    rim : the rim condition of a "rigid" constraint (``"clamped"``, ``"rollers"``, ``"free"``).
+    rim : the rim condition of a "rigid" constraint (:data:`cryptinfer.model.RIMS`); a model with
+        the elastic-rim term carries it, with the same parameters, to every level.
     options : :class:`RelaxOptions` of the fine level (coarse levels use them with
         ``gtol = xtol = coarse_tol``).
     levels : coarse levels (``n`` must be divisible by ``2**levels``); 0 is a plain relax.
@@ -91,10 +92,13 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
     dofs_of = (lambda vm: vm.rigid_substrate_dofs(rim=rim)) if constraint == "rigid" else (lambda vm: vm.free_dofs())
     x, summary, counts = None, [], dict(nit=0, nhvp=0, ncg=0, nfev=0, ngev=0, nprecond=0)
     mult = params.get("vol_multiplier")  # per cell: the same at every level
+    elastic = "rim" in model.energy.names
+    rim_kw = {k: float(params[k]) for k in ("rim_shear_modulus", "rim_tension")} if elastic else {}
     for i, m in enumerate(chain):
         fine = i == len(chain) - 1
-        vm = model if fine else VertexModel(m, volume=model.volume_mode, device=model.device, dtype=model.dtype)
-        pl = dict(params) if fine else vm.params(params["gamma"], kappa=float(params["kappa"]), V0=params["V0"])
+        vm = model if fine else VertexModel(m, volume=model.volume_mode, elastic_rim=elastic, device=model.device,
+                                            dtype=model.dtype)
+        pl = dict(params) if fine else vm.params(params["gamma"], kappa=float(params["kappa"]), V0=params["V0"], **rim_kw)
         if mult is not None:
             pl["vol_multiplier"] = mult.clone()
         if fine:
@@ -117,7 +121,8 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
             xc = res.x.detach().cpu().numpy().astype(np.float64)
             xf = P @ xc
             if options.parametrisation == "slaved":   # lateral-face interiors where the fine level keeps them
-                nxt = model if i + 1 == len(chain) - 1 else VertexModel(chain[i + 1], volume=model.volume_mode)
+                nxt = model if i + 1 == len(chain) - 1 else VertexModel(chain[i + 1], volume=model.volume_mode,
+                                                                        elastic_rim=elastic)
                 xf = lateral_layout(chain[i + 1], xf, dofs_of(nxt))
             x = torch.as_tensor(xf, dtype=model.dtype, device=model.device)
     res.update(counts)

@@ -34,13 +34,18 @@ class DofMap:
     fixed: np.ndarray | None = None
     pinned_z: np.ndarray | None = None
     held_xy: np.ndarray | None = None
+    radial: np.ndarray | None = None
 
     @classmethod
     def from_masks(cls, n_nodes: int, fixed=None, pinned_z=None, device=None, held=None,
-                   held_xy=None) -> "DofMap":
+                   held_xy=None, radial=None) -> "DofMap":
         """``fixed`` (N,) bool: all three coordinates held; ``pinned_z`` (N,) bool: z held;
         ``held_xy`` (N,) bool: x and y held, z free (a rim on rollers); ``held`` (N, 3) bool:
-        any other coordinates held (not carried into the slaved parametrisation)."""
+        any other coordinates held (not carried into the slaved parametrisation);
+        ``radial`` (N,) bool: held along the azimuthal direction around the z axis, free along
+        ``e_r`` and z (a rim sliding radially). A rotated constraint has no place in a mask of
+        coordinates: ``free`` keeps x and y of these nodes, and only the slaved
+        parametrisation (:mod:`.slaved`) applies it."""
         keep = np.ones((n_nodes, 3), dtype=bool)
         if fixed is not None:
             keep[np.asarray(fixed, dtype=bool)] = False
@@ -59,7 +64,8 @@ class DofMap:
         fx = None if fixed is None else np.asarray(fixed, dtype=bool).copy()
         pz = None if pinned_z is None else np.asarray(pinned_z, dtype=bool).copy()
         hxy = None if held_xy is None else np.asarray(held_xy, dtype=bool).copy()
-        return cls(torch.as_tensor(flat, dtype=torch.int64, device=device), d2f, n_nodes, fx, pz, hxy)
+        rad = None if radial is None or not np.any(radial) else np.asarray(radial, dtype=bool).copy()
+        return cls(torch.as_tensor(flat, dtype=torch.int64, device=device), d2f, n_nodes, fx, pz, hxy, rad)
 
     @property
     def n_free(self) -> int:

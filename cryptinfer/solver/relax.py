@@ -162,6 +162,9 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
         raise ValueError(f"x0 must have shape ({model.n_nodes}, 3), got {tuple(x0.shape)}")
     if not torch.isfinite(x0).all():
         raise ValueError("x0 contains NaN or inf positions")
+    if options.parametrisation == "full" and getattr(dofs, "radial", None) is not None:
+        raise ValueError("a radially sliding rim (DofMap.radial) needs parametrisation='slaved': the full "
+                         "parametrisation has axis-aligned coordinates only")
     params = dict(params)
     gamma_ref = options.gamma_ref or float(params["gamma"].abs().max())
     width = options.width or model.mono.width

@@ -93,10 +93,28 @@ class LinearDofs:
     def gather(self, x):
         return torch.zeros(self.n_free, dtype=x.dtype, device=x.device)
 
+    #: [(part, first node, first column)]: the position-dependent blocks of ``B``
+    #: (:func:`slaved_dofs` sets one; a constant basis has none)
+    derivative_parts: list = []
 
-def _unit(v):
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
-    return v / np.maximum(n, 1e-300)
+    def basis_derivative(self, g: torch.Tensor):
+        """``F(x)`` (n_q,): the part of ``B(x)^T g`` that changes with the positions, for a
+        fixed full vector ``g`` (3N,), differentiable in ``x`` (N, 3). Its Jacobian along
+        ``B v`` is the term ``(dB[Bv])^T g`` of the derivative of the reduced gradient
+        ``B(x)^T grad W(x)``: the offset directions follow the face normals, and where
+        ``grad W`` has a part outside the span of ``B`` (the tangential residual) their
+        rotation changes the equilibrium condition to first order."""
+        gn = g.detach().cpu().numpy().astype(np.float64).reshape(-1)
+        parts = self.derivative_parts
+
+        def F(x):
+            out = torch.zeros(self.n_free, dtype=x.dtype, device=x.device)
+            for part, n0, c0 in parts:
+                n = part.n_nodes
+                f, cols = part(x[n0:n0 + n], gn[3 * n0:3 * (n0 + n)])
+                out = out.index_add(0, cols + c0, f)
+            return out
+        return F
 
 
 class _Template:
@@ -105,13 +123,16 @@ class _Template:
     set (:func:`_template`), so an outer step only recomputes normals, offset directions
     and the sparse product."""
 
-    def __init__(self, mono: Monolayer, fixed: np.ndarray, pinned: np.ndarray, held_xy: np.ndarray | None = None):
+    def __init__(self, mono: Monolayer, fixed: np.ndarray, pinned: np.ndarray, held_xy: np.ndarray | None = None,
+                 radial: np.ndarray | None = None):
         N, n = mono.n_nodes, mono.n
         tri, tf, F = mono.tri, mono.tri_face, mono.n_faces
         # (node, face) normal accumulation: one row per key, one column per triangle
         uk, inv = np.unique((tri * F + tf[:, None]).ravel(), return_inverse=True)
         self.S = sp.csr_matrix((np.ones(inv.size), (inv, np.repeat(np.arange(len(tri)), 3))),
                                shape=(len(uk), len(tri)))
+        self.tri = np.asarray(tri)
+        self._S_t = {}
         node_of = uk // F
         self.nfaces = np.bincount(node_of, minlength=N)
         self.start = np.searchsorted(node_of, np.arange(N))
@@ -145,19 +166,29 @@ class _Template:
         else:
             self.hosts = np.zeros((0, 2), np.int64)
         held_xy = np.zeros(N, bool) if held_xy is None else held_xy
+        radial = np.zeros(N, bool) if radial is None else radial & ~held_xy
         fixed = fixed | (held_xy & pinned)   # x, y and z held
         self.fixed, self.pinned, self.held_xy = fixed.copy(), pinned.copy(), held_xy.copy()  # the caller may change its masks
-        # columns: vertex coordinates, then offsets
+        self.radial = radial.copy()
+        # in-plane radial direction of every node from the axis (radially sliding nodes keep it)
+        X = np.asarray(mono.X, dtype=np.float64)
+        self.er = np.zeros((N, 3))
+        self.er[:, :2] = X[:, :2] / np.maximum(np.linalg.norm(X[:, :2], axis=1, keepdims=True), 1e-300)
+        # columns: vertex coordinates (a radially sliding vertex: e_r in place of x, no y), then offsets
         cmask = np.zeros((N, 3), bool)
         cmask[corner & ~fixed] = True
         cmask[corner & pinned, 2] = False
         cmask[corner & held_xy, :2] = False
+        cmask[corner & radial, 1] = False
         ccol = -np.ones((N, 3), np.int64)
         ccol[cmask] = np.arange(cmask.sum())
         self.nc = int(cmask.sum())
         r, c, v = [], [], []
         ci, cd = np.nonzero(cmask)  # vertices
-        r.append(3 * ci + cd); c.append(ccol[ci, cd]); v.append(np.ones(len(ci)))
+        rad = radial[ci] & (cd == 0)
+        r.append(3 * ci[~rad] + cd[~rad]); c.append(ccol[ci[~rad], cd[~rad]]); v.append(np.ones(int((~rad).sum())))
+        for d in range(2):
+            r.append(3 * ci[rad] + d); c.append(ccol[ci[rad], 0]); v.append(self.er[ci[rad], d])
         # face centres: mean of their polygon's vertices
         fan = centre[mono.base_tri[:, 0]]
         pairs = np.unique(np.concatenate([mono.base_tri[fan][:, [0, 1]], mono.base_tri[fan][:, [0, 2]]]), axis=0)
@@ -165,8 +196,12 @@ class _Template:
         cnt = np.bincount(pairs[:, 0], minlength=N)
         for d in range(3):
             cols = ccol[pairs[:, 1], d]
-            k = cols >= 0
+            k = (cols >= 0) & ~(radial[pairs[:, 1]] & (d == 0))
             r.append(3 * pairs[k, 0] + d); c.append(cols[k]); v.append(1.0 / cnt[pairs[k, 0]])
+        k = radial[pairs[:, 1]] & (ccol[pairs[:, 1], 0] >= 0)
+        for d in range(2):   # radially sliding hosts: their e_r column, split on x and y
+            r.append(3 * pairs[k, 0] + d); c.append(ccol[pairs[k, 1], 0])
+            v.append(self.er[pairs[k, 1], d] / cnt[pairs[k, 0]])
         self.rows, self.cols, self.vals = np.concatenate(r), np.concatenate(c), np.concatenate(v)
         # B = P D: the base nodes' displacements D, plus the lattice interpolation of the
         # other (non-base, non-fixed) nodes on their base triangle's corners
@@ -188,6 +223,22 @@ class _Template:
         self.own = sp.kron(sp.diags(1.0 - keep), sp.identity(3), format="csr")
         self.P = (self.G @ P0 + self.own).tocsr()
         self.P0 = P0
+
+
+def _S_t(self, dtype, device):
+    """The (node, face) normal accumulation as a torch CSR matrix (cached per dtype, device)."""
+    key = (dtype, str(device))
+    if key not in self._S_t:
+        S = self.S.tocsr()
+        S.sort_indices()
+        St = S.T.tocsr()
+        St.sort_indices()
+        self._S_t[key] = (_csr(S.indptr, S.indices, S.data, S.shape, dtype, device),
+                          _csr(St.indptr, St.indices, St.data, St.shape, dtype, device))
+    return self._S_t[key]
+
+
+_Template.S_t = _S_t
 
 
 def _lateral_coons(mono: Monolayer, host: np.ndarray, interior: np.ndarray):
@@ -253,60 +304,99 @@ def _lateral_coons(mono: Monolayer, host: np.ndarray, interior: np.ndarray):
 _TEMPLATES: "weakref.WeakKeyDictionary[Monolayer, dict]" = weakref.WeakKeyDictionary()
 
 
-def _template(mono: Monolayer, fixed: np.ndarray, pinned: np.ndarray, held_xy: np.ndarray | None = None) -> _Template:
-    """The template of ``mono`` under the masks ``fixed``, ``pinned``, ``held_xy`` (N,) bool;
-    the four most recently used constraint sets of each monolayer are kept."""
+def _template(mono: Monolayer, fixed: np.ndarray, pinned: np.ndarray, held_xy: np.ndarray | None = None,
+              radial: np.ndarray | None = None) -> _Template:
+    """The template of ``mono`` under the masks ``fixed``, ``pinned``, ``held_xy``, ``radial``
+    (N,) bool; the four most recently used constraint sets of each monolayer are kept."""
     per = _TEMPLATES.setdefault(mono, {})
     held_xy = np.zeros(len(fixed), bool) if held_xy is None else held_xy
-    key = (fixed.tobytes(), pinned.tobytes(), held_xy.tobytes())
+    radial = np.zeros(len(fixed), bool) if radial is None else radial
+    key = (fixed.tobytes(), pinned.tobytes(), held_xy.tobytes(), radial.tobytes())
     t = per.pop(key, None)
     if t is None:
-        t = _Template(mono, fixed, pinned, held_xy)
+        t = _Template(mono, fixed, pinned, held_xy, radial)
         if len(per) >= 4:
             per.pop(next(iter(per)))
     per[key] = t   # (re)inserted last: the dict's order is the order of use
     return t
 
 
-def _offset_basis(X, unit, t: _Template):
-    """(N, 2, 3) offset directions and (N, 2) validity of every non-vertex node."""
-    N = len(X)
-    V = np.zeros((N, 2, 3))
+def _tunit(v):
+    return v / torch.linalg.vector_norm(v, dim=-1, keepdim=True).clamp_min(1e-300)
+
+
+def _offset_basis(x: torch.Tensor, t: _Template, ok_fixed=None):
+    """(N, 2, 3) offset directions and (N, 2) validity of every non-vertex node at ``x`` (N, 3).
+
+    Torch throughout, so the directions are differentiable in ``x`` (:meth:`LinearDofs.
+    basis_derivative`). The discrete choices (the helper axis of a junction, which
+    directions survive a projection) are made at ``x`` unless ``ok_fixed`` = ``(ok, axis)``
+    from an earlier call fixes them.
+    """
+    N, dt, dev = x.shape[0], x.dtype, x.device
+    T = lambda a, d=None: torch.as_tensor(np.array(a), device=dev, dtype=d)
+    tri = T(t.tri, torch.int64)
+    cr = torch.linalg.cross(x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]], dim=-1)
+    S, St = t.S_t(dt, dev)
+    unit = _tunit(torch.stack([_SparseMV.apply(S, St, cr[:, d].contiguous()) for d in range(3)], -1))
+    V = torch.zeros((N, 2, 3), dtype=dt, device=dev)
     ok = np.zeros((N, 2), bool)
-    one = t.one
-    V[one, 0] = unit[t.start[one]]
+    one = np.nonzero(t.one)[0]
+    V[one, 0] = unit[T(t.start[one], torch.int64)]
     ok[one, 0] = True
     j, h = t.junc, t.hosts
+    axis = None if ok_fixed is None else ok_fixed[1]
     if len(j):
-        tj = _unit(X[h[:, 1]] - X[h[:, 0]])
-        e = np.eye(3)[np.argmin(np.abs(tj), axis=1)]
-        u1 = _unit(np.cross(tj, e))
-        V[j, 0], V[j, 1] = u1, np.cross(tj, u1)
+        tj = _tunit(x[T(h[:, 1], torch.int64)] - x[T(h[:, 0], torch.int64)])
+        if axis is None:
+            axis = np.argmin(np.abs(tj.detach().cpu().numpy()), axis=1)
+        e = torch.eye(3, dtype=dt, device=dev)[T(axis, torch.int64)]
+        u1 = _tunit(torch.linalg.cross(tj, e, dim=-1))
+        V[j, 0], V[j, 1] = u1, torch.linalg.cross(tj, u1, dim=-1)
         ok[j] = True
     fixed, pinned = t.fixed, t.pinned
     ok[fixed] = False
+    ok_in = None if ok_fixed is None else ok_fixed[0]
+
+    def project(idx, drop, keep_z_only=False):
+        """Offsets of nodes ``idx`` without their components along the unit vectors ``drop``
+        (k, m, 3), re-orthonormalised; directions that vanish are dropped."""
+        a, b = V[idx, 0], V[idx, 1]
+        for d in range(drop.shape[1]):
+            dd = drop[:, d]
+            a = a - dd * (a * dd).sum(-1, keepdim=True)
+            b = b - dd * (b * dd).sum(-1, keepdim=True)
+        na = torch.linalg.vector_norm(a, dim=-1).detach().cpu().numpy()
+        ka = (na > 1e-6) & ok[idx, 0] if ok_in is None else ok_in[idx, 0]
+        kat = T(ka)[:, None]
+        a = torch.where(kat, _tunit(a), torch.zeros_like(a))
+        b = b - a * (a * b).sum(-1, keepdim=True)
+        nb = torch.linalg.vector_norm(b, dim=-1).detach().cpu().numpy()
+        kb = (nb > 1e-6) & ok[idx, 1] if ok_in is None else ok_in[idx, 1]
+        b = torch.where(T(kb)[:, None], _tunit(b), torch.zeros_like(b))
+        V[idx, 0], V[idx, 1] = a, b
+        ok[idx, 0], ok[idx, 1] = ka, kb
+
     p = np.nonzero(pinned & ~fixed & ok[:, 0])[0]
-    if len(p):
-        a = V[p, 0] * np.array([1.0, 1.0, 0.0])
-        b = V[p, 1] * np.array([1.0, 1.0, 0.0])
-        na = np.linalg.norm(a, axis=1)
-        ka = na > 1e-6
-        a = np.where(ka[:, None], a / np.maximum(na, 1e-300)[:, None], 0.0)
-        b = b - a * (a * b).sum(1, keepdims=True)
-        nb = np.linalg.norm(b, axis=1)
-        kb = (nb > 1e-6) & ok[p, 1]
-        b = np.where(kb[:, None], b / np.maximum(nb, 1e-300)[:, None], 0.0)
-        V[p, 0], V[p, 1] = a, b
-        ok[p, 0], ok[p, 1] = ka, kb
+    if len(p):   # on the plane: offsets without their z component
+        project(p, torch.tensor([[[0.0, 0.0, 1.0]]], dtype=dt, device=dev).expand(len(p), 1, 3))
     r = np.nonzero(t.held_xy & ~fixed & ok[:, 0])[0]
     if len(r):   # x, y held: one offset along z, if either direction has a z component
-        k = np.argmax(np.abs(V[r, :, 2]), axis=1)
-        vz = np.take_along_axis(V[r, :, 2], k[:, None], 1)[:, 0]
+        Vr = V[r].detach().cpu().numpy()
+        k = np.argmax(np.abs(Vr[:, :, 2]), axis=1)
+        vz = np.take_along_axis(Vr[:, :, 2], k[:, None], 1)[:, 0]
         kz = (np.abs(vz) > 1e-6) & np.take_along_axis(ok[r], k[:, None], 1)[:, 0]
+        if ok_in is not None:
+            kz = ok_in[r, 0]
         V[r] = 0.0
-        V[r, 0, 2] = np.where(kz, 1.0, 0.0)
+        V[r, 0, 2] = T(np.where(kz, 1.0, 0.0), dt)
         ok[r, 0], ok[r, 1] = kz, False
-    return V, ok
+    q = np.nonzero(t.radial & ~fixed & ok[:, 0])[0]
+    if len(q):   # held azimuthally: offsets on span(e_r, e_z) (on e_r alone for pinned nodes)
+        er = T(t.er[q], dt)
+        eth = torch.stack([-er[:, 1], er[:, 0], torch.zeros_like(er[:, 0])], -1)
+        project(q, eth[:, None, :])
+    return V, ok, axis
 
 
 def lateral_layout(mono: Monolayer, x: np.ndarray, dofs=None) -> np.ndarray:
@@ -319,16 +409,20 @@ def lateral_layout(mono: Monolayer, x: np.ndarray, dofs=None) -> np.ndarray:
     fixed = np.zeros(N, bool) if dofs is None or dofs.fixed is None else dofs.fixed
     pinned = np.zeros(N, bool) if dofs is None or dofs.pinned_z is None else dofs.pinned_z
     held = None if dofs is None else getattr(dofs, "held_xy", None)
-    t = _template(mono, np.asarray(fixed, bool), np.asarray(pinned, bool), held)
+    rad = None if dofs is None else getattr(dofs, "radial", None)
+    t = _template(mono, np.asarray(fixed, bool), np.asarray(pinned, bool), held, rad)
     x = np.asarray(x, dtype=np.float64)
     return (t.G @ x.reshape(-1)).reshape(N, 3)
 
 
-def slaved_dofs(mono: Monolayer, x: torch.Tensor, fixed=None, pinned_z=None, full=None, held_xy=None) -> LinearDofs:
+def slaved_dofs(mono: Monolayer, x: torch.Tensor, fixed=None, pinned_z=None, full=None, held_xy=None,
+                radial=None) -> LinearDofs:
     """The slaved parametrisation around positions ``x`` (N, 3); see the module docstring.
 
     ``fixed`` (N,) bool: nodes held in place; ``pinned_z`` (N,) bool: nodes held at their z;
     ``held_xy`` (N,) bool: nodes held in x and y, free in z (a rim on rollers);
+    ``radial`` (N,) bool: nodes held azimuthally around the z axis, free along ``e_r`` (from
+    the reference positions) and z (a rim sliding radially);
     ``full`` (N,) bool: nodes that keep all three coordinates as unknowns of their own
     (e.g. basal nodes bonded to a gel, whose elasticity fixes their tangential position).
     Vertices already have three; for other ``full`` nodes the slaved row is replaced.
@@ -342,12 +436,12 @@ def slaved_dofs(mono: Monolayer, x: torch.Tensor, fixed=None, pinned_z=None, ful
     X = x.detach().cpu().numpy().astype(np.float64)
     fixed = np.zeros(N, bool) if fixed is None else np.asarray(fixed, bool)
     pinned = np.zeros(N, bool) if pinned_z is None else np.asarray(pinned_z, bool)
-    t = _template(mono, fixed, pinned, None if held_xy is None else np.asarray(held_xy, bool))
+    t = _template(mono, fixed, pinned, None if held_xy is None else np.asarray(held_xy, bool),
+                  None if radial is None else np.asarray(radial, bool))
     fixed = t.fixed
-    tri = mono.tri
-    cr = np.cross(X[tri[:, 1]] - X[tri[:, 0]], X[tri[:, 2]] - X[tri[:, 0]])
-    unit = _unit(t.S @ cr)
-    V, ok = _offset_basis(X, unit, t)
+    with torch.no_grad():
+        Vt, ok, axis = _offset_basis(torch.as_tensor(X, dtype=torch.float64), t)
+    V = Vt.numpy()
     ocol = -np.ones((N, 2), np.int64)
     ocol[ok] = t.nc + np.arange(ok.sum())
     nq = int(t.nc + ok.sum())
@@ -358,6 +452,7 @@ def slaved_dofs(mono: Monolayer, x: torch.Tensor, fixed=None, pinned_z=None, ful
     v = np.concatenate([t.vals] + [V[oi, ok_k, d] for d in range(3)])
     D = sp.csr_matrix((v, (r, c)), shape=(3 * N, nq))
     B = t.P @ D
+    A1, bcol = t.P, ocol[oi, ok_k]   # B's x-dependent part is A1 D(x); column of each offset in B
     corner = t.corner
     if full is not None:
         own = np.asarray(full, bool) & ~fixed & ~corner
@@ -374,7 +469,35 @@ def slaved_dofs(mono: Monolayer, x: torch.Tensor, fixed=None, pinned_z=None, ful
             B1 = sp.hstack([keep @ (t.P0 @ D), E]).tocsr()
             B = (t.G @ B1 + sp.hstack([t.own @ D, sp.csr_matrix((3 * N, len(oi)))])).tocsc()
             B.eliminate_zeros()
-            B = B[:, np.nonzero(np.diff(B.indptr) > 0)[0]]  # drop the replaced nodes' offset columns
+            kept = np.nonzero(np.diff(B.indptr) > 0)[0]
+            B = B[:, kept]  # drop the replaced nodes' offset columns
+            A1 = (t.G @ keep @ t.P0 + t.own).tocsr()
+            pos = -np.ones(B1.shape[1], np.int64)
+            pos[kept] = np.arange(len(kept))
+            bcol = pos[bcol]
     B = B.tocsr()
     B.eliminate_zeros()
-    return LinearDofs(B, N, x.dtype, x.device)
+    out = LinearDofs(B, N, x.dtype, x.device)
+    oi, ok_k = np.nonzero(ok)
+    out.derivative_parts = [(_OffsetPart(t, A1, oi, ok_k, bcol, ok, axis, N), 0, 0)]
+    return out
+
+
+class _OffsetPart:
+    """What :meth:`LinearDofs.basis_derivative` needs of one slaved block: ``B = A1 D(x) + ...``
+    with the offset directions of ``D(x)`` recomputed, with the discrete choices of the
+    build, by :func:`_offset_basis`."""
+
+    def __init__(self, t, A1, oi, ok_k, bcol, ok, axis, n_nodes):
+        self.t, self.A1, self.n_nodes = t, A1.tocsr(), n_nodes
+        m = bcol >= 0
+        self.oi, self.ok_k, self.bcol = oi[m], ok_k[m], bcol[m]
+        self.ok, self.axis = ok, axis
+
+    def __call__(self, x: torch.Tensor, g: np.ndarray):
+        """(offset values (k,), their columns (k,)): ``a_i . V_ik(x)`` with ``a = A1^T g``."""
+        a = torch.as_tensor((self.A1.T @ g).reshape(-1, 3), dtype=x.dtype, device=x.device)
+        V, _, _ = _offset_basis(x, self.t, ok_fixed=(self.ok, self.axis))
+        oi = torch.as_tensor(self.oi, device=x.device)
+        f = (a[oi] * V[oi, torch.as_tensor(self.ok_k, device=x.device)]).sum(-1)
+        return f, torch.as_tensor(self.bcol, device=x.device)
