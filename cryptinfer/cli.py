@@ -32,7 +32,11 @@ def _run_scene(args) -> int:
     print(f"cryptinfer {__version__}: {label}: {scene.tissue.rings} rings, refinement {scene.tissue.refinement}, "
           f"gamma_max = {scene.tension.gamma_max_mN_per_m:g} mN/m, cell {scene.tissue.cell_width_um:g} x "
           f"{scene.tissue.cell_height_um:g} um, substrate {scene.substrate.kind}")
-    s = run_scene(scene, args.out, profile=profile)
+    try:
+        s = run_scene(scene, args.out, profile=profile)
+    except SceneError as e:
+        print(f"cryptinfer run: {e}", file=sys.stderr)
+        return 2
     status = "converged" if s["success"] else "FAILED"
     print(f"  {status} in {s['wall_time_s']:.1f} s: {s['outer_steps']} outer / {s['newton_steps']} Newton steps, "
           f"{s['cells']} cells, {s['triangles']} triangles")

@@ -424,19 +424,10 @@ def azimuthal_average(x, y, tx, ty, center, bin_width, r_max):
     dx, dy = x - center[0], y - center[1]
     rho = np.hypot(dx, dy)
     ok = rho > 0
-    tr = np.zeros_like(rho)
-    tr[ok] = (tx[ok] * dx[ok] + ty[ok] * dy[ok]) / rho[ok]
-    K = int(math.floor(r_max / bin_width + 1e-9))
-    k = np.floor(rho / bin_width + 0.5).astype(int)
-    sel = ok & (k >= 1) & (k <= K)
-    n = np.bincount(k[sel], minlength=K + 1).astype(float)
-    s1 = np.bincount(k[sel], weights=tr[sel], minlength=K + 1)
-    s2 = np.bincount(k[sel], weights=tr[sel] ** 2, minlength=K + 1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = np.where(n > 0, s1 / np.maximum(n, 1), np.nan)
-        var = np.where(n > 1, (s2 - n * mean ** 2) / np.maximum(n - 1, 1), 0.0)
-    mean[0], var[0] = 0.0, 0.0
-    return np.arange(K + 1) * bin_width, mean, np.sqrt(np.maximum(var, 0)), n
+    tr = (tx[ok] * dx[ok] + ty[ok] * dy[ok]) / rho[ok]
+    r, mean, sd, n = azimuthal_average_scalar(x[ok], y[ok], tr, center, bin_width, r_max)
+    mean[0], sd[0], n[0] = 0.0, 0.0, 0.0
+    return r, mean, sd, n
 
 
 def azimuthal_average_scalar(x, y, v, center, bin_width, r_max):

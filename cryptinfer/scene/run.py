@@ -127,6 +127,11 @@ def simulate(scene: Scene, device=None, callback=None, profile=None, rigid_start
     if elastic:
         from .surroundings import margin_shear_modulus
         mu = margin_shear_modulus(scene, profile)
+        if not mu > 0:
+            from .config import SceneError
+            raise SceneError(f"{scene.source}: [substrate] rim = 'elastic': the margin's shear modulus is {mu:.3g} "
+                             f"gamma_max (the uniform margin is unstable under shear, dE/dA = {mt['tension']:.3g}): "
+                             f"no elastic surroundings hold it; use rim = 'rollers' or a stress-free margin")
         rim_kw = {"rim_shear_modulus": mu * gmax, "rim_tension": mt["tension"] * gmax}
         log.info("elastic rim: the surrounding margin's shear modulus %.4g gamma_max, tension %.3g gamma_max",
                  mu, mt["tension"])
