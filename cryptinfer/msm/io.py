@@ -435,19 +435,21 @@ def azimuthal_average_scalar(x, y, v, center, bin_width, r_max):
     ``r_k = k * bin_width``, ``k = 0..K``: the mean, azimuthal standard deviation and count
     of the points with ``|rho - r_k| < bin_width / 2`` (node 0: ``rho < bin_width / 2``;
     a scalar field is even in r, so the axis holds a value). Shapes as
-    :func:`azimuthal_average`.
+    :func:`azimuthal_average`. The binning is :func:`cryptinfer.traction.radial_profile`'s,
+    with unit weights (every pixel the same area).
     """
-    rho = np.hypot(x - center[0], y - center[1])
+    import torch
+
+    from ..traction import radial_profile
     K = int(math.floor(r_max / bin_width + 1e-9))
-    k = np.floor(rho / bin_width + 0.5).astype(int)
-    sel = k <= K
-    n = np.bincount(k[sel], minlength=K + 1).astype(float)
-    s1 = np.bincount(k[sel], weights=v[sel], minlength=K + 1)
-    s2 = np.bincount(k[sel], weights=v[sel] ** 2, minlength=K + 1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = np.where(n > 0, s1 / np.maximum(n, 1), np.nan)
-        var = np.where(n > 1, (s2 - n * mean ** 2) / np.maximum(n - 1, 1), 0.0)
-    return np.arange(K + 1) * bin_width, mean, np.sqrt(np.maximum(var, 0)), n
+    edges = np.concatenate([[0.0], (np.arange(K + 1) + 0.5) * bin_width])
+    T = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64))
+    p = radial_profile(T(np.stack([x, y], 1)), T(v), T(np.ones(len(v))), centre=T(center), bins=T(edges), sectors=1)
+    n = p["count"].numpy().astype(float)
+    mean = p["mean"].numpy()
+    with np.errstate(invalid="ignore", divide="ignore"):   # the sample SD (n - 1) from the population one
+        sd = np.where(n > 1, p["std"].numpy() * np.sqrt(n / np.maximum(n - 1, 1)), 0.0)
+    return np.arange(K + 1) * bin_width, mean, sd, n
 
 
 def _field_to_profile(path, cols, mag, meta, lu, tu, fmt, pixel_size=None, center=None,
