@@ -152,6 +152,10 @@ def _write(f: h5py.File, a: dict) -> None:
     units, table = a["units"], _unit_table(a["units"])
     f.attrs["format"] = FORMAT
     f.attrs["format_version"] = FORMAT_VERSION
+    rep = a["solver_report"] if isinstance(a["solver_report"], dict) else {}
+    if "success" in rep:   # a failed run says so where a reader looks first
+        f.attrs["success"] = bool(rep["success"])
+        f.attrs["status"] = "converged" if rep["success"] else f"FAILED: {rep.get('message', '')}"
     f.create_group("config").attrs["json"] = _dumps(a["config"], "config")
     meta = f.create_group("meta")
     meta.attrs["versions"] = _dumps(a["versions"], "versions")

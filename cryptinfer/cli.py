@@ -28,12 +28,18 @@ def _run_scene(args) -> int:
         return 2
     if args.threads_given:
         scene = scene.updated({"solver.threads": args.threads})
+    from .msm.output import check_output_dir
+    try:
+        check_output_dir(args.out)
+    except ValueError as e:
+        print(f"cryptinfer run: {e}", file=sys.stderr)
+        return 2
     label = "the default crypt scene" if args.scene is None else args.scene
     print(f"cryptinfer {__version__}: {label}: {scene.tissue.rings} rings, refinement {scene.tissue.refinement}, "
           f"gamma_max = {scene.tension.gamma_max_mN_per_m:g} mN/m, cell {scene.tissue.cell_width_um:g} x "
           f"{scene.tissue.cell_height_um:g} um, substrate {scene.substrate.kind}")
     try:
-        s = run_scene(scene, args.out, profile=profile)
+        s = run_scene(scene, args.out, profile=profile, allow_large=args.allow_large)
     except SceneError as e:
         print(f"cryptinfer run: {e}", file=sys.stderr)
         return 2
@@ -91,6 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run a scene (default: the built-in crypt on a rigid substrate)")
     run.add_argument("scene", nargs="?", default=None, help="scene TOML file (default: cryptinfer/scenes/default.toml)")
     run.add_argument("--out", default="cryptinfer-out", help="output directory (default: ./cryptinfer-out)")
+    run.add_argument("--allow-large", action="store_true",
+                     help="build scenes of more than a million triangles and tetrahedra (about 1 GB)")
     run.set_defaults(func=_run_scene)
     sh = sub.add_parser("shapes", help="relax the cases with exact answers (sphere, spherical cap, monolayer)")
     sh.add_argument("--out", default="cryptinfer-shapes", help="output directory (default: ./cryptinfer-shapes)")

@@ -1,8 +1,8 @@
 """Figures of a crypt scene (matplotlib, optional: ``pip install cryptinfer[plot]``).
 
 matplotlib is imported lazily inside the functions, with the non-interactive "Agg" backend
-(selected only if ``matplotlib.pyplot`` has not been imported yet, so an interactive
-session keeps its backend); figures are drawn on :class:`matplotlib.figure.Figure` objects
+(selected only if ``matplotlib.pyplot`` has not been imported yet, so a notebook or an
+interactive shell keeps its backend); figures are drawn on :class:`matplotlib.figure.Figure` objects
 and written as PNG, no global pyplot state is touched. Without matplotlib the functions
 raise ``RuntimeError``; :func:`have_matplotlib` tells in advance.
 

@@ -62,6 +62,8 @@ def test_fit_gamma_max_smoke(tmp_path):
     b = res["methods"][1]
     assert b["low"] < est < b["high"]
     assert 0.0 <= res["coverage"]["bootstrap"] <= 1.0 and res["repeats"] == 10
+    rigid, gel = res["substrates"]
+    assert gel["converged"] and gel["estimate"] > rigid["estimate"]   # a soft gel lowers the tractions
 
 
 def test_bench_fit_smoke(tmp_path):

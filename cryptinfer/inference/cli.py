@@ -60,15 +60,11 @@ class _Bad(ValueError):
 
 
 def _check_out(out: str) -> None:
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise _Bad(f"--out {out!r} exists and is not a directory")
-    parent = os.path.dirname(os.path.abspath(out))
-    while not os.path.exists(parent):
-        parent = os.path.dirname(parent)
-    if not os.path.isdir(parent):
-        raise _Bad(f"--out {out!r}: {parent!r} is not a directory")
-    if not os.access(parent if not os.path.isdir(out) else out, os.W_OK):
-        raise _Bad(f"--out {out!r}: not writable")
+    from ..msm.output import check_output_dir
+    try:
+        check_output_dir(out)
+    except ValueError as exc:
+        raise _Bad(str(exc)) from None
 
 
 def _validate(args) -> list[str]:

@@ -213,12 +213,7 @@ def write_fit(out_dir, data, summary: dict, arrays, png: bool = True) -> list[st
             if t is not None and os.path.exists(t):
                 os.unlink(t)
         raise
-    mask = os.umask(0)
-    os.umask(mask)
-    for t, _ in pairs:   # temporary files are private (0600); results get the usual mode
-        if t is not None:
-            os.chmod(t, 0o666 & ~mask)
-    atomic_replace(pairs)
+    atomic_replace(pairs)   # (results get the mode of a new file under the umask)
     if not any(p == paths["png"] and t is not None for t, p in pairs) and os.path.exists(paths["png"]):
         os.unlink(paths["png"])   # a figure of an earlier fit must not sit beside this one
     return [p for t, p in pairs if t is not None]

@@ -1,22 +1,17 @@
-"""Run a scene: build what it calls for, relax it, measure tractions, write the results.
+"""Run a scene and write its results: :func:`run_scene`, the main job.
 
-Pipeline (each step only if the scene asks for it):
-
-1. mesh: hexagonal or Voronoi monolayer, lengths in micrometres;
-2. tensions: the scene's profile times ``gamma_max`` (mN/m = nN/um);
-3. model: surface tension + volume (penalty or augmented Lagrangian) + line tension if on;
-   a rigid substrate builds no substrate mesh, only constraints (basal z = 0 sliding, outer
-   lateral boundary fixed); a ``neo-hookean`` substrate builds the gel block under the
-   basal faces and its energy term (:class:`cryptinfer.gel.TissueOnGel`);
-4. relax (:func:`cryptinfer.solver.relax`), progress logged per outer step; on a gel, first
-   on the rigid substrate (``start = "rigid"``), then tissue and gel jointly;
-5. normal tractions at the basal nodes (reaction / lumped area, kPa, positive when the
-   tissue pushes into the substrate), Gaussian filtered (clamped rim nodes carry no
-   weight), radial profile around the axis, force balance between basal and boundary
-   reactions; on a gel, the traction vector on the gel surface split into normal and
-   radial parts, the indentation, and the gel's force balance
-   (:mod:`cryptinfer.gel.interface`);
-6. one HDF5 archive, and viewer files (VTU, PNG) if asked.
+The in-memory part is the typed pipeline of :mod:`.pipeline` (each step only if the scene
+asks for it): build the monolayer (um), the tension pattern (``gamma_max`` in mN/m = nN/um)
+and the model with only the terms its effects call for (a rigid substrate builds no
+substrate mesh, only constraints; a ``neo-hookean`` substrate builds the gel block and its
+energy term, :class:`cryptinfer.gel.TissueOnGel`); relax (:func:`cryptinfer.solver.relax`,
+progress logged per outer step; on a gel, first on the rigid substrate, then tissue and gel
+jointly); observe the normal tractions at the basal nodes (reaction / lumped area, kPa,
+positive when the tissue pushes into the substrate), Gaussian filtered (rim nodes held by
+the rim carry no weight), their radial profile and the force balance; on a gel the traction
+vector on the gel surface split into normal and radial parts, the indentation and the gel's
+force balance (:mod:`cryptinfer.gel.interface`). This module writes one HDF5 archive, and
+viewer files (VTU, PNG) if asked.
 
 All files are written into a temporary directory beside ``out_dir`` and moved into place
 only when everything succeeded: a failed run leaves nothing half-written.
@@ -38,16 +33,11 @@ import torch
 from .. import __version__
 from ..archive import write_archive
 from ..io import write_gel_vtu, write_vtu
-from ..mesh import hex_monolayer, voronoi_monolayer
-from ..model import VertexModel
-from ..solver import RelaxOptions, relax, relax_coarse_to_fine
-from ..gel import TissueOnGel
-from ..gel.interface import gel_force_balance, interface_tractions
-from ..traction import force_balance, normal_traction, radial_profile
 from .config import Scene
-from .profiles import margin_tension, neumann_margin, pattern_clearance, tension_pattern
+from .pipeline import MAX_TRIANGLES, build_monolayer_from_scene, estimate_size, simulate
 
-__all__ = ["build_monolayer_from_scene", "run_scene", "UNITS", "SIGNS"]
+__all__ = ["build_monolayer_from_scene", "run_scene", "simulate", "estimate_size", "MAX_TRIANGLES", "OUTPUT_FILES",
+           "UNITS", "SIGNS"]   # the pipeline's names are re-exported: scripts import them from here
 
 log = logging.getLogger(__name__)
 
@@ -64,155 +54,12 @@ SIGNS = {
 }
 
 
-def build_monolayer_from_scene(scene: Scene):
-    """The scene's monolayer, lengths in micrometres."""
-    t = scene.tissue
-    if t.tessellation == "voronoi":
-        return voronoi_monolayer(t.rings, width=t.cell_width_um, height=t.cell_height_um, n=t.refinement,
-                                 jitter=t.voronoi_jitter, seed=t.seed)
-    return hex_monolayer(t.rings, width=t.cell_width_um, height=t.cell_height_um, n=t.refinement)
-
-
 def _versions():
     import h5py
     import scipy
     return {"cryptinfer": __version__, "python": platform.python_version(), "torch": torch.__version__,
             "numpy": np.__version__, "scipy": scipy.__version__, "h5py": h5py.__version__,
             "platform": platform.platform()}
-
-
-def simulate(scene: Scene, device=None, callback=None, profile=None, rigid_start=None) -> dict:
-    """Build and relax the scene; returns the in-memory result (no files written).
-
-    ``profile``: the scene's tension profile if already read (:func:`scene_profile`);
-    default: read it from the scene. ``rigid_start``: for a gel scene with
-    ``start = "rigid"``, an already converged rigid-substrate result of the same tissue and
-    tensions (the ``result`` of :func:`simulate` on the scene with a rigid substrate),
-    used instead of relaxing it again.
-    """
-    dtype = {"float64": torch.float64, "float32": torch.float32}[scene.solver.dtype]
-    if dtype == torch.float32 and scene.solver.gtol < 1e-5:
-        log.warning("float32 with gtol = %g: the gradient's round-off floor is about 1e-5 of the force scale, "
-                    "expect a stall; use gtol = xtol = 1e-4 and effects.volume = 'augmented'", scene.solver.gtol)
-    w, gmax = scene.tissue.cell_width_um, scene.tension.gamma_max_mN_per_m
-    mono = build_monolayer_from_scene(scene)
-    log.info("%s", mono.summary())
-    gamma = tension_pattern(mono, scene, profile=profile, dtype=dtype, device=device) * gmax
-    margin = neumann_margin(mono, gamma / gmax)
-    if margin["min_margin"] < 0:
-        log.warning("the tension pattern violates the Neumann triangle inequality at %s junction of cells %s "
-                    "(margin %.3g gamma_max): no regular equilibrium exists there, expect a collapse report",
-                    margin["kind"], margin["cells"], margin["min_margin"])
-    mt = margin_tension(scene, profile)
-    log.info("margin (far-field) in-plane tension dE/dA = %.3g gamma_max (0 = stress-free at cell height %.3g um; "
-             "this scene: %.3g um)", mt["tension"], mt["stress_free_height_um"], scene.tissue.cell_height_um)
-    if abs(mt["tension"]) > 0.1 * (mt["apical"] + mt["basal"]) and scene.substrate.rim != "elastic":
-        log.warning("the margin is %s in its reference shape (dE/dA = %.3g gamma_max): the held rim %s it, and the "
-                    "crypt's tractions then depend on the patch size (docs/robustness.md); a stress-free margin needs "
-                    "cell_height_um = %.3g or lateral = %.3g, or use rim = 'elastic'", "compressed" if mt["tension"] < 0 else "stretched",
-                    mt["tension"], "holds" if mt["tension"] < 0 else "pulls", mt["stress_free_height_um"],
-                    (mt["apical"] + mt["basal"]) * scene.tissue.cell_width_um / (2 * scene.tissue.cell_height_um))
-    clear = pattern_clearance(scene, mono)
-    if not clear["ok"]:
-        log.warning("the %s (radius %.3g cell widths) lies within one cell row of the rim (outermost cell centres at "
-                    "%.3g cell widths): the outermost cells %s may lose a junction against the rim, a T1 the fixed "
-                    "topology cannot make (docs/robustness.md); use more rings", clear["feature"], clear["reach"],
-                    clear["patch"], clear["rim_cells"])
-    eff, sub = scene.effects, scene.substrate
-    elastic = sub.rim == "elastic"
-    model = VertexModel(mono, line_tension=eff.line_tension, volume=eff.volume, elastic_rim=elastic, device=device,
-                        dtype=dtype)
-    kappa = eff.kappa * gmax / w**4
-    rim_kw = {}
-    if elastic:
-        from .surroundings import margin_shear_modulus
-        mu = margin_shear_modulus(scene, profile)
-        if not mu > 0:
-            from .config import SceneError
-            raise SceneError(f"{scene.source}: [substrate] rim = 'elastic': the margin's shear modulus is {mu:.3g} "
-                             f"gamma_max (the uniform margin is unstable under shear, dE/dA = {mt['tension']:.3g}): "
-                             f"no elastic surroundings hold it; use rim = 'rollers' or a stress-free margin")
-        rim_kw = {"rim_shear_modulus": mu * gmax, "rim_tension": mt["tension"] * gmax}
-        log.info("elastic rim: the surrounding margin's shear modulus %.4g gamma_max, tension %.3g gamma_max",
-                 mu, mt["tension"])
-    params = model.params(gamma, kappa=kappa, line_tension=eff.line_tension_value * gmax * w if eff.line_tension else None,
-                          **rim_kw)
-    opts = RelaxOptions(gtol=scene.solver.gtol, xtol=scene.solver.xtol, max_outer=scene.solver.max_outer,
-                        gamma_ref=gmax, width=w)
-    base = {"scene": scene, "mono": mono, "model": model, "gamma": gamma, "neumann": margin, "kappa_phys": kappa,
-            "margin_tension": mt}
-    if sub.kind == "neo-hookean":
-        return _simulate_gel(base, params, opts, callback, rigid_start)
-    res = _relax_rigid(model, params, opts, scene.solver.continuation, callback, rim=sub.rim)
-    xx = res.x.detach().clone().requires_grad_(True)
-    (grad,) = torch.autograd.grad(model.energy(xx, res.params), xx)
-    fw = scene.output.traction_filter_width_um or w
-    tr = normal_traction(grad, res.x, mono, filter_width=fw, on_support=mono.boundary)
-    r_max = float(np.linalg.norm(mono.cell_centres, axis=1).max())
-    prof = radial_profile(tr["points"], tr["traction_filtered"], tr["weight"], centre=(0.0, 0.0),
-                          bins=scene.output.profile_bins, r_max=r_max, sectors=scene.output.sectors)
-    bal = force_balance(grad, mono, mono.boundary)
-    return dict(base, result=res, grad=grad, traction=tr, profile=prof, balance=bal)
-
-
-def _relax_rigid(model, params, opts: RelaxOptions, levels: int, callback, rim: str = "clamped"):
-    """The tissue on the rigid substrate (basal z = 0, sliding; outer rim held by ``rim``):
-    a direct relax, or continuation over ``levels`` coarser refinements."""
-    if levels:
-        return relax_coarse_to_fine(model, params, "rigid", opts, levels=levels, callback=callback, rim=rim)
-    return relax(model, params, model.rigid_substrate_dofs(rim=rim), options=opts, callback=callback)
-
-
-def _simulate_gel(base: dict, params: dict, opts: RelaxOptions, callback, rigid=None) -> dict:
-    """The tissue on the neo-Hookean gel (docs/physics.md §5): optional rigid start, joint relax,
-    interface tractions, indentation, the gel's force balance."""
-    scene, mono, model = base["scene"], base["mono"], base["model"]
-    sub, w = scene.substrate, scene.tissue.cell_width_um
-    x_start = None
-    if sub.start != "rigid":
-        rigid = None
-    elif rigid is not None:
-        if tuple(rigid.x.shape) != (mono.n_nodes, 3):
-            raise ValueError(f"rigid_start has {tuple(rigid.x.shape)} positions, the scene's tissue has "
-                             f"({mono.n_nodes}, 3): it is not a result of this scene's tissue")
-        log.info("start: the given rigid-substrate equilibrium")
-    else:
-        log.info("start: relaxing on the rigid substrate")
-        rigid = _relax_rigid(model, params, opts, scene.solver.continuation, callback, rim=sub.rim)
-    if rigid is not None:
-        if rigid.success:
-            x_start, params = rigid.x, rigid.params  # (with converged volume multipliers, if any)
-        else:
-            log.warning("the rigid-substrate start did not converge (%s): the gel starts under the flat monolayer",
-                        rigid.message)
-    coupled = TissueOnGel(model, thickness=sub.thickness_um, layers=sub.layers, grading=sub.grading,
-                          sides=sub.sides, volumetric=sub.volumetric, x_start=x_start)
-    log.info("%s", coupled.gel.summary())
-    gparams = coupled.params(params, sub.E_kPa, sub.nu)
-    x0 = coupled.x0()
-    log.info("relaxing the tissue on the gel (E = %g kPa, nu = %g)", sub.E_kPa, sub.nu)
-    jdofs = coupled.dofs()
-    res = relax(coupled, gparams, jdofs, x0=x0, options=opts, callback=callback)
-    xx = res.x.detach().clone().requires_grad_(True)
-    (grad_t,) = torch.autograd.grad(model.energy(xx, res.params), xx)
-    (grad_g,) = torch.autograd.grad(coupled.gel_term.energy(xx, gparams), xx)
-    fw = scene.output.traction_filter_width_um or w
-    on_support = np.zeros(coupled.n_nodes, bool)
-    on_support[: mono.n_nodes] = mono.boundary
-    itf = interface_tractions(grad_g, res.x, coupled.gel, filter_width=fw, on_support=on_support)
-    r_max = float(np.linalg.norm(mono.cell_centres, axis=1).max())
-    bins, sectors = scene.output.profile_bins, scene.output.sectors
-
-    def prof_of(key):
-        return radial_profile(itf["points"], itf[key], itf["weight"], centre=(0.0, 0.0), bins=bins, r_max=r_max,
-                              sectors=sectors)
-
-    tr = {"nodes": itf["nodes"], "points": itf["points"], "force_z": itf["force"][:, 2], "area": itf["area"],
-          "weight": itf["weight"], "traction": itf["normal_traction"], "traction_filtered": itf["normal_traction_filtered"]}
-    bal = gel_force_balance(grad_g, coupled.gel, jdofs, grad_t=grad_t)
-    return dict(base, result=res, grad=grad_t, traction=tr, profile=prof_of("normal_traction_filtered"),
-                balance=bal, coupled=coupled, gel_params=gparams, interface=itf, rigid_start=rigid,
-                radial_profile=prof_of("radial_traction_filtered"), indentation_profile=prof_of("indentation"))
 
 
 def _summary(sim, wall):
@@ -292,27 +139,44 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
     if scene.output.png:
         from ..plots import have_matplotlib, plot_crypt
         if have_matplotlib():
+            banner = "" if res.success else "FAILED (not an equilibrium): "
             files.append(plot_crypt(out / "crypt.png", mono, x_t, profile,
-                                    title=f"normal traction (kPa), gamma_max = {scene.tension.gamma_max_mN_per_m:g} mN/m"))
+                                    title=f"{banner}normal traction (kPa), gamma_max = "
+                                          f"{scene.tension.gamma_max_mN_per_m:g} mN/m"))
             if gel_tree is not None:
                 from ..plots import plot_gel_profiles
                 files.append(plot_gel_profiles(out / "gel_profiles.png", profile, gel_tree["profiles"]["radial_traction"],
                                                gel_tree["profiles"]["indentation"],
-                                               title=f"crypt on a gel, E = {scene.substrate.E_kPa:g} kPa, "
+                                               title=f"{banner}crypt on a gel, E = {scene.substrate.E_kPa:g} kPa, "
                                                      f"nu = {scene.substrate.nu:g}"))
         else:
             log.warning("matplotlib is not installed: no PNG (pip install cryptinfer[plot])")
     return files
 
 
-def run_scene(scene: Scene, out_dir, device=None, profile=None, rigid_start=None) -> dict:
+#: every file :func:`run_scene` may write; those a run does not write are removed from its
+#: directory, so that no result of an earlier run sits beside this one's
+OUTPUT_FILES = ("crypt.h5", "crypt.vtu", "crypt.png", "gel.vtu", "gel_profiles.png")
+
+
+def run_scene(scene: Scene, out_dir, device=None, profile=None, rigid_start=None, allow_large: bool = False) -> dict:
     """Simulate ``scene`` and write ``crypt.h5`` (+ ``crypt.vtu``, ``crypt.png``) into ``out_dir``.
 
     ``profile``: an already-read tension profile (the CLI validates it first; default: read it).
     ``rigid_start``: see :func:`simulate`.
+    ``out_dir`` is checked before the run (it must be, or be creatable as, a writable
+    directory); files of :data:`OUTPUT_FILES` that this run does not write are removed from
+    it. A run that did not converge still writes its files, marked as failed (the archive's
+    root attributes ``success`` and ``status``, the figure's title, the summary).
     Returns the summary dict (also stored in the archive under ``/extra/summary``).
     """
+    from ..msm.output import check_output_dir
+    from .config import SceneError
     out_dir = Path(out_dir)
+    try:
+        check_output_dir(out_dir)
+    except ValueError as exc:
+        raise SceneError(str(exc)) from None
     torch.set_num_threads(scene.solver.threads)
     log.info("resolved scene:\n%s", json.dumps(scene.to_dict(), indent=2))
     t0 = time.perf_counter()
@@ -321,15 +185,23 @@ def run_scene(scene: Scene, out_dir, device=None, profile=None, rigid_start=None
         log.info("outer %3d: W = %.8g nN um, max|grad W| = %.3e nN, step = %.3e um", info["outer"], info["energy"],
                  info["grad_max"], info["step_max"])
 
-    sim = simulate(scene, device=device, callback=progress, profile=profile, rigid_start=rigid_start)
+    sim = simulate(scene, device=device, callback=progress, profile=profile, rigid_start=rigid_start,
+                   allow_large=allow_large)
     summary = _summary(sim, time.perf_counter() - t0)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}-", dir=out_dir.parent))
     try:
         files = _write(sim, tmp, summary)
         out_dir.mkdir(exist_ok=True)
-        for f in files:
+        from ..msm.output import umask_mode
+        mode = umask_mode()
+        for f in files:   # one mode for every result file: that of a new file under the umask
+            os.chmod(f, mode)
             os.replace(f, out_dir / f.name)
+        for name in set(OUTPUT_FILES) - {f.name for f in files}:
+            stale = out_dir / name
+            if stale.is_file():
+                stale.unlink()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     summary["files"] = [str(out_dir / f.name) for f in files]

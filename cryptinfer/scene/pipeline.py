@@ -1,0 +1,275 @@
+"""The typed pipeline of a scene: ``build`` -> ``solve`` -> ``observe`` (no files written).
+
+* :func:`build` -- what the scene calls for, before any relax: the monolayer (um), the tension
+  pattern, the model with only the terms the effects ask for, its parameters, the relax
+  options, and the pre-run checks (size estimate, Neumann margin, margin tension, pattern
+  clearance), logged;
+* :func:`solve` -- the equilibrium: on a rigid substrate one relax (or coarse-to-fine
+  continuation); on a gel the rigid-substrate start, the gel block and the joint relax;
+* :func:`observe` -- what instruments measure at that equilibrium: normal tractions, their
+  filtered field and radial profile, the force balance; on a gel the interface tractions,
+  the indentation and the gel's force balance.
+
+:func:`simulate` composes the three and returns the observation as a dict (the keys that
+:func:`cryptinfer.scene.run.run_scene`, the fits and the experiments read). The solver's
+own state (regulariser, multipliers) stays in the relax; :class:`Built` holds the physical
+parameters only.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..gel import TissueOnGel
+from ..gel.interface import gel_force_balance, interface_tractions
+from ..mesh import hex_monolayer, voronoi_monolayer
+from ..model import VertexModel
+from ..solver import RelaxOptions, relax, relax_coarse_to_fine
+from ..traction import force_balance, normal_traction, radial_profile
+from .config import Scene
+from .profiles import margin_tension, neumann_margin, pattern_clearance, tension_pattern
+
+__all__ = ["Built", "Solved", "build", "solve", "observe", "simulate", "estimate_size", "MAX_TRIANGLES",
+           "build_monolayer_from_scene"]
+
+log = logging.getLogger("cryptinfer.scene.run")   # the run's log: one logger for a scene's pre-run checks and relax
+
+
+def build_monolayer_from_scene(scene: Scene):
+    """The scene's monolayer, lengths in micrometres."""
+    t = scene.tissue
+    if t.tessellation == "voronoi":
+        return voronoi_monolayer(t.rings, width=t.cell_width_um, height=t.cell_height_um, n=t.refinement,
+                                 jitter=t.voronoi_jitter, seed=t.seed)
+    return hex_monolayer(t.rings, width=t.cell_width_um, height=t.cell_height_um, n=t.refinement)
+
+
+@dataclass
+class Built:
+    """A scene built for a relax: ``mono`` (um), ``model`` (the tissue's energy terms),
+    ``params`` (its physical parameters: tensions nN/um, volume stiffness, ...), ``options``
+    (:class:`~cryptinfer.solver.RelaxOptions`), ``gamma`` (F, 2) tensions (mN/m) and the
+    pre-run checks ``neumann`` (:func:`~.profiles.neumann_margin`) and ``margin_tension``."""
+
+    scene: Scene
+    mono: object
+    model: VertexModel
+    params: dict
+    options: RelaxOptions
+    gamma: torch.Tensor
+    neumann: dict
+    margin_tension: dict
+    kappa_phys: float
+
+    def as_dict(self) -> dict:
+        return {"scene": self.scene, "mono": self.mono, "model": self.model, "gamma": self.gamma,
+                "neumann": self.neumann, "kappa_phys": self.kappa_phys, "margin_tension": self.margin_tension}
+
+
+@dataclass
+class Solved:
+    """An equilibrium of a :class:`Built` scene: ``result`` (the relax's ``OptimizeResult``,
+    ``x`` (N, 3) um); on a gel ``coupled`` (:class:`~cryptinfer.gel.TissueOnGel`),
+    ``gel_params`` and ``rigid_start`` (the rigid-substrate relax it started from, or None)."""
+
+    built: Built
+    result: object
+    coupled: TissueOnGel | None = None
+    gel_params: dict | None = None
+    rigid_start: object = None
+    dofs: object = field(default=None, repr=False)
+
+    @property
+    def x(self) -> torch.Tensor:
+        return self.result.x
+
+
+#: the largest tissue (triangles) a scene may build without ``allow_large``; about 1 GB of
+#: memory at float64 (a run needs on the order of 1 kB per triangle)
+MAX_TRIANGLES = 1_000_000
+
+
+def estimate_size(scene: Scene) -> dict:
+    """What the scene will build, before building it: ``cells``, ``triangles`` (about ``19
+    n^2`` per cell at refinement ``n``), gel ``tetrahedra`` (three per basal triangle and
+    layer) and ``memory_GB`` (about 1 kB per triangle or tetrahedron)."""
+    t = scene.tissue
+    cells = 3 * t.rings * (t.rings + 1) + 1
+    tri = int(19 * cells * t.refinement**2)
+    tets = 0
+    if scene.substrate.kind == "neo-hookean":
+        tets = int(3 * 6 * cells * t.refinement**2 * scene.substrate.layers)
+    return {"cells": cells, "triangles": tri, "tetrahedra": tets, "memory_GB": 1e-6 * (tri + tets)}
+
+
+def build(scene: Scene, device=None, profile=None, allow_large: bool = False) -> Built:
+    """Build what ``scene`` calls for (module docstring); no relax.
+
+    ``profile``: the scene's tension profile if already read (:func:`~.profiles.scene_profile`).
+    A scene whose estimated size (:func:`estimate_size`) exceeds :data:`MAX_TRIANGLES` is
+    refused (``SceneError``) before anything is built, unless ``allow_large``.
+    """
+    dtype = {"float64": torch.float64, "float32": torch.float32}[scene.solver.dtype]
+    if dtype == torch.float32 and scene.solver.gtol < 1e-5:
+        log.warning("float32 with gtol = %g: the gradient's round-off floor is about 1e-5 of the force scale, "
+                    "expect a stall; use gtol = xtol = 1e-4 and effects.volume = 'augmented'", scene.solver.gtol)
+    w, gmax = scene.tissue.cell_width_um, scene.tension.gamma_max_mN_per_m
+    size = estimate_size(scene)
+    log.info("size estimate: %d cells, %d triangles, %d gel tetrahedra, about %.2g GB", size["cells"],
+             size["triangles"], size["tetrahedra"], size["memory_GB"])
+    if size["triangles"] + size["tetrahedra"] > MAX_TRIANGLES and not allow_large:
+        from .config import SceneError
+        raise SceneError(f"{scene.source}: the scene would build about {size['triangles']:,} triangles and "
+                         f"{size['tetrahedra']:,} tetrahedra (about {size['memory_GB']:.2g} GB), more than the "
+                         f"{MAX_TRIANGLES:,} a run builds without --allow-large ([tissue] rings = {scene.tissue.rings}, "
+                         f"refinement = {scene.tissue.refinement})")
+    mono = build_monolayer_from_scene(scene)
+    log.info("%s", mono.summary())
+    gamma = tension_pattern(mono, scene, profile=profile, dtype=dtype, device=device) * gmax
+    margin = neumann_margin(mono, gamma / gmax)
+    if margin["min_margin"] < 0:
+        log.warning("the tension pattern violates the Neumann triangle inequality at %s junction of cells %s "
+                    "(margin %.3g gamma_max): no regular equilibrium exists there, expect a collapse report",
+                    margin["kind"], margin["cells"], margin["min_margin"])
+    mt = margin_tension(scene, profile)
+    log.info("margin (far-field) in-plane tension dE/dA = %.3g gamma_max (0 = stress-free at cell height %.3g um; "
+             "this scene: %.3g um)", mt["tension"], mt["stress_free_height_um"], scene.tissue.cell_height_um)
+    if abs(mt["tension"]) > 0.1 * (mt["apical"] + mt["basal"]) and scene.substrate.rim != "elastic":
+        log.warning("the margin is %s in its reference shape (dE/dA = %.3g gamma_max): the held rim %s it, and the "
+                    "crypt's tractions then depend on the patch size (docs/robustness.md); a stress-free margin needs "
+                    "cell_height_um = %.3g or lateral = %.3g, or use rim = 'elastic'", "compressed" if mt["tension"] < 0 else "stretched",
+                    mt["tension"], "holds" if mt["tension"] < 0 else "pulls", mt["stress_free_height_um"],
+                    (mt["apical"] + mt["basal"]) * scene.tissue.cell_width_um / (2 * scene.tissue.cell_height_um))
+    clear = pattern_clearance(scene, mono)
+    if not clear["ok"]:
+        log.warning("the %s (radius %.3g cell widths) lies within one cell row of the rim (outermost cell centres at "
+                    "%.3g cell widths): the outermost cells %s may lose a junction against the rim, a T1 the fixed "
+                    "topology cannot make (docs/robustness.md); use more rings", clear["feature"], clear["reach"],
+                    clear["patch"], clear["rim_cells"])
+    eff, sub = scene.effects, scene.substrate
+    elastic = sub.rim == "elastic"
+    model = VertexModel(mono, line_tension=eff.line_tension, volume=eff.volume, elastic_rim=elastic, device=device,
+                        dtype=dtype)
+    kappa = eff.kappa * gmax / w**4
+    rim_kw = {}
+    if elastic:
+        from .surroundings import margin_shear_modulus
+        mu = margin_shear_modulus(scene, profile)
+        if not mu > 0:
+            from .config import SceneError
+            raise SceneError(f"{scene.source}: [substrate] rim = 'elastic': the margin's shear modulus is {mu:.3g} "
+                             f"gamma_max (the uniform margin is unstable under shear, dE/dA = {mt['tension']:.3g}): "
+                             f"no elastic surroundings hold it; use rim = 'rollers' or a stress-free margin")
+        rim_kw = {"rim_shear_modulus": mu * gmax, "rim_tension": mt["tension"] * gmax}
+        log.info("elastic rim: the surrounding margin's shear modulus %.4g gamma_max, tension %.3g gamma_max",
+                 mu, mt["tension"])
+    params = model.params(gamma, kappa=kappa, line_tension=eff.line_tension_value * gmax * w if eff.line_tension else None,
+                          **rim_kw)
+    opts = RelaxOptions(gtol=scene.solver.gtol, xtol=scene.solver.xtol, max_outer=scene.solver.max_outer,
+                        gamma_ref=gmax, width=w)
+    return Built(scene=scene, mono=mono, model=model, params=params, options=opts, gamma=gamma, neumann=margin,
+                 margin_tension=mt, kappa_phys=kappa)
+
+
+def solve(built: Built, callback=None, rigid_start=None) -> Solved:
+    """Relax a built scene to its equilibrium.
+
+    ``callback``: called with a dict after every outer step. ``rigid_start``: for a gel scene
+    with ``start = "rigid"``, an already converged rigid-substrate result of the same tissue
+    and tensions, used instead of relaxing it again.
+    """
+    sub = built.scene.substrate
+    if sub.kind != "neo-hookean":
+        res = _relax_rigid(built.model, built.params, built.options, built.scene.solver.continuation, callback,
+                           rim=sub.rim)
+        return Solved(built=built, result=res, dofs=built.model.rigid_substrate_dofs(rim=sub.rim))
+    rigid = rigid_start
+    scene, mono, model, params, opts = built.scene, built.mono, built.model, built.params, built.options
+    sub, w = scene.substrate, scene.tissue.cell_width_um
+    x_start = None
+    if sub.start != "rigid":
+        rigid = None
+    elif rigid is not None:
+        if tuple(rigid.x.shape) != (mono.n_nodes, 3):
+            raise ValueError(f"rigid_start has {tuple(rigid.x.shape)} positions, the scene's tissue has "
+                             f"({mono.n_nodes}, 3): it is not a result of this scene's tissue")
+        log.info("start: the given rigid-substrate equilibrium")
+    else:
+        log.info("start: relaxing on the rigid substrate")
+        rigid = _relax_rigid(model, params, opts, scene.solver.continuation, callback, rim=sub.rim)
+    if rigid is not None:
+        if rigid.success:
+            x_start, params = rigid.x, rigid.params  # (with converged volume multipliers, if any)
+        else:
+            log.warning("the rigid-substrate start did not converge (%s): the gel starts under the flat monolayer",
+                        rigid.message)
+    coupled = TissueOnGel(model, thickness=sub.thickness_um, layers=sub.layers, grading=sub.grading,
+                          sides=sub.sides, volumetric=sub.volumetric, x_start=x_start)
+    log.info("%s", coupled.gel.summary())
+    gparams = coupled.params(params, sub.E_kPa, sub.nu)
+    x0 = coupled.x0()
+    log.info("relaxing the tissue on the gel (E = %g kPa, nu = %g)", sub.E_kPa, sub.nu)
+    jdofs = coupled.dofs()
+    res = relax(coupled, gparams, jdofs, x0=x0, options=opts, callback=callback)
+    return Solved(built=built, result=res, coupled=coupled, gel_params=gparams, rigid_start=rigid, dofs=jdofs)
+
+
+def observe(solved: Solved) -> dict:
+    """What instruments measure at the equilibrium (module docstring), with the build's and
+    the solve's records: the dict :func:`simulate` returns."""
+    built, res = solved.built, solved.result
+    base = built.as_dict()
+    scene, mono, model = built.scene, built.mono, built.model
+    w = scene.tissue.cell_width_um
+    if solved.coupled is None:
+        xx = res.x.detach().clone().requires_grad_(True)
+        (grad,) = torch.autograd.grad(model.energy(xx, res.params), xx)
+        fw = scene.output.traction_filter_width_um or w
+        tr = normal_traction(grad, res.x, mono, filter_width=fw, on_support=mono.boundary)
+        r_max = float(np.linalg.norm(mono.cell_centres, axis=1).max())
+        prof = radial_profile(tr["points"], tr["traction_filtered"], tr["weight"], centre=(0.0, 0.0),
+                              bins=scene.output.profile_bins, r_max=r_max, sectors=scene.output.sectors)
+        bal = force_balance(grad, mono, mono.boundary)
+        return dict(base, result=res, grad=grad, traction=tr, profile=prof, balance=bal)
+    coupled, gparams, rigid, jdofs = solved.coupled, solved.gel_params, solved.rigid_start, solved.dofs
+    xx = res.x.detach().clone().requires_grad_(True)
+    (grad_t,) = torch.autograd.grad(model.energy(xx, res.params), xx)
+    (grad_g,) = torch.autograd.grad(coupled.gel_term.energy(xx, gparams), xx)
+    fw = scene.output.traction_filter_width_um or w
+    on_support = np.zeros(coupled.n_nodes, bool)
+    on_support[: mono.n_nodes] = mono.boundary
+    itf = interface_tractions(grad_g, res.x, coupled.gel, filter_width=fw, on_support=on_support)
+    r_max = float(np.linalg.norm(mono.cell_centres, axis=1).max())
+    bins, sectors = scene.output.profile_bins, scene.output.sectors
+
+    def prof_of(key):
+        return radial_profile(itf["points"], itf[key], itf["weight"], centre=(0.0, 0.0), bins=bins, r_max=r_max,
+                              sectors=sectors)
+
+    tr = {"nodes": itf["nodes"], "points": itf["points"], "force_z": itf["force"][:, 2], "area": itf["area"],
+          "weight": itf["weight"], "traction": itf["normal_traction"], "traction_filtered": itf["normal_traction_filtered"]}
+    bal = gel_force_balance(grad_g, coupled.gel, jdofs, grad_t=grad_t)
+    return dict(base, result=res, grad=grad_t, traction=tr, profile=prof_of("normal_traction_filtered"),
+                balance=bal, coupled=coupled, gel_params=gparams, interface=itf, rigid_start=rigid,
+                radial_profile=prof_of("radial_traction_filtered"), indentation_profile=prof_of("indentation"))
+
+
+def simulate(scene: Scene, device=None, callback=None, profile=None, rigid_start=None,
+             allow_large: bool = False) -> dict:
+    """Build, relax and observe the scene (``observe(solve(build(...)))``); no files written.
+
+    Arguments as :func:`build` and :func:`solve`; returns the dict of :func:`observe`.
+    """
+    built = build(scene, device=device, profile=profile, allow_large=allow_large)
+    return observe(solve(built, callback=callback, rigid_start=rigid_start))
+
+
+def _relax_rigid(model, params, opts: RelaxOptions, levels: int, callback, rim: str = "clamped"):
+    """The tissue on the rigid substrate (basal z = 0, sliding; outer rim held by ``rim``):
+    a direct relax, or continuation over ``levels`` coarser refinements."""
+    if levels:
+        return relax_coarse_to_fine(model, params, "rigid", opts, levels=levels, callback=callback, rim=rim)
+    return relax(model, params, model.rigid_substrate_dofs(rim=rim), options=opts, callback=callback)
