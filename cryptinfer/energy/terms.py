@@ -6,7 +6,8 @@ Every term reads its parameters from the ``params`` mapping at call time:
 term                parameters                     energy
 ==================  =============================  =====================================
 SurfaceTension      ``gamma`` (F, 2) tension per   ``sum_t Gamma_t A_t``, Gamma_t = sum of
-                    (face, owner), nN/um = mN/m    the owners' tensions of t's face
+                    (face, owner), nN/um = mN/m;   the owners' tensions of t's face,
+                    ``tension_factor`` (T,) opt.   times the factor (a laser cut)
 VolumePenalty       ``kappa`` (), ``V0`` (C,),     ``sum_c kappa/2 (V_c - V0_c)^2
                     ``vol_multiplier`` (C,) opt.   + lambda_c (V_c - V0_c)`` (augmented
                                                    Lagrangian when lambda is updated)
@@ -33,10 +34,12 @@ __all__ = ["SurfaceTension", "VolumePenalty", "LineTension", "MembraneRegularise
            "triangle_tensions", "membrane_psi"]
 
 
-def triangle_tensions(gamma: torch.Tensor, topo: Topology) -> torch.Tensor:
-    """(T,) summed tension ``Gamma_t`` of every triangle from per-(face, owner) ``gamma`` (F, 2)."""
+def triangle_tensions(gamma: torch.Tensor, topo: Topology, factor: torch.Tensor | None = None) -> torch.Tensor:
+    """(T,) summed tension ``Gamma_t`` of every triangle from per-(face, owner) ``gamma`` (F, 2),
+    times the per-triangle ``factor`` (T,) if given (``cryptinfer.cuts``: ablated triangles)."""
     g = gamma[topo.tri_face]
-    return torch.where(topo.tri_cells >= 0, g, torch.zeros_like(g)).sum(-1)
+    G = torch.where(topo.tri_cells >= 0, g, torch.zeros_like(g)).sum(-1)
+    return G if factor is None else G * factor
 
 
 def _area_local(xe, G):
@@ -57,11 +60,12 @@ class SurfaceTension(EnergyTerm):
 
     def energy(self, x, params, geo=None):
         geo = TriangleGeometry(x) if geo is None else geo
-        return (triangle_tensions(params["gamma"], self.topo) * geo.areas(self.topo.tri)).sum()
+        G = triangle_tensions(params["gamma"], self.topo, params.get("tension_factor"))
+        return (G * geo.areas(self.topo.tri)).sum()
 
     def elements(self, x, params):
-        return [Elements(self.topo.tri, _area_local, (triangle_tensions(params["gamma"], self.topo),),
-                         translation_invariant=True, hessian=area_hessian)]
+        G = triangle_tensions(params["gamma"], self.topo, params.get("tension_factor"))
+        return [Elements(self.topo.tri, _area_local, (G,), translation_invariant=True, hessian=area_hessian)]
 
 
 def _tetvol_local(xe, W, Wo):
