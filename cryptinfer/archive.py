@@ -23,6 +23,8 @@ Layout
                                    (reference/final positions, tets), interface fields
                                    (normal/radial tractions, indentation), their profiles
                                    and the gel's force balance (same tree rules as /extra)
+    /cut/...                       only with a laser cut: points, recoil (um), the cut triangles,
+                                   the region and the step (same tree rules as /extra)
     /extra/...                     optional: nested dicts become groups, arrays become
                                    datasets, str/int/float/bool become attributes
 
@@ -209,6 +211,8 @@ def _write(f: h5py.File, a: dict) -> None:
                  f"profile/{k}")
     if a.get("gel") is not None:
         _write_tree(f.create_group("gel"), a["gel"], units, table, "gel")
+    if a.get("cut") is not None:
+        _write_tree(f.create_group("cut"), a["cut"], units, table, "cut")
     if a["extra"] is not None:
         if not isinstance(a["extra"], Mapping):
             raise TypeError(f"extra must be a dict or None, got {type(a['extra']).__name__}")
@@ -218,7 +222,7 @@ def _write(f: h5py.File, a: dict) -> None:
 def write_archive(path, *, config: dict, versions: dict, units: dict, signs: dict, reference_positions,
                   final_positions, topology: dict, cell_volumes, volume_rel_error, energy_breakdown: dict,
                   solver_report: dict, traction: dict, profile: dict, extra: dict | None = None,
-                  gel: dict | None = None) -> Path:
+                  gel: dict | None = None, cut: dict | None = None) -> Path:
     """Write a scene's results to one HDF5 archive, atomically (layout: module docstring).
 
     Parameters
@@ -236,6 +240,7 @@ def write_archive(path, *, config: dict, versions: dict, units: dict, signs: dic
     profile : name -> array (see :func:`cryptinfer.traction.radial_profile`).
     extra : optional nested dict of arrays and scalars.
     gel : optional nested dict (deformable substrate only), written under ``/gel``.
+    cut : optional nested dict (a scene with ``[cut]``), written under ``/cut``.
 
     Returns the path. Raises ``ValueError`` for wrong shapes or names and ``TypeError`` for
     values that cannot be stored; in either case no file (and no temporary file) remains.
@@ -245,7 +250,7 @@ def write_archive(path, *, config: dict, versions: dict, units: dict, signs: dic
     args = dict(config=config, versions=versions, units=dict(units), signs=signs,
                 reference_positions=reference_positions, final_positions=final_positions, topology=topology,
                 cell_volumes=cell_volumes, volume_rel_error=volume_rel_error, energy_breakdown=energy_breakdown,
-                solver_report=solver_report, traction=traction, profile=profile, extra=extra, gel=gel)
+                solver_report=solver_report, traction=traction, profile=profile, extra=extra, gel=gel, cut=cut)
     with atomic_path(path, ".h5") as tmp, h5py.File(tmp, "w") as f:
         _write(f, args)
     return path

@@ -29,7 +29,7 @@ import torch
 from .mesh import APICAL, LATERAL, Monolayer
 from .solver import RelaxOptions, relax
 
-__all__ = ["CutRegion", "cut_triangles", "recoil", "recoil_profile", "SHAPES", "FACES"]
+__all__ = ["CutRegion", "cut_triangles", "recoil", "recoil_profile", "region_of", "cut_simulation", "SHAPES", "FACES"]
 
 SHAPES = ("segment", "disc")
 FACES = ("apical", "apical+lateral")
@@ -175,3 +175,32 @@ def recoil_profile(out: dict, region: CutRegion, bins) -> dict:
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = np.where(n > 0, s / np.maximum(n, 1), np.nan)
     return {"distance_um": 0.5 * (edges[1:] + edges[:-1]), "perpendicular_um": mean, "count": n}
+
+
+def region_of(cfg) -> CutRegion:
+    """The :class:`CutRegion` of a scene's ``[cut]`` section (:class:`~cryptinfer.scene.config.CutConfig`)."""
+    return CutRegion(shape=cfg.shape, center_um=tuple(cfg.center_um), angle_deg=cfg.angle_deg, length_um=cfg.length_um,
+                     width_um=cfg.width_um, radius_um=cfg.radius_um, faces=cfg.faces, depth_um=cfg.depth_um)
+
+
+def cut_simulation(sim: dict) -> dict:
+    """The recoil of the scene's ``[cut]`` from a :func:`~cryptinfer.scene.run.simulate` result
+    (rigid substrate or gel: on a gel the step moves tissue and gel together)."""
+    cfg = sim["scene"].cut
+    if cfg is None:
+        raise ValueError("the scene has no [cut] section")
+    res = sim["result"]
+    if not res.success:
+        raise ValueError(f"the equilibrium did not converge ({res.message}): no cut from it")
+    region = region_of(cfg)
+    if "coupled" in sim:
+        model, params, dofs = sim["coupled"], sim["gel_params"], sim["coupled"].dofs()
+    else:
+        model, params = sim["model"], res.params
+        dofs = model.rigid_substrate_dofs(rim=sim["scene"].substrate.rim)
+    opts = RelaxOptions(gtol=sim["scene"].solver.gtol, xtol=sim["scene"].solver.xtol,
+                        width=sim["scene"].tissue.cell_width_um)
+    out = recoil(model, params, dofs, res.x, region, residual=cfg.residual, viscosity=cfg.viscosity,
+                 gamma_ref=sim["scene"].tension.gamma_max_mN_per_m, options=opts)
+    out["region"] = region
+    return out

@@ -146,3 +146,43 @@ def plot_gel_profiles(path, normal: dict, radial: dict, indentation: dict, title
     path = Path(path)
     fig.savefig(path, dpi=120)
     return path
+
+
+def plot_cut(path, cut: dict, profile: dict | None = None, title: str | None = None) -> Path:
+    """The in-plane recoil of the apical nodes as arrows over the tissue, the cut region drawn
+    (left), and for a segment the perpendicular recoil against the distance from it (right).
+
+    ``cut``: :func:`cryptinfer.cuts.recoil`'s result with its ``region``; ``profile``:
+    :func:`cryptinfer.cuts.recoil_profile`'s. Lengths in um. Returns the path.
+    """
+    fig = _figure(figsize=(11, 4.6) if profile is not None else (6, 5.5))
+    ax = fig.add_subplot(1, 2 if profile is not None else 1, 1)
+    P, u = _np(cut["points"])[:, :2], _np(cut["recoil"])[:, :2]
+    mag = np.hypot(u[:, 0], u[:, 1])
+    extent = float(np.ptp(P[:, 0])) if len(P) else 1.0
+    scale = max(float(mag.max()), 1e-300) / (0.08 * extent)   # the longest arrow: 8% of the tissue's width
+    ax.quiver(P[:, 0], P[:, 1], u[:, 0], u[:, 1], mag, cmap="viridis", angles="xy", scale_units="xy", scale=scale)
+    reg = cut["region"]
+    c = np.asarray(reg.center_um)
+    if reg.shape == "disc":
+        t = np.linspace(0, 2 * np.pi, 100)
+        ax.plot(c[0] + reg.radius_um * np.cos(t), c[1] + reg.radius_um * np.sin(t), "r-", lw=1.5)
+    else:
+        d, n = reg.direction, reg.normal
+        corners = [c + sa * 0.5 * reg.length_um * d + sb * 0.5 * reg.width_um * n
+                   for sa, sb in ((1, 1), (-1, 1), (-1, -1), (1, -1), (1, 1))]
+        ax.plot([q[0] for q in corners], [q[1] for q in corners], "r-", lw=1.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (um)")
+    ax.set_ylabel("y (um)")
+    ax.set_title(title or "apical recoil after the cut (shape, not magnitude)", fontsize=9)
+    if profile is not None:
+        ax2 = fig.add_subplot(1, 2, 2)
+        ax2.plot(profile["distance_um"], profile["perpendicular_um"], "o-")
+        ax2.axhline(0, color="k", lw=0.5)
+        ax2.axvline(0, color="r", lw=0.8)
+        ax2.set_xlabel("distance from the cut (um, along its normal)")
+        ax2.set_ylabel("perpendicular recoil (um)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return Path(path)

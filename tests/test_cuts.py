@@ -106,3 +106,20 @@ def test_bad_cut_regions_are_refused():
         CutRegion(shape="ring")
     with pytest.raises(ValueError, match="width_um"):
         CutRegion(width_um=0.0)
+
+
+def test_a_scene_with_a_cut_section_writes_the_recoil(tmp_path):
+    from cryptinfer.cli import main
+    import h5py
+    s = tmp_path / "cut.toml"
+    s.write_text("[tissue]\nrings = 4\nrefinement = 1\n[cut]\nshape = 'segment'\n"
+                 "center_um = [12.0, 0.0]\nangle_deg = 90.0\nlength_um = 12.0\nwidth_um = 3.0\n")
+    out = tmp_path / "o"
+    assert main(["run", str(s), "--out", str(out)]) == 0
+    with h5py.File(out / "crypt.h5") as h:
+        assert h["cut/recoil"].shape == h["cut/points"].shape and h["cut/recoil"].attrs["units"] == "um"
+        assert len(h["cut/cut_triangles"]) > 0 and "perpendicular_profile" in h["cut"]
+    assert (out / "cut.png").stat().st_size > 0
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[cut]\nresidual = 0\n")
+    assert main(["run", str(bad), "--out", str(tmp_path / "b")]) == 2 and not (tmp_path / "b").exists()

@@ -34,7 +34,7 @@ from typing import Any, Mapping
 
 __all__ = [
     "SceneError", "Scene", "TissueConfig", "TensionConfig", "SubstrateConfig", "EffectsConfig",
-    "SolverConfig", "OutputConfig", "load_scene", "parse_scene", "scene_from_toml_string",
+    "SolverConfig", "OutputConfig", "CutConfig", "load_scene", "parse_scene", "scene_from_toml_string",
     "default_scene", "DEFAULT_SCENE_PATH",
 ]
 
@@ -264,10 +264,41 @@ class OutputConfig:
     sectors: int = _int(6, 2)
 
 
+@dataclass(frozen=True)
+class CutConfig:
+    """``[cut]``: a laser cut after the equilibrium (off unless the section is given;
+    docs/physics.md §9, :mod:`cryptinfer.cuts`).
+
+    Attributes
+    ----------
+    shape : ``"segment"`` or ``"disc"``.
+    center_um : [x, y], the region's centre in the apical plane (um; the crypt axis is 0, 0).
+    angle_deg : a segment's direction, degrees counter-clockwise from +x.
+    length_um, width_um : a segment's length and width (um), > 0.
+    radius_um : a disc's radius (um), > 0.
+    faces : ``"apical"`` or ``"apical+lateral"`` (lateral faces to ``depth_um`` below the
+        apical surface).
+    residual : tension factor of the cut triangles, in (0, 1] (1e-3: nearly zero).
+    viscosity : the recoil step's membrane modulus (units of gamma_max), > 0.
+    """
+
+    shape: str = _choice("segment", ("segment", "disc"))
+    center_um: tuple = _f((0.0, 0.0), "pair", "a pair of numbers [x, y] (um)")
+    angle_deg: float = _f(0.0, "float", "a number (degrees)", lambda v: True)
+    length_um: float = _num(12.0, _pos)
+    width_um: float = _num(1.5, _pos)
+    radius_um: float = _num(3.0, _pos)
+    faces: str = _choice("apical", ("apical", "apical+lateral"))
+    depth_um: float = _num(0.0)
+    residual: float = _f(1e-3, "float", "a number in (0, 1]", lambda v: 0 < v <= 1)
+    viscosity: float = _num(20.0, _pos)
+
+
 _SECTIONS: dict[str, type] = {
     "tissue": TissueConfig, "tension": TensionConfig, "substrate": SubstrateConfig,
-    "effects": EffectsConfig, "solver": SolverConfig, "output": OutputConfig,
+    "effects": EffectsConfig, "solver": SolverConfig, "output": OutputConfig, "cut": CutConfig,
 }
+_OPTIONAL_SECTIONS = ("cut",)   # off unless given
 
 
 @dataclass(frozen=True)
@@ -284,6 +315,7 @@ class Scene:
     effects: EffectsConfig = field(default_factory=EffectsConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
+    cut: CutConfig | None = None
     source: str = field(default="<default>", compare=False)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
@@ -291,7 +323,10 @@ class Scene:
 
         ``parse_scene(scene.to_dict()) == scene``.
         """
-        return {name: asdict(getattr(self, name)) for name in _SECTIONS}
+        d = {name: asdict(getattr(self, name)) for name in _SECTIONS if getattr(self, name) is not None}
+        if "cut" in d:
+            d["cut"]["center_um"] = list(d["cut"]["center_um"])
+        return d
 
     def updated(self, overrides: Mapping[str, Any]) -> "Scene":
         """A validated copy with ``{"section.key": value}`` overrides (e.g. for ensembles).
@@ -301,6 +336,8 @@ class Scene:
         d = self.to_dict()
         for dotted, value in overrides.items():
             sec, _, key = str(dotted).partition(".")
+            if sec in _OPTIONAL_SECTIONS and sec not in d and key:
+                d[sec] = {}   # an override turns an optional section on
             if sec not in d or not key:
                 raise SceneError(f"{self.source}: override {dotted!r} must be 'section.key' with section one of "
                                  + ", ".join(_SECTIONS))
@@ -362,6 +399,11 @@ def _convert(src: str, section: str, f, v: Any) -> Any:
         if v not in m["choices"]:
             raise bad()
         return v
+    if kind == "pair":
+        if not isinstance(v, (list, tuple)) or len(v) != 2 or any(isinstance(u, bool) or not isinstance(u, (int, float))
+                                                              or not math.isfinite(float(u)) for u in v):
+            raise bad()
+        return (float(v[0]), float(v[1]))
     if kind == "path":
         if not isinstance(v, (str, os.PathLike)) or str(v) == "":
             raise bad()
@@ -401,6 +443,9 @@ def parse_scene(data: Mapping[str, Any], source: str = "<string>", base_dir: str
         raise SceneError(f"{src}: unknown {what}; expected sections: " + ", ".join(f"[{s}]" for s in _SECTIONS))
     parts = {}
     for name, cls in _SECTIONS.items():
+        if name in _OPTIONAL_SECTIONS and name not in data:
+            parts[name] = None
+            continue
         sec = data.get(name, {})
         if not isinstance(sec, Mapping):
             raise SceneError(f"{src}: {name} must be a table [{name}], got {sec!r} ({_toml_type(sec)})")
@@ -442,7 +487,8 @@ def parse_scene(data: Mapping[str, Any], source: str = "<string>", base_dir: str
         out["traction_filter_width_um"] = tissue.cell_width_um
     return Scene(tissue=tissue, tension=TensionConfig(**ten), substrate=SubstrateConfig(**parts["substrate"]),
                  effects=EffectsConfig(**parts["effects"]), solver=SolverConfig(**parts["solver"]),
-                 output=OutputConfig(**out), source=src)
+                 output=OutputConfig(**out), cut=None if parts["cut"] is None else CutConfig(**parts["cut"]),
+                 source=src)
 
 
 def scene_from_toml_string(text: str, source: str = "<string>", base_dir: str | os.PathLike | None = None) -> Scene:

@@ -89,6 +89,21 @@ def _summary(sim, wall):
     return out
 
 
+def _cut_tree(cut: dict | None) -> dict | None:
+    """The ``/cut`` group: the apical nodes before the step and their recoil (um), the cut
+    triangles, the region and the step's viscosity and residual."""
+    if cut is None:
+        return None
+    reg = cut["region"]
+    tree = {"points": cut["points"], "recoil": cut["recoil"], "apical_nodes": np.asarray(cut["apical"]),
+            "cut_triangles": np.nonzero(cut["cut"])[0], "viscosity_gamma_max": cut["viscosity"],
+            "residual": cut["residual"], "note": cut["note"], "step_message": cut["message"],
+            "region": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(reg).items()}}
+    if "profile" in cut:
+        tree["perpendicular_profile"] = cut["profile"]
+    return tree
+
+
 def _write(sim, out: Path, summary: dict) -> list[Path]:
     scene, mono, res, tr, prof, bal = sim["scene"], sim["mono"], sim["result"], sim["traction"], sim["profile"], sim["balance"]
     topo = {"tri": mono.tri, "tri_face": mono.tri_face, "face_kind": mono.face_kind, "face_cells": mono.face_cells,
@@ -119,6 +134,11 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
                        "lam_kPa": float(sim["gel_params"]["gel_lam"]), "mu_kPa": float(sim["gel_params"]["gel_mu"])},
         }
     units = dict(UNITS)
+    if sim.get("cut") is not None:
+        units.update({"/cut/points": "um", "/cut/recoil": "um", "/cut/apical_nodes": "1", "/cut/cut_triangles": "1",
+                      "/cut/viscosity_gamma_max": "gamma_max", "/cut/residual": "1",
+                      "/cut/perpendicular_profile/distance_um": "um", "/cut/perpendicular_profile/perpendicular_um": "um",
+                      "/cut/perpendicular_profile/count": "1"})
     if gel_tree is not None:
         units.update({"/gel/profiles/indentation/mean": "um", "/gel/profiles/indentation/std": "um",
                       "/gel/profiles/indentation/sector_means": "um"})
@@ -129,11 +149,16 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
                            cell_volumes=res.volumes, volume_rel_error=res.volume_rel_error,
                            energy_breakdown=res.breakdown, solver_report=solver, traction=traction, profile=profile,
                            extra={"gamma": sim["gamma"], "summary": {k: v for k, v in summary.items() if k != "energy_terms"}},
-                           gel=gel_tree)]
+                           gel=gel_tree, cut=_cut_tree(sim.get("cut")))]
     if scene.output.vtu:
         tn = np.zeros(mono.n_nodes)
         tn[np.asarray(tr["nodes"].cpu())] = np.asarray(tr["traction_filtered"].detach().cpu())
-        files.append(write_vtu(out / "crypt.vtu", mono, x_t, sim["gamma"], point_data={"normal_traction_kPa": tn}))
+        pdata = {"normal_traction_kPa": tn}
+        if sim.get("cut") is not None:
+            rc = np.zeros((mono.n_nodes, 3))
+            rc[sim["cut"]["apical"]] = sim["cut"]["recoil"].cpu().numpy()
+            pdata["recoil_um"] = rc
+        files.append(write_vtu(out / "crypt.vtu", mono, x_t, sim["gamma"], point_data=pdata))
         if gel_tree is not None:
             files.append(write_gel_vtu(out / "gel.vtu", gel, res.x))
     if scene.output.png:
@@ -149,6 +174,9 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
                                                gel_tree["profiles"]["indentation"],
                                                title=f"{banner}crypt on a gel, E = {scene.substrate.E_kPa:g} kPa, "
                                                      f"nu = {scene.substrate.nu:g}"))
+            if sim.get("cut") is not None:
+                from ..plots import plot_cut
+                files.append(plot_cut(out / "cut.png", sim["cut"], sim["cut"].get("profile")))
         else:
             log.warning("matplotlib is not installed: no PNG (pip install cryptinfer[plot])")
     return files
@@ -156,7 +184,7 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
 
 #: every file :func:`run_scene` may write; those a run does not write are removed from its
 #: directory, so that no result of an earlier run sits beside this one's
-OUTPUT_FILES = ("crypt.h5", "crypt.vtu", "crypt.png", "gel.vtu", "gel_profiles.png")
+OUTPUT_FILES = ("crypt.h5", "crypt.vtu", "crypt.png", "gel.vtu", "gel_profiles.png", "cut.png")
 
 
 def run_scene(scene: Scene, out_dir, device=None, profile=None, rigid_start=None, allow_large: bool = False) -> dict:
@@ -187,7 +215,24 @@ def run_scene(scene: Scene, out_dir, device=None, profile=None, rigid_start=None
 
     sim = simulate(scene, device=device, callback=progress, profile=profile, rigid_start=rigid_start,
                    allow_large=allow_large)
+    if scene.cut is not None:
+        from ..cuts import cut_simulation, recoil_profile
+        if sim["result"].success:
+            cut = cut_simulation(sim)
+            if cut["region"].shape == "segment":
+                half = 0.5 * max(6.0 * scene.tissue.cell_width_um, cut["region"].width_um)
+                cut["profile"] = recoil_profile(cut, cut["region"], np.linspace(-half, half, 17))
+            sim["cut"] = cut
+            log.info("cut: %d triangles at residual %g, viscosity %g gamma_max; largest in-plane recoil %.3g um "
+                     "(the pattern's shape, not its magnitude)", int(cut["cut"].sum()), cut["residual"],
+                     cut["viscosity"], float(cut["recoil"][:, :2].abs().max()))
+        else:
+            log.warning("the equilibrium did not converge: no cut")
     summary = _summary(sim, time.perf_counter() - t0)
+    if sim.get("cut") is not None:
+        summary["cut_triangles"] = int(sim["cut"]["cut"].sum())
+        summary["cut_max_inplane_recoil_um"] = float(sim["cut"]["recoil"][:, :2].abs().max())
+        summary["cut_step_ok"] = bool(sim["cut"]["ok"])
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}-", dir=out_dir.parent))
     try:
