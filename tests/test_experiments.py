@@ -80,3 +80,12 @@ def test_robustness_map_smoke(tmp_path):
     rows = {r["rings"]: r for r in res["rows"]}
     assert rows[4]["outcome"] == "converged" and not rows[4]["warned"]
     assert rows[3]["warned"]
+
+
+def test_laser_cuts_smoke(tmp_path):
+    res = _load("laser_cuts").main(tmp_path, smoke=True)
+    rows = res["rows"]
+    assert len(rows) == 4 and all(r["step_ok"] and r["triangles"] > 0 for r in rows)
+    assert max(r["peak_relative"] for r in rows) == 1.0
+    assert all(0 < r["decay_length_um"] < 30 for r in rows)
+    assert (tmp_path / "laser_cuts.json").exists()
