@@ -213,3 +213,25 @@ def test_bad_unit_option_and_array_nan(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "f.npz" in err and "column 'tx'" in err and "(3, 4)" in err
     assert outputs(tmp_path) == []
+
+
+@pytest.mark.parametrize("opt", [["--mu", "nan"], ["--mu", "-1"], ["--pixel-size", "-0.5"], ["--U", "inf"],
+                                 ["--sigma-0", "nan"], ["--crypt-factor", "0"], ["--lam-mu-ratio", "-2"],
+                                 ["--bin-width", "0"], ["--n-gauss", "0"]])
+def test_out_of_range_or_non_finite_options_exit_2_and_write_nothing(tmp_path, capsys, opt):
+    r = np.linspace(0, 3, 31)
+    f = tmp_path / "p.csv"
+    write_radial_csv(f, r, {"T": profile(r)})
+    assert main_msm([str(f), "--out", str(tmp_path / "out.h5"), *opt]) == 2
+    err = capsys.readouterr().err
+    assert opt[0] in err and "Traceback" not in err
+    assert outputs(tmp_path) == []
+
+
+def test_out_naming_a_directory_exits_2(tmp_path, capsys):
+    r = np.linspace(0, 3, 31)
+    f = tmp_path / "p.csv"
+    write_radial_csv(f, r, {"T": profile(r)})
+    (tmp_path / "outdir").mkdir()
+    assert main_msm([str(f), "--out", str(tmp_path / "outdir")]) == 2
+    assert "is a directory" in capsys.readouterr().err and list((tmp_path / "outdir").iterdir()) == []

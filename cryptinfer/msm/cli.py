@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import sys
 import time
@@ -123,9 +124,32 @@ def _validate(args):
         except ValueError:
             raise _Bad(f"--sigma-0: expected 'min' or a number in mN/m, got '{args.sigma_0}'") \
                 from None
+    def check(name, v, ok, expect):
+        if v is not None and not (math.isfinite(v) and ok(v)):
+            raise _Bad(f"--{name}: expected {expect}, got {v}")
+
+    pos = (lambda v: v > 0, "a positive finite number")
+    for name, v, (ok, expect) in (("pixel-size", args.pixel_size, pos), ("bin-width", args.bin_width, pos),
+                                  ("r-max", args.r_max, pos), ("mu", args.mu, pos),
+                                  ("lam-mu-ratio", args.lam_mu_ratio, (lambda v: v > -1.0, "a finite number > -1")),
+                                  ("crypt-radius", args.crypt_radius, pos), ("crypt-factor", args.crypt_factor, pos),
+                                  ("lam-crypt-factor", args.lam_crypt_factor, pos),
+                                  ("U", args.U, (lambda v: True, "a finite number (um)"))):
+        check(name, v, ok, expect)
+    if args.center is not None:
+        for c in args.center:
+            check("center", c, lambda v: True, "two finite numbers")
+    if args.sigma_0 != "min":
+        check("sigma-0", float(args.sigma_0), lambda v: True, "'min' or a finite number in mN/m")
+    if args.n_gauss < 1:
+        raise _Bad(f"--n-gauss: expected an integer >= 1, got {args.n_gauss}")
+    if os.path.isdir(args.out):
+        raise _Bad(f"--out {args.out!r} is a directory; give the archive's file name (e.g. {args.out}/msm.h5)")
     out_dir = os.path.dirname(os.path.abspath(args.out))
     if not os.path.isdir(out_dir):
         raise _Bad(f"--out: directory '{out_dir}' does not exist")
+    if not os.access(out_dir, os.W_OK | os.X_OK):
+        raise _Bad(f"--out: directory '{out_dir}' is not writable")
     if args.bootstrap < 0 or not (0 < args.level < 1):
         raise _Bad("--bootstrap must be >= 0 and 0 < --level < 1")
 
