@@ -39,7 +39,10 @@ def _run_scene(args) -> int:
           f"gamma_max = {scene.tension.gamma_max_mN_per_m:g} mN/m, cell {scene.tissue.cell_width_um:g} x "
           f"{scene.tissue.cell_height_um:g} um, substrate {scene.substrate.kind}")
     try:
-        s = run_scene(scene, args.out, profile=profile, allow_large=args.allow_large)
+        if getattr(args, "from_archive", "absent") != "absent" and scene.cut is None:
+            raise SceneError(f"{args.scene}: cryptinfer cut needs a [cut] section in the scene")
+        s = run_scene(scene, args.out, profile=profile, allow_large=args.allow_large,
+                      from_archive=getattr(args, "from_archive", None))
     except SceneError as e:
         print(f"cryptinfer run: {e}", file=sys.stderr)
         return 2
@@ -100,6 +103,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--allow-large", action="store_true",
                      help="build scenes of more than a million triangles and tetrahedra (about 1 GB)")
     run.set_defaults(func=_run_scene)
+    cu = sub.add_parser("cut", help="a laser cut ([cut] section of the scene) of the scene's equilibrium")
+    cu.add_argument("scene", help="scene TOML file with a [cut] section")
+    cu.add_argument("--from", dest="from_archive", default=None, metavar="CRYPT.h5",
+                    help="cut the equilibrium of this archive of the same scene instead of relaxing it (rigid substrate)")
+    cu.add_argument("--out", default="cryptinfer-cut", help="output directory (default: ./cryptinfer-cut)")
+    cu.add_argument("--allow-large", action="store_true", help="as for run")
+    cu.set_defaults(func=_run_scene)
     sh = sub.add_parser("shapes", help="relax the cases with exact answers (sphere, spherical cap, monolayer)")
     sh.add_argument("--out", default="cryptinfer-shapes", help="output directory (default: ./cryptinfer-shapes)")
     sh.add_argument("--n", type=int, default=4, help="refinement: segments per junction edge (default 4)")

@@ -123,3 +123,24 @@ def test_a_scene_with_a_cut_section_writes_the_recoil(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[cut]\nresidual = 0\n")
     assert main(["run", str(bad), "--out", str(tmp_path / "b")]) == 2 and not (tmp_path / "b").exists()
+
+
+def test_cut_command_reads_an_archived_equilibrium(tmp_path, capsys):
+    from cryptinfer.cli import main
+    import h5py
+    base = "[tissue]\nrings = 4\nrefinement = 1\n"
+    cut = "[cut]\nshape = 'disc'\ncenter_um = [0.0, 0.0]\nradius_um = 6.0\n"
+    s0, s1 = tmp_path / "s0.toml", tmp_path / "s1.toml"
+    s0.write_text(base)
+    s1.write_text(base + cut)
+    assert main(["run", str(s0), "--out", str(tmp_path / "eq")]) == 0
+    assert main(["cut", str(s1), "--from", str(tmp_path / "eq" / "crypt.h5"), "--out", str(tmp_path / "c")]) == 0
+    with h5py.File(tmp_path / "c" / "crypt.h5") as h:
+        assert h["cut/recoil"].shape[1] == 3 and h.attrs["success"]
+    other = tmp_path / "s2.toml"
+    other.write_text(base + "[tension]\nlateral = 0.2\n" + cut)
+    capsys.readouterr()
+    assert main(["cut", str(other), "--from", str(tmp_path / "eq" / "crypt.h5"), "--out", str(tmp_path / "d")]) == 2
+    assert "not an equilibrium of this scene" in capsys.readouterr().err and not (tmp_path / "d").exists()
+    assert main(["cut", str(s0), "--out", str(tmp_path / "e")]) == 2
+    assert "[cut] section" in capsys.readouterr().err

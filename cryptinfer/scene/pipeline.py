@@ -32,7 +32,7 @@ from ..traction import force_balance, normal_traction, radial_profile
 from .config import Scene
 from .profiles import margin_tension, neumann_margin, pattern_clearance, tension_pattern
 
-__all__ = ["Built", "Solved", "build", "solve", "observe", "simulate", "estimate_size", "MAX_TRIANGLES",
+__all__ = ["Built", "Solved", "build", "solve", "observe", "simulate", "from_positions", "estimate_size", "MAX_TRIANGLES",
            "build_monolayer_from_scene"]
 
 log = logging.getLogger("cryptinfer.scene.run")   # the run's log: one logger for a scene's pre-run checks and relax
@@ -255,6 +255,36 @@ def observe(solved: Solved) -> dict:
     return dict(base, result=res, grad=grad_t, traction=tr, profile=prof_of("normal_traction_filtered"),
                 balance=bal, coupled=coupled, gel_params=gparams, interface=itf, rigid_start=rigid,
                 radial_profile=prof_of("radial_traction_filtered"), indentation_profile=prof_of("indentation"))
+
+
+def from_positions(built: Built, x, source: str = "<positions>") -> Solved:
+    """A rigid-substrate equilibrium read back (e.g. an archive's ``/mesh/final_positions``,
+    (N, 3) um) instead of relaxed: checked to be an equilibrium of this build's model at its
+    stopping tolerance (``ValueError`` naming ``source`` otherwise)."""
+    from scipy.optimize import OptimizeResult
+    scene, model, params = built.scene, built.model, built.params
+    if scene.substrate.kind != "rigid":
+        raise ValueError(f"{source}: an equilibrium can be read back for a rigid-substrate scene only")
+    x = torch.as_tensor(np.asarray(x), dtype=model.dtype, device=model.device)
+    if tuple(x.shape) != (model.n_nodes, 3) or not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{source}: positions of shape {tuple(x.shape)} (finite) do not fit this scene's tissue "
+                         f"({model.n_nodes}, 3)")
+    dofs = model.rigid_substrate_dofs(rim=scene.substrate.rim)
+    xx = x.detach().clone().requires_grad_(True)
+    (g,) = torch.autograd.grad(model.energy(xx, params), xx)
+    gmax = float(model.reduced_dofs(x, dofs).restrict(g.reshape(-1)).abs().max())
+    tol = 10.0 * built.options.gtol * float(params["gamma"].abs().max()) * scene.tissue.cell_width_um
+    if not gmax <= tol:
+        raise ValueError(f"{source}: the positions are not an equilibrium of this scene (max|B^T grad W| = "
+                         f"{gmax:.3g} nN > {tol:.3g}): was it written by another scene?")
+    with torch.no_grad():
+        V = model.volumes(x)
+    res = OptimizeResult(x=x, success=True, status=0, message=f"equilibrium read from {source}", n_outer=0, nit=0,
+                         nhvp=0, ncg=0, nfev=0, ngev=0, nprecond=0, grad_max=gmax, history=[], params=params,
+                         volumes=V, volume_rel_error=((V - params["V0"]) / params["V0"]).abs(),
+                         breakdown=model.energy.breakdown(x, params), quality=model.quality(x, model.x0()),
+                         options={}, wall_time=0.0)
+    return Solved(built=built, result=res, dofs=dofs)
 
 
 def simulate(scene: Scene, device=None, callback=None, profile=None, rigid_start=None,

@@ -187,11 +187,13 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
 OUTPUT_FILES = ("crypt.h5", "crypt.vtu", "crypt.png", "gel.vtu", "gel_profiles.png", "cut.png")
 
 
-def run_scene(scene: Scene, out_dir, device=None, profile=None, rigid_start=None, allow_large: bool = False) -> dict:
+def run_scene(scene: Scene, out_dir, device=None, profile=None, rigid_start=None, allow_large: bool = False,
+              from_archive=None) -> dict:
     """Simulate ``scene`` and write ``crypt.h5`` (+ ``crypt.vtu``, ``crypt.png``) into ``out_dir``.
 
     ``profile``: an already-read tension profile (the CLI validates it first; default: read it).
-    ``rigid_start``: see :func:`simulate`.
+    ``rigid_start``: see :func:`simulate`. ``from_archive``: a ``crypt.h5`` of this scene whose
+    equilibrium is read back instead of relaxed (rigid substrate; e.g. to cut it).
     ``out_dir`` is checked before the run (it must be, or be creatable as, a writable
     directory); files of :data:`OUTPUT_FILES` that this run does not write are removed from
     it. A run that did not converge still writes its files, marked as failed (the archive's
@@ -213,8 +215,21 @@ def run_scene(scene: Scene, out_dir, device=None, profile=None, rigid_start=None
         log.info("outer %3d: W = %.8g nN um, max|grad W| = %.3e nN, step = %.3e um", info["outer"], info["energy"],
                  info["grad_max"], info["step_max"])
 
-    sim = simulate(scene, device=device, callback=progress, profile=profile, rigid_start=rigid_start,
-                   allow_large=allow_large)
+    if from_archive is None:
+        sim = simulate(scene, device=device, callback=progress, profile=profile, rigid_start=rigid_start,
+                       allow_large=allow_large)
+    else:
+        from ..archive import read_archive
+        from .pipeline import build, from_positions, observe
+        try:
+            arch = read_archive(from_archive)
+        except (OSError, ValueError, KeyError) as exc:
+            raise SceneError(f"{from_archive}: cannot read the archive: {exc}") from None
+        built = build(scene, device=device, profile=profile, allow_large=allow_large)
+        try:
+            sim = observe(from_positions(built, arch["final_positions"], source=str(from_archive)))
+        except ValueError as exc:
+            raise SceneError(str(exc)) from None
     if scene.cut is not None:
         from ..cuts import cut_simulation, recoil_profile
         if sim["result"].success:
