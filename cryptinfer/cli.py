@@ -28,7 +28,7 @@ def _run_scene(args) -> int:
         return 2
     if args.threads_given:
         scene = scene.updated({"solver.threads": args.threads})
-    from .msm.output import check_output_dir
+    from .io import check_output_dir
     try:
         check_output_dir(args.out)
     except ValueError as e:

@@ -1,8 +1,17 @@
-"""Viewer files and JSON summaries (archives for the crypt scenes come with them)."""
+"""Output files: viewer files, JSON summaries, and the helpers every command writes with.
+
+The helpers (one of each in the package): :func:`tmp_beside` and :func:`atomic_path` (a
+temporary file beside its target, published by ``os.replace``), :func:`atomic_replace`
+(publish several together, with the umask's mode), :func:`umask_mode`,
+:func:`check_output_dir` (before any work) and :func:`versions` (recorded with every
+result).
+"""
 from __future__ import annotations
 
 import json
 import os
+import platform
+import sys
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -12,7 +21,75 @@ import numpy as np
 
 from .mesh import Monolayer
 
-__all__ = ["write_vtu", "write_gel_vtu", "write_json_atomic", "atomic_path"]
+__all__ = ["write_vtu", "write_gel_vtu", "write_json_atomic", "atomic_path", "tmp_beside", "atomic_replace",
+           "umask_mode", "check_output_dir", "versions"]
+
+
+def versions() -> dict:
+    """Software versions recorded with every result."""
+    import h5py
+    import scipy
+    import torch
+    try:
+        from importlib.metadata import version
+        ci = version("cryptinfer")
+    except Exception:
+        from . import __version__
+        ci = f"{__version__} (not installed)"
+    return {"cryptinfer": ci, "python": sys.version.split()[0], "torch": torch.__version__,
+            "numpy": np.__version__, "scipy": scipy.__version__, "h5py": h5py.__version__,
+            "platform": platform.platform()}
+
+
+def tmp_beside(path, suffix: str = "") -> str:
+    """A new private (0600) temporary file in the directory of ``path``, hidden (``.name.*``)."""
+    d = os.path.dirname(os.path.abspath(path)) or "."
+    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=suffix, dir=d)
+    os.close(fd)
+    return tmp
+
+
+def umask_mode() -> int:
+    """The mode a new file gets under the process's umask (``0o666 & ~umask``)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def check_output_dir(out, what: str = "--out") -> None:
+    """Raise ValueError unless ``out`` can become (or is) a writable directory.
+
+    Checked before any work: ``out`` must not be an existing file, its nearest existing
+    ancestor must be a writable directory (every missing level is created later)."""
+    out = os.path.abspath(str(out))
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"{what} {out!r} exists and is not a directory")
+    probe = out if os.path.isdir(out) else os.path.dirname(out)
+    while not os.path.exists(probe):
+        probe = os.path.dirname(probe)
+    if not os.path.isdir(probe):
+        raise ValueError(f"{what} {out!r}: {probe!r} is a file, not a directory")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise ValueError(f"{what} {out!r}: {probe!r} is not writable")
+
+
+def atomic_replace(pairs) -> None:
+    """``os.replace`` each (tmp, final) pair; on failure remove all temps.
+
+    Temporary files are private while written (``mkstemp``: 0600); each gets the mode of a new
+    file under the user's umask before it is published, so every result file of a run has
+    the same mode and a lab group reads them all."""
+    mode = umask_mode()
+    try:
+        for tmp, final in pairs:
+            if tmp is not None:
+                os.chmod(tmp, mode)
+                os.replace(tmp, final)
+    finally:
+        for tmp, _ in pairs:
+            if tmp is not None and os.path.exists(tmp):
+                os.unlink(tmp)
+
 
 
 @contextmanager
@@ -20,10 +97,10 @@ def atomic_path(path, suffix: str = ""):
     """Yield a temporary path beside ``path``; on success move it onto ``path`` (``os.replace``),
     on any exception remove it. A reader never sees a half-written file."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".tmp-{path.name}-", suffix=suffix)
-    os.close(fd)
+    tmp = tmp_beside(path, suffix)
     try:
         yield Path(tmp)
+        os.chmod(tmp, umask_mode())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

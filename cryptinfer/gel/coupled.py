@@ -21,7 +21,7 @@ import scipy.sparse as sp
 import torch
 
 from ..energy import Energy
-from ..mesh import BASAL
+from ..traction import basal_triangles
 from ..solver.objective import DofMap
 from ..solver.slaved import LinearDofs, slaved_dofs
 from .energy import NeoHookean, lame
@@ -60,7 +60,7 @@ class TissueOnGel:
         self.tissue, self.mono = model, model.mono
         self.device, self.dtype, self.sides = model.device, model.dtype, sides
         mono = model.mono
-        tri_b = np.asarray(mono.tri)[np.asarray(mono.face_kind)[np.asarray(mono.tri_face)] == BASAL]
+        tri_b = basal_triangles(mono)
         if x_start is None:
             X = np.array(mono.X, dtype=np.float64)
         else:

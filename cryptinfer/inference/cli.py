@@ -60,7 +60,7 @@ class _Bad(ValueError):
 
 
 def _check_out(out: str) -> None:
-    from ..msm.output import check_output_dir
+    from ..io import check_output_dir
     try:
         check_output_dir(out)
     except ValueError as exc:

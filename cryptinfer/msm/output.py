@@ -4,37 +4,14 @@ from __future__ import annotations
 import json
 import logging
 import os
-import platform
-import sys
-import tempfile
 
 import numpy as np
+
+from ..io import atomic_replace, check_output_dir, tmp_beside as _tmp_beside, umask_mode, versions  # noqa: F401
 
 log = logging.getLogger(__name__)
 
 __all__ = ["write_h5", "write_png", "versions", "atomic_replace", "umask_mode", "check_output_dir"]
-
-
-def versions() -> dict:
-    """Software versions recorded with every result."""
-    import h5py
-    import scipy
-    import torch
-    try:
-        from importlib.metadata import version
-        ci = version("cryptinfer")
-    except Exception:
-        ci = "0.1.0 (not installed)"
-    return {"cryptinfer": ci, "python": sys.version.split()[0], "torch": torch.__version__,
-            "numpy": np.__version__, "scipy": scipy.__version__, "h5py": h5py.__version__,
-            "platform": platform.platform()}
-
-
-def _tmp_beside(path, suffix):
-    d = os.path.dirname(os.path.abspath(path)) or "."
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=suffix, dir=d)
-    os.close(fd)
-    return tmp
 
 
 def write_h5(path, datasets: dict, attrs: dict, units: dict) -> str:
@@ -96,45 +73,3 @@ def write_png(path, r, sigma_rr, sigma_tt, names, band=None, sd=None) -> str | N
         log.warning("plotting failed (%s): skipping the PNG", exc)
         return None
     return tmp
-
-
-def umask_mode() -> int:
-    """The mode a new file gets under the process's umask (``0o666 & ~umask``)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-def check_output_dir(out, what: str = "--out") -> None:
-    """Raise ValueError unless ``out`` can become (or is) a writable directory.
-
-    Checked before any work: ``out`` must not be an existing file, its nearest existing
-    ancestor must be a writable directory (every missing level is created later)."""
-    out = os.path.abspath(str(out))
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise ValueError(f"{what} {out!r} exists and is not a directory")
-    probe = out if os.path.isdir(out) else os.path.dirname(out)
-    while not os.path.exists(probe):
-        probe = os.path.dirname(probe)
-    if not os.path.isdir(probe):
-        raise ValueError(f"{what} {out!r}: {probe!r} is a file, not a directory")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise ValueError(f"{what} {out!r}: {probe!r} is not writable")
-
-
-def atomic_replace(pairs) -> None:
-    """``os.replace`` each (tmp, final) pair; on failure remove all temps.
-
-    Temporary files are private while written (``mkstemp``: 0600); each gets the mode of a new
-    file under the user's umask before it is published, so every result file of a run has
-    the same mode and a lab group reads them all."""
-    mode = umask_mode()
-    try:
-        for tmp, final in pairs:
-            if tmp is not None:
-                os.chmod(tmp, mode)
-                os.replace(tmp, final)
-    finally:
-        for tmp, _ in pairs:
-            if tmp is not None and os.path.exists(tmp):
-                os.unlink(tmp)

@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import platform
 import shutil
 import tempfile
 import time
@@ -30,9 +29,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .. import __version__
 from ..archive import write_archive
-from ..io import write_gel_vtu, write_vtu
+from ..io import versions, write_gel_vtu, write_vtu
 from .config import Scene
 from .pipeline import MAX_TRIANGLES, build_monolayer_from_scene, estimate_size, simulate
 
@@ -52,14 +50,6 @@ SIGNS = {
            "radial_traction is the tangential traction's component along e_r (positive when the tissue pulls the gel "
            "surface away from the axis); indentation = u_z of the interface nodes (negative = pushed down)",
 }
-
-
-def _versions():
-    import h5py
-    import scipy
-    return {"cryptinfer": __version__, "python": platform.python_version(), "torch": torch.__version__,
-            "numpy": np.__version__, "scipy": scipy.__version__, "h5py": h5py.__version__,
-            "platform": platform.platform()}
 
 
 def _summary(sim, wall):
@@ -144,7 +134,7 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
                       "/gel/profiles/indentation/sector_means": "um"})
         units.update({f"/gel/balance/{k}": "nN" for k in ("interface", "supports", "residual", "scale")})
         units.update({"/gel/balance/relative": "1", "/gel/balance/coupling_residual": "1"})
-    files = [write_archive(out / "crypt.h5", config=scene.to_dict(), versions=_versions(), units=units, signs=SIGNS,
+    files = [write_archive(out / "crypt.h5", config=scene.to_dict(), versions=versions(), units=units, signs=SIGNS,
                            reference_positions=mono.X, final_positions=x_t, topology=topo,
                            cell_volumes=res.volumes, volume_rel_error=res.volume_rel_error,
                            energy_breakdown=res.breakdown, solver_report=solver, traction=traction, profile=profile,
@@ -200,7 +190,7 @@ def run_scene(scene: Scene, out_dir, device=None, profile=None, rigid_start=None
     root attributes ``success`` and ``status``, the figure's title, the summary).
     Returns the summary dict (also stored in the archive under ``/extra/summary``).
     """
-    from ..msm.output import check_output_dir
+    from ..io import check_output_dir
     from .config import SceneError
     out_dir = Path(out_dir)
     try:
@@ -253,7 +243,7 @@ def run_scene(scene: Scene, out_dir, device=None, profile=None, rigid_start=None
     try:
         files = _write(sim, tmp, summary)
         out_dir.mkdir(exist_ok=True)
-        from ..msm.output import umask_mode
+        from ..io import umask_mode
         mode = umask_mode()
         for f in files:   # one mode for every result file: that of a new file under the umask
             os.chmod(f, mode)
