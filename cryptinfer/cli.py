@@ -63,6 +63,38 @@ def _run_scene(args) -> int:
     return 0 if s["success"] else 1
 
 
+def _ensemble(args) -> int:
+    from .ensemble import EnsembleSpec, run_ensemble
+    from .io import check_output_dir
+    from .scene import SceneError, load_scene
+    try:
+        scene = load_scene(args.scene)
+        sd = {}
+        for item in args.sd:
+            k, sep, v = item.partition("=")
+            if not sep:
+                raise ValueError(f"--sd {item!r}: expected FIELD=SD")
+            sd[k.strip()] = float(v)
+        spec = EnsembleSpec(n=args.n, seed=args.seed, sd=sd)
+        if args.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {args.workers}")
+        check_output_dir(args.out)
+    except (SceneError, ValueError) as e:
+        print(f"cryptinfer ensemble: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        r = run_ensemble(scene, spec, args.out, workers=args.workers, scheduler=args.scheduler,
+                         progress=lambda line: print("  " + line, flush=True))
+    except ValueError as e:
+        print(f"cryptinfer ensemble: error: {e}", file=sys.stderr)
+        return 2
+    obs = r["observables"]
+    print(f"  {r['n_converged']} of {r['n_members']} members converged"
+          + "".join(f"; {k} {v['mean']:.4g} +- {v['sd']:.2g} (n = {v['n']})" for k, v in obs.items())
+          + f"; {args.out}/ensemble.json")
+    return 0 if r["n_converged"] == r["n_members"] else 1
+
+
 def _shapes(args) -> int:
     from .defaults import run_default_cases
     from .io import write_json_atomic
@@ -110,6 +142,16 @@ def build_parser() -> argparse.ArgumentParser:
     cu.add_argument("--out", default="cryptinfer-cut", help="output directory (default: ./cryptinfer-cut)")
     cu.add_argument("--allow-large", action="store_true", help="as for run")
     cu.set_defaults(func=_run_scene)
+    en = sub.add_parser("ensemble", help="N members of a scene with jittered tension patterns, in parallel")
+    en.add_argument("scene", help="scene TOML file")
+    en.add_argument("--n", type=int, required=True, help="number of members")
+    en.add_argument("--out", required=True, help="output directory (member_XXX/ and ensemble.json)")
+    en.add_argument("--seed", type=int, default=0, help="root seed (numpy SeedSequence)")
+    en.add_argument("--sd", action="append", default=[], metavar="FIELD=SD",
+                    help="jitter a [tension] field by a Gaussian of this SD (repeatable), e.g. --sd basal_peak=0.05")
+    en.add_argument("--workers", type=int, default=1, help="parallel processes (1: in this process)")
+    en.add_argument("--scheduler", default=None, metavar="ADDRESS", help="a dask.distributed scheduler to run on")
+    en.set_defaults(func=_ensemble)
     sh = sub.add_parser("shapes", help="relax the cases with exact answers (sphere, spherical cap, monolayer)")
     sh.add_argument("--out", default="cryptinfer-shapes", help="output directory (default: ./cryptinfer-shapes)")
     sh.add_argument("--n", type=int, default=4, help="refinement: segments per junction edge (default 4)")
