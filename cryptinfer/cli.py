@@ -19,12 +19,13 @@ __all__ = ["main", "build_parser"]
 def _run_scene(args) -> int:
     from .scene import SceneError, default_scene, load_scene, scene_profile
     from .scene.run import run_scene
+    cmd = "cryptinfer cut" if hasattr(args, "from_archive") else "cryptinfer run"
 
     try:
         scene = default_scene() if args.scene is None else load_scene(args.scene)
         profile = scene_profile(scene)  # reads and validates a measured profile before anything runs
     except SceneError as e:
-        print(f"cryptinfer run: {e}", file=sys.stderr)
+        print(f"{cmd}: {e}", file=sys.stderr)
         return 2
     if args.threads_given:
         scene = scene.updated({"solver.threads": args.threads})
@@ -32,7 +33,7 @@ def _run_scene(args) -> int:
     try:
         check_output_dir(args.out)
     except ValueError as e:
-        print(f"cryptinfer run: {e}", file=sys.stderr)
+        print(f"{cmd}: {e}", file=sys.stderr)
         return 2
     label = "the default crypt scene" if args.scene is None else args.scene
     print(f"cryptinfer {__version__}: {label}: {scene.tissue.rings} rings, refinement {scene.tissue.refinement}, "
@@ -44,7 +45,7 @@ def _run_scene(args) -> int:
         s = run_scene(scene, args.out, profile=profile, allow_large=args.allow_large,
                       from_archive=getattr(args, "from_archive", None))
     except SceneError as e:
-        print(f"cryptinfer run: {e}", file=sys.stderr)
+        print(f"{cmd}: {e}", file=sys.stderr)
         return 2
     status = "converged" if s["success"] else "FAILED"
     print(f"  {status} in {s['wall_time_s']:.1f} s: {s['outer_steps']} outer / {s['newton_steps']} Newton steps, "

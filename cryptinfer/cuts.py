@@ -193,8 +193,8 @@ def cut_simulation(sim: dict) -> dict:
     if not res.success:
         raise ValueError(f"the equilibrium did not converge ({res.message}): no cut from it")
     region = region_of(cfg)
-    if "coupled" in sim:
-        model, params, dofs = sim["coupled"], sim["gel_params"], sim["coupled"].dofs()
+    if "coupled" in sim:   # the joint relax's parameters (with its final volume multipliers, if any)
+        model, params, dofs = sim["coupled"], res.params, sim["coupled"].dofs()
     else:
         model, params = sim["model"], res.params
         dofs = model.rigid_substrate_dofs(rim=sim["scene"].substrate.rim)

@@ -6,22 +6,25 @@ Voronoi tissue, its own tessellation seed. Member ``i``'s random numbers come fr
 ``numpy.random.SeedSequence(seed).spawn(n)[i]``: the same root seed gives the same members,
 whatever the order they run in.
 
-Members run on a :class:`concurrent.futures.Executor`: in this process (``workers = 1``), a
-process pool (``workers > 1``; each member uses one torch thread), or a dask.distributed
+Members run on a :class:`concurrent.futures.Executor`: in this process (``workers = 1``, with
+the scene's torch threads), a process pool (``workers > 1``; each member one torch thread), or
+a dask.distributed
 cluster (``scheduler = "tcp://..."``: ``Client(scheduler).get_executor()``, the optional
 ``distributed`` package). Each member writes its own directory (``member_XXX/``: the files
 of :func:`cryptinfer.scene.run.run_scene` and ``member.json``) as it finishes; a member
-whose ``member.json`` exists is not run again (resume). A member that fails or does not
-converge is reported with its seed and message and does not stop the others.
+whose ``member.json`` exists for the same resolved scene is not run again (resume). A member
+that fails or does not converge, or whose worker is lost, is reported with its seed and
+message and does not stop the others.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
 import os
 import time
-from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -79,14 +82,17 @@ def members(scene: Scene, spec: EnsembleSpec) -> list[dict]:
     return out
 
 
-def _run_member(scene_dict: dict, source: str, out_dir: str) -> dict:
+def _scene_key(scene: Scene) -> str:
+    """A digest of the member's resolved scene: a record is reused only for the same scene."""
+    return hashlib.sha256(json.dumps(scene.to_dict(), sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _run_member(scene_dict: dict, source: str, out_dir: str, threads: int) -> dict:
     """Run one member in whatever process the executor chose (picklable arguments only)."""
-    import torch
     from .scene.run import run_scene
-    torch.set_num_threads(1)
     t0 = time.perf_counter()
     try:
-        scene = parse_scene(scene_dict, source=source)
+        scene = parse_scene(scene_dict, source=source).updated({"solver.threads": int(threads)})
         s = run_scene(scene, out_dir)
         return {"ok": bool(s["success"]), "message": s["message"], "wall_time_s": time.perf_counter() - t0,
                 "peak_push_kPa": s["peak_push_kPa"], "peak_pull_kPa": s["peak_pull_kPa"],
@@ -95,17 +101,40 @@ def _run_member(scene_dict: dict, source: str, out_dir: str) -> dict:
         return {"ok": False, "message": f"{type(exc).__name__}: {exc}", "wall_time_s": time.perf_counter() - t0}
 
 
-def _executor(workers: int, scheduler: str | None) -> Executor | None:
+def _executor(workers: int, scheduler: str | None):
+    """``(executor, closer)``: None for this process; ``closer()`` releases what it holds."""
     if scheduler is not None:
         try:
             from distributed import Client
         except ImportError:
             raise ValueError("--scheduler needs the dask.distributed package (pip install distributed)") from None
-        return Client(scheduler).get_executor()
+        try:
+            client = Client(scheduler)
+        except Exception as exc:
+            raise ValueError(f"--scheduler {scheduler!r}: cannot connect ({type(exc).__name__}: {exc})") from None
+        ex = client.get_executor()
+        return ex, lambda: (ex.shutdown(wait=True), client.close())
     if workers > 1:
         import multiprocessing as mp
-        return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
-    return None
+        ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+        return ex, lambda: ex.shutdown(wait=True)
+    return None, lambda: None
+
+
+def _json_safe(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _json_safe(u) for k, u in v.items()}
+    if isinstance(v, list):
+        return [_json_safe(u) for u in v]
+    return v
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(_json_safe(obj), indent=2))
+    os.replace(tmp, path)
 
 
 def run_ensemble(scene: Scene, spec: EnsembleSpec, out_dir, workers: int = 1, scheduler: str | None = None,
@@ -124,32 +153,34 @@ def run_ensemble(scene: Scene, spec: EnsembleSpec, out_dir, workers: int = 1, sc
     mem = members(scene, spec)
     done, todo = {}, []
     for m in mem:
+        m["key"] = _scene_key(m["scene"])
         f = out / f"member_{m['index']:03d}" / "member.json"
         if f.is_file():
-            rec = json.loads(f.read_text())
-            if rec.get("overrides") == m["overrides"]:
+            try:
+                rec = json.loads(f.read_text())
+            except (OSError, ValueError):
+                rec = {}
+            if rec.get("scene_key") == m["key"]:
                 done[m["index"]] = rec
                 continue
         todo.append(m)
     if done and progress:
         progress(f"resuming: {len(done)} of {len(mem)} members already done")
-    ex = _executor(workers, scheduler)
+    ex, close = _executor(workers, scheduler)
     t0 = time.perf_counter()
 
     def finish(m, r):
-        rec = {"index": m["index"], "seed": m["seed"], "overrides": m["overrides"], **r}
+        rec = {"index": m["index"], "seed": m["seed"], "overrides": m["overrides"], "scene_key": m["key"], **r}
         d = out / f"member_{m['index']:03d}"
         d.mkdir(exist_ok=True)
-        tmp = d / ".member.json.tmp"
-        tmp.write_text(json.dumps(rec, indent=2))
-        os.replace(tmp, d / "member.json")
+        _write_json(d / "member.json", rec)
         done[m["index"]] = rec
         if progress:
             progress(f"member {len(done)}/{len(mem)} (index {m['index']}): "
                      + ("converged" if r["ok"] else f"FAILED: {r['message']}") + f" in {r['wall_time_s']:.1f} s")
 
-    args = [(m, (m["scene"].to_dict(), f"{scene.source} member {m['index']}", str(out / f"member_{m['index']:03d}")))
-            for m in todo]
+    args = [(m, (m["scene"].to_dict(), f"{scene.source} member {m['index']}", str(out / f"member_{m['index']:03d}"),
+                 1 if ex is not None else scene.solver.threads)) for m in todo]
     if ex is None:
         for m, a in args:
             finish(m, _run_member(*a))
@@ -157,10 +188,13 @@ def run_ensemble(scene: Scene, spec: EnsembleSpec, out_dir, workers: int = 1, sc
         try:
             futs = {ex.submit(_run_member, *a): m for m, a in args}
             for fut in as_completed(futs):
-                finish(futs[fut], fut.result())
+                try:
+                    r = fut.result()
+                except Exception as exc:   # a worker lost or killed: that member failed, the others go on
+                    r = {"ok": False, "message": f"worker failed: {type(exc).__name__}: {exc}", "wall_time_s": 0.0}
+                finish(futs[fut], r)
         finally:
-            if isinstance(ex, ProcessPoolExecutor):
-                ex.shutdown()
+            close()
     recs = [done[i] for i in sorted(done)]
     ok = [r for r in recs if r["ok"]]
     stats = {}
@@ -172,5 +206,5 @@ def run_ensemble(scene: Scene, spec: EnsembleSpec, out_dir, workers: int = 1, sc
     result = {"spec": asdict(spec), "n_members": len(mem), "n_converged": len(ok), "members": recs,
               "observables": stats, "scene": scene.to_dict(), "workers": int(workers), "scheduler": scheduler,
               "wall_time_s": time.perf_counter() - t0}
-    (out / "ensemble.json").write_text(json.dumps(result, indent=2))
+    _write_json(out / "ensemble.json", result)
     return result

@@ -141,6 +141,6 @@ def test_cut_command_reads_an_archived_equilibrium(tmp_path, capsys):
     other.write_text(base + "[tension]\nlateral = 0.2\n" + cut)
     capsys.readouterr()
     assert main(["cut", str(other), "--from", str(tmp_path / "eq" / "crypt.h5"), "--out", str(tmp_path / "d")]) == 2
-    assert "not an equilibrium of this scene" in capsys.readouterr().err and not (tmp_path / "d").exists()
+    assert "another scene" in capsys.readouterr().err and not (tmp_path / "d").exists()
     assert main(["cut", str(s0), "--out", str(tmp_path / "e")]) == 2
     assert "[cut] section" in capsys.readouterr().err

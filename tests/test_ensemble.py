@@ -35,6 +35,10 @@ def test_serial_and_pool_agree_failures_are_reported_and_runs_resume(tmp_path):
     lines = []
     again = run_ensemble(sc, SPEC, tmp_path / "serial", progress=lines.append)
     assert "resuming: 4 of 4" in lines[0] and len(lines) == 1 and again["n_converged"] == 4
+    lines = []   # the same overrides on another scene: nothing is reused
+    run_ensemble(sc.updated({"tension.gamma_max_mN_per_m": 2.0}), EnsembleSpec(n=1, seed=7, sd=SPEC.sd),
+                 tmp_path / "serial", progress=lines.append)
+    assert not any("resuming" in line for line in lines) and len(lines) == 1
     # members made to fail: a basal peak jittered far beyond the Neumann inequality collapses;
     # the failure is reported with its seed and message, and the others finish
     bad = EnsembleSpec(n=3, seed=1, sd={"basal_peak": 3.0})

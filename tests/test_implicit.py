@@ -184,3 +184,21 @@ def test_cli_fit_E_on_a_rigid_scene_is_bad_input(tmp_path, capsys):
     out = tmp_path / "fit"
     assert cli_main(["fit", str(f), "--out", str(out), "--fit", "gamma_max,E_kPa"]) == 2
     assert "gel scene" in capsys.readouterr().err and not out.exists()
+
+
+def test_gradients_of_a_subset_are_those_of_the_whole_away_from_the_scene_values(rigid):
+    """An equilibrium at other parameters than the scene's (as a fit makes them): the adjoint
+    for a subset of names equals the same entries of the full adjoint, and the autograd path
+    with a partial theta agrees."""
+    fm = ForwardModel(rigid["scene"], R, 6.0, sim=rigid)
+    eq = fm.equilibrium({"apical_peak": 1.1, "lateral": 0.17})
+    v = torch.randn(eq.x.shape, dtype=eq.x.dtype, generator=torch.Generator().manual_seed(3))
+    full = eq.vjp(v)
+    part = eq.vjp(v, names=["gamma_max", "apical_width"])
+    for k in part:
+        assert abs(float(part[k]) - float(full[k])) <= 1e-9 * max(1.0, abs(float(full[k]))), k
+    assert abs(float(full["gamma_max"])) < 1e-6 * max(abs(float(full["apical_width"])), 1.0)
+    th = {"apical_width": torch.tensor(eq.theta0["apical_width"], dtype=torch.float64, requires_grad=True)}
+    x = equilibrium_positions(eq, th)
+    (x * v).sum().backward()
+    assert abs(float(th["apical_width"].grad) - float(full["apical_width"])) <= 1e-9 * abs(float(full["apical_width"]))

@@ -110,14 +110,17 @@ class Equilibrium:
         """(N, 3) ``grad_x W(x; theta)`` (nN), differentiable in ``x`` and ``theta``.
 
         ``energy``: a term (or energy) other than the model's whole ``W``, e.g. the tissue's
-        energy alone on a gel; it is given the same parameter mapping.
+        energy alone on a gel; it is given the same parameter mapping. Parameters missing
+        from ``theta`` take the values the equilibrium was computed at (``theta0``).
         """
         E = self.model.energy if energy is None else energy
         if not callable(E):
             E = E.energy  # a single term
         if not x.requires_grad:
             x = x.detach().requires_grad_(True)
-        params = self.parameters(theta)
+        full = self.theta()   # parameters missing from ``theta`` take the equilibrium's values
+        full.update(theta)
+        params = self.parameters(full)
         (g,) = torch.autograd.grad(E(x, params), x, create_graph=True)
         return g
 
@@ -186,9 +189,12 @@ class Equilibrium:
         v = v.detach().reshape(-1)
         lam = self.solve(self.basis.restrict(v), transpose=True, scale=float(torch.linalg.vector_norm(v)))
         u = self.basis.lift(lam).reshape(-1, 3)
-        th = {k: val for k, val in self.theta(requires_grad=True).items() if k in names}
-        gr = self._mixed(u, th)
-        return {k: -g for k, g in zip(th, gr)}
+        for k in names:
+            if k not in self.theta0:
+                raise ValueError(f"unknown parameter {k!r}; this equilibrium has {', '.join(self.theta0)}")
+        th = self.theta(requires_grad=True)   # all of them, at theta0: the force must be the equilibrium's
+        gr = dict(zip(th, self._mixed(u, th)))
+        return {k: -gr[k] for k in names}
 
     def sensitivity(self, name: str) -> torch.Tensor:
         """Forward sensitivity ``dx*/dtheta_name`` (N, 3), um per unit of the parameter; one solve.
@@ -201,7 +207,10 @@ class Equilibrium:
         th = dict(th, **{name: th[name] + t})
         g = self.force(self.x, th).reshape(-1)
         w = torch.zeros_like(g, requires_grad=True)
-        (gt,) = torch.autograd.grad(torch.autograd.grad(torch.dot(g, w), t, create_graph=True)[0], w)
+        (dgt,) = torch.autograd.grad(torch.dot(g, w), t, create_graph=True, allow_unused=True)
+        if dgt is None or not dgt.requires_grad:   # the parameter does not enter the force
+            return torch.zeros_like(self.x)
+        (gt,) = torch.autograd.grad(dgt, w)
         dq = self.solve(-self.basis.restrict(gt.detach()), scale=float(torch.linalg.vector_norm(gt)))
         return self.basis.lift(dq).reshape(-1, 3)
 
@@ -242,9 +251,10 @@ class _EquilibriumPositions(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, gx):
+        need = [k for k, n in zip(ctx.keys, ctx.needs_input_grad[2:]) if n]
         with torch.enable_grad():
-            d = ctx.eq.vjp(gx, names=ctx.keys)
-        return (None, None, *[d[k] for k in ctx.keys])
+            d = ctx.eq.vjp(gx, names=need) if need else {}
+        return (None, None, *[d.get(k) for k in ctx.keys])
 
 
 def equilibrium_positions(eq: Equilibrium, theta: Mapping[str, torch.Tensor]) -> torch.Tensor:

@@ -72,13 +72,17 @@ class SceneParameters:
 
     @property
     def names(self) -> tuple[str, ...]:
-        """The parameters this scene has (``E_kPa`` only on a gel)."""
-        return PARAMETERS if self.coupled is not None else PARAMETERS[:-1]
+        """The parameters this scene has (``E_kPa`` only on a gel; the pattern fields only
+        with a parametric ``[tension]`` profile)."""
+        base = PARAMETERS[:-1] if self.scene.tension.source == "parametric" else ("gamma_max",)
+        return base + (("E_kPa",) if self.coupled is not None else ())
 
     def values(self) -> dict[str, float]:
         """The scene's own value of every parameter in :attr:`names`."""
         t = self.scene.tension
-        v = {"gamma_max": t.gamma_max_mN_per_m, **{k: float(getattr(t, k)) for k in PATTERN_PARAMETERS}}
+        v = {"gamma_max": t.gamma_max_mN_per_m}
+        if t.source == "parametric":
+            v.update({k: float(getattr(t, k)) for k in PATTERN_PARAMETERS})
         if self.coupled is not None:
             v["E_kPa"] = self.scene.substrate.E_kPa
         return v

@@ -105,6 +105,15 @@ def estimate_size(scene: Scene) -> dict:
     return {"cells": cells, "triangles": tri, "tetrahedra": tets, "memory_GB": 1e-6 * (tri + tets)}
 
 
+def json_equal(a, b) -> bool:
+    """``a == b`` for JSON-like scene values (tuples and lists alike, floats to 1e-12)."""
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(json_equal(u, v) for u, v in zip(a, b))
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
+        return abs(float(a) - float(b)) <= 1e-12 * max(1.0, abs(float(a)))
+    return a == b
+
+
 def build(scene: Scene, device=None, profile=None, allow_large: bool = False) -> Built:
     """Build what ``scene`` calls for (module docstring); no relax.
 
@@ -257,14 +266,30 @@ def observe(solved: Solved) -> dict:
                 radial_profile=prof_of("radial_traction_filtered"), indentation_profile=prof_of("indentation"))
 
 
-def from_positions(built: Built, x, source: str = "<positions>") -> Solved:
+#: the scene sections that decide an equilibrium (``[output]``, ``[solver]`` and ``[cut]`` do not)
+PHYSICS_SECTIONS = ("tissue", "tension", "substrate", "effects")
+
+
+def from_positions(built: Built, x, source: str = "<positions>", config: dict | None = None) -> Solved:
     """A rigid-substrate equilibrium read back (e.g. an archive's ``/mesh/final_positions``,
-    (N, 3) um) instead of relaxed: checked to be an equilibrium of this build's model at its
-    stopping tolerance (``ValueError`` naming ``source`` otherwise)."""
+    (N, 3) um) instead of relaxed. ``config``: the resolved scene the positions were computed
+    with (an archive's ``/config``); its :data:`PHYSICS_SECTIONS` must equal this scene's.
+    The positions must be an equilibrium of this build's model at its stopping tolerance.
+    ``ValueError`` naming ``source`` otherwise."""
     from scipy.optimize import OptimizeResult
     scene, model, params = built.scene, built.model, built.params
     if scene.substrate.kind != "rigid":
         raise ValueError(f"{source}: an equilibrium can be read back for a rigid-substrate scene only")
+    if scene.effects.volume != "penalty":
+        raise ValueError(f"{source}: an equilibrium with effects.volume = {scene.effects.volume!r} cannot be read "
+                         f"back (its volume multipliers are not archived); relax it instead")
+    if config is not None:
+        mine = scene.to_dict()
+        diff = [f"[{sec}] {k}" for sec in PHYSICS_SECTIONS for k in mine[sec]
+                if json_equal(mine[sec][k], (config.get(sec) or {}).get(k, "<absent>")) is False]
+        if diff:
+            raise ValueError(f"{source}: the archive was written by another scene: it differs in "
+                             + ", ".join(diff[:6]) + ("..." if len(diff) > 6 else ""))
     x = torch.as_tensor(np.asarray(x), dtype=model.dtype, device=model.device)
     if tuple(x.shape) != (model.n_nodes, 3) or not bool(torch.isfinite(x).all()):
         raise ValueError(f"{source}: positions of shape {tuple(x.shape)} (finite) do not fit this scene's tissue "

@@ -217,7 +217,8 @@ def run_scene(scene: Scene, out_dir, device=None, profile=None, rigid_start=None
             raise SceneError(f"{from_archive}: cannot read the archive: {exc}") from None
         built = build(scene, device=device, profile=profile, allow_large=allow_large)
         try:
-            sim = observe(from_positions(built, arch["final_positions"], source=str(from_archive)))
+            sim = observe(from_positions(built, arch["final_positions"], source=str(from_archive),
+                                         config=arch["config"]))
         except ValueError as exc:
             raise SceneError(str(exc)) from None
     if scene.cut is not None:

@@ -24,6 +24,8 @@ def gmres(matvec, b: torch.Tensor, M=None, rtol: float = 1e-10, restart: int = 6
     re-orthogonalisation pass; the small least-squares problem is solved in float64 on the
     host after every iteration (its size is at most ``restart``).
     """
+    if int(restart) != restart or restart < 1 or maxiter < 1:
+        raise ValueError(f"restart and maxiter must be integers >= 1, got {restart!r}, {maxiter!r}")
     M = (lambda v: v) if M is None else M
     y = torch.zeros_like(b)
     bnorm = float(torch.linalg.vector_norm(b))
