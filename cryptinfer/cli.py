@@ -146,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     en = sub.add_parser("ensemble", help="N members of a scene with jittered tension patterns, in parallel")
     en.add_argument("scene", help="scene TOML file")
     en.add_argument("--n", type=int, required=True, help="number of members")
-    en.add_argument("--out", required=True, help="output directory (member_XXX/ and ensemble.json)")
+    en.add_argument("--out", required=True, help="output directory (member_000/, member_001/, ... and ensemble.json)")
     en.add_argument("--seed", type=int, default=0, help="root seed (numpy SeedSequence)")
     en.add_argument("--sd", action="append", default=[], metavar="FIELD=SD",
                     help="jitter a [tension] field by a Gaussian of this SD (repeatable), e.g. --sd basal_peak=0.05")

@@ -10,7 +10,7 @@ Members run on a :class:`concurrent.futures.Executor`: in this process (``worker
 the scene's torch threads), a process pool (``workers > 1``; each member one torch thread), or
 a dask.distributed
 cluster (``scheduler = "tcp://..."``: ``Client(scheduler).get_executor()``, the optional
-``distributed`` package). Each member writes its own directory (``member_XXX/``: the files
+``distributed`` package). Each member writes its own directory (``member_000/``, ``member_001/``, ...: the files
 of :func:`cryptinfer.scene.run.run_scene` and ``member.json``) as it finishes; a member
 whose ``member.json`` exists for the same resolved scene is not run again (resume). A member
 that fails or does not converge, or whose worker is lost, is reported with its seed and
