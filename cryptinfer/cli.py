@@ -19,7 +19,7 @@ __all__ = ["main", "build_parser"]
 def _run_scene(args) -> int:
     from .scene import SceneError, default_scene, load_scene, scene_profile
     from .scene.run import run_scene
-    cmd = "cryptinfer cut" if hasattr(args, "from_archive") else "cryptinfer run"
+    cmd = f"cryptinfer {args.command}"
 
     try:
         scene = default_scene() if args.scene is None else load_scene(args.scene)
@@ -40,10 +40,10 @@ def _run_scene(args) -> int:
           f"gamma_max = {scene.tension.gamma_max_mN_per_m:g} mN/m, cell {scene.tissue.cell_width_um:g} x "
           f"{scene.tissue.cell_height_um:g} um, substrate {scene.substrate.kind}")
     try:
-        if getattr(args, "from_archive", "absent") != "absent" and scene.cut is None:
+        if args.command == "cut" and scene.cut is None:
             raise SceneError(f"{args.scene}: cryptinfer cut needs a [cut] section in the scene")
         s = run_scene(scene, args.out, profile=profile, allow_large=args.allow_large,
-                      from_archive=getattr(args, "from_archive", None))
+                      from_archive=args.from_archive)
     except SceneError as e:
         print(f"{cmd}: {e}", file=sys.stderr)
         return 2
@@ -135,7 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", default="cryptinfer-out", help="output directory (default: ./cryptinfer-out)")
     run.add_argument("--allow-large", action="store_true",
                      help="build scenes of more than a million triangles and tetrahedra (about 1 GB)")
-    run.set_defaults(func=_run_scene)
+    run.set_defaults(func=_run_scene, from_archive=None)
     cu = sub.add_parser("cut", help="a laser cut ([cut] section of the scene) of the scene's equilibrium")
     cu.add_argument("scene", help="scene TOML file with a [cut] section")
     cu.add_argument("--from", dest="from_archive", default=None, metavar="CRYPT.h5",
