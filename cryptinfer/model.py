@@ -67,14 +67,15 @@ class VertexModel:
         return torch.full((self.mono.n_faces, 2), float(value), dtype=self.dtype, device=self.device)
 
     def params(self, gamma, kappa: float, V0=None, line_tension=None, rim_shear_modulus=None,
-               rim_tension=None) -> dict:
+               rim_tensions=None) -> dict:
         """Validated parameter mapping for :attr:`energy`.
 
         gamma : (F, 2) tensions per (face, owner) (nN/um); kappa : volume modulus (nN/um^5);
         V0 : (C,) target volumes (default: the reference volumes); line_tension : (E,) or
-        scalar (nN), required iff the model has the line-tension term; rim_shear_modulus,
-        rim_tension : the surroundings' 2D shear modulus and in-plane tension (nN/um),
-        required iff the model has the elastic-rim term.
+        scalar (nN), required iff the model has the line-tension term; rim_shear_modulus (nN/um),
+        rim_tensions ``(apical, basal, lateral)`` (nN/um, lateral per owner): the surrounding
+        margin's 2D shear modulus and tensions, required iff the model has the elastic-rim
+        term (:class:`~cryptinfer.energy.rim.ElasticRim`).
         """
         F, C = self.mono.n_faces, self.mono.n_cells
         gamma = torch.as_tensor(gamma, dtype=self.dtype, device=self.device)
@@ -102,14 +103,19 @@ class VertexModel:
         elif line_tension is not None:
             raise ValueError("line_tension given but the model was built without the line-tension term")
         if "rim" in self.energy.names:
-            if rim_shear_modulus is None or rim_tension is None:
-                raise ValueError("the model has an elastic rim: give rim_shear_modulus and rim_tension (nN/um)")
-            for k, v in (("rim_shear_modulus", rim_shear_modulus), ("rim_tension", rim_tension)):
-                v = float(v)
-                if not np.isfinite(v) or (k == "rim_shear_modulus" and v < 0):
-                    raise ValueError(f"{k} must be finite{' and >= 0' if k == 'rim_shear_modulus' else ''}, got {v!r}")
-                p[k] = torch.tensor(v, dtype=self.dtype, device=self.device)
-        elif rim_shear_modulus is not None or rim_tension is not None:
+            if rim_shear_modulus is None or rim_tensions is None:
+                raise ValueError("the model has an elastic rim: give rim_shear_modulus and rim_tensions "
+                                 "(apical, basal, lateral) in nN/um")
+            tens = tuple(rim_tensions)
+            if len(tens) != 3:
+                raise ValueError(f"rim_tensions must be (apical, basal, lateral), got {rim_tensions!r}")
+            vals = [rim_shear_modulus, *tens]
+            for k, v in zip(("rim_shear_modulus", "rim_apical", "rim_basal", "rim_lateral"), vals):
+                f = float(v)
+                if not np.isfinite(f) or f < 0:
+                    raise ValueError(f"{k} must be finite and >= 0, got {v!r}")
+                p[k] = v if isinstance(v, torch.Tensor) else torch.tensor(f, dtype=self.dtype, device=self.device)
+        elif rim_shear_modulus is not None or rim_tensions is not None:
             raise ValueError("rim parameters given but the model was built without the elastic-rim term")
         return p
 

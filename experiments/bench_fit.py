@@ -140,7 +140,7 @@ def main(smoke: bool = False, reps: int = 2, out=None) -> dict:
     r2, grad = _adjoint(sim, rows[0]["wall_s"], reps)
     rows += r2[1:]
     gel = default_scene().updated({"tissue.refinement": 1, "substrate.kind": "neo-hookean", "substrate.E_kPa": 1.0,
-                                   "substrate.layers": 3 if smoke else 4, **({"tissue.rings": 4} if smoke else {})})
+                                   "substrate.layers": 3 if smoke else 4, **({"tissue.rings": 4, "substrate.rim": "rollers"} if smoke else {})})
     r3, gel_out = _gel_fit(gel, reps)
     rows += r3
     print(markdown_table(rows, ["comparison", "case", "wall_s", "ratio"]))

@@ -77,7 +77,8 @@ from cryptinfer.benchmark import peak_rss_mb
 from cryptinfer.scene import default_scene
 from cryptinfer.scene.run import simulate
 rings, n, layers = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
-base = default_scene().updated({"tissue.rings": rings, "tissue.refinement": n})
+base = default_scene().updated({"tissue.rings": rings, "tissue.refinement": n,
+                                **({"substrate.rim": "rollers"} if rings < 5 else {})})   # too small to embed
 rigid = simulate(base)
 t0 = time.perf_counter()
 sim = simulate(base.updated({"substrate.kind": "neo-hookean", "substrate.E_kPa": 1.0, "substrate.layers": layers}),

@@ -27,7 +27,7 @@ from cryptinfer.scene.run import run_scene
 
 def main(out: str | Path = "experiments/results/crypt_rigid", smoke: bool = False, overrides: dict | None = None) -> dict:
     """Run the crypt and write ``crypt.h5``, ``crypt.vtu``, ``crypt.png`` and ``summary.json`` to ``out``."""
-    ov = {"tissue.rings": 4, "tissue.refinement": 1} if smoke else {}
+    ov = {"tissue.rings": 4, "tissue.refinement": 1, "substrate.rim": "rollers"} if smoke else {}
     ov.update(overrides or {})
     scene = default_scene().updated(ov) if ov else default_scene()
     summary = run_scene(scene, out)

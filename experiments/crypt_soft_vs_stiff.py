@@ -40,7 +40,8 @@ def main(out: str | Path = "experiments/results/soft_vs_stiff", soft_kPa: float 
     ``soft_vs_stiff.json`` and (with matplotlib) ``soft_vs_stiff.png`` into ``out``."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    ov = {"tissue.rings": 2, "tissue.refinement": 1, "substrate.thickness_um": 20.0, "substrate.layers": 3} if smoke else {}
+    ov = ({"tissue.rings": 2, "tissue.refinement": 1, "substrate.thickness_um": 20.0, "substrate.layers": 3, "substrate.rim": "rollers"}
+          if smoke else {})
     if refinement is not None:
         ov["tissue.refinement"] = refinement
     base = default_scene().updated(ov) if ov else default_scene()

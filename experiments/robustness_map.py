@@ -1,19 +1,26 @@
 """Where the crypt converges: a map over patch size, refinement, lateral tension, basal-ring
-height and tessellation, on the rigid substrate with the default rolling rim.
+height and tessellation, on the rigid substrate with the default (elastic) rim, or another
+(``--rim rollers``).
 
 Each case is the default scene with overrides, relaxed in this process; it is classified as
 ``converged``, ``collapse`` (with the mechanism: the kinds of the faces that collapsed and
-whether the collapsed cells are rim cells) or ``failed`` (another solver failure), and
+whether the collapsed cells are rim cells), ``failed`` (another solver failure) or
+``refused`` (the scene was refused before the run, with the reason), and
 records whether a pre-run check warned (the Neumann margin is negative, or the pattern
-reaches the rim: :func:`cryptinfer.scene.profiles.pattern_clearance`). Writes ``robustness_map.json``, a markdown
+reaches the rim: the pipeline's warning, :func:`cryptinfer.scene.profiles.pattern_clearance`
+with 1.5 rows for the elastic rim and 1 for a held one). Writes ``robustness_map.json``, a markdown
 table and ``robustness_map.png`` (one panel per tessellation: lateral tension against rings,
 marker per refinement). docs/robustness.md shows the result.
 
 Reproduce::
 
-    python experiments/robustness_map.py --out experiments/results/robustness_map     # 192 cases, about 1 h
+    python experiments/robustness_map.py --out experiments/results/robustness_map     # 60 cases, about 40 min
     python experiments/robustness_map.py --tessellation hexagonal                   # 48 cases
+    python experiments/robustness_map.py --rim rollers --out DIR                     # the held rim
     python experiments/robustness_map.py --smoke                                       # tests
+
+The hexagonal grid is the full product below; each Voronoi seed runs the default tensions
+on 6 and 8 rings at refinements 1 and 2.
 """
 from __future__ import annotations
 
@@ -28,20 +35,22 @@ import torch
 
 from cryptinfer.benchmark import markdown_table
 from cryptinfer.mesh import BOUNDARY
-from cryptinfer.scene import default_scene
+from cryptinfer.scene import SceneError, default_scene
 from cryptinfer.scene.profiles import neumann_margin, pattern_clearance, tension_pattern
 from cryptinfer.scene.run import build_monolayer_from_scene, simulate
 
 FULL = {"rings": (3, 4, 6, 8), "refinement": (1, 2), "lateral": (0.05, 0.1, 0.15),
-        "basal_peak": (0.45, 0.6), "tessellation": ("hexagonal", "voronoi-0", "voronoi-1", "voronoi-2")}
-SMOKE = {"rings": (3, 4), "refinement": (1,), "lateral": (0.1,), "basal_peak": (0.45,), "tessellation": ("hexagonal",)}
+        "basal_peak": (0.45, 0.6), "tessellation": ("hexagonal",)}
+VORONOI = {"rings": (6, 8), "refinement": (1, 2), "lateral": (0.1,), "basal_peak": (0.45,),
+           "tessellation": ("voronoi-0", "voronoi-1", "voronoi-2")}
+SMOKE = {"rings": (4, 5), "refinement": (1,), "lateral": (0.1,), "basal_peak": (0.45,), "tessellation": ("hexagonal",)}
 
 
-def case_overrides(rings, refinement, lateral, basal_peak, tessellation) -> dict:
+def case_overrides(rings, refinement, lateral, basal_peak, tessellation, rim=None) -> dict:
     """Scene overrides of one case; the cell height is the stress-free one for ``lateral``."""
     ov = {"tissue.rings": rings, "tissue.refinement": refinement, "tension.lateral": lateral,
           "tension.basal_peak": basal_peak, "tissue.cell_height_um": round(0.6 * 6.0 / (2 * lateral), 6),
-          "output.vtu": False, "output.png": False}
+          "output.vtu": False, "output.png": False, **({"substrate.rim": rim} if rim else {})}
     if tessellation.startswith("voronoi"):
         ov.update({"tissue.tessellation": "voronoi", "tissue.seed": int(tessellation.split("-")[1])})
     return ov
@@ -60,28 +69,37 @@ def classify(sim) -> tuple[str, str]:
     return "failed", res.message[:80]
 
 
-def main(out=None, smoke: bool = False, grid: dict | None = None) -> dict:
+def _cases(g: dict):
+    return itertools.product(g["rings"], g["refinement"], g["lateral"], g["basal_peak"], g["tessellation"])
+
+
+def main(out=None, smoke: bool = False, grid: dict | None = None, rim: str | None = None) -> dict:
     torch.set_num_threads(1)
-    g = grid or (SMOKE if smoke else FULL)
+    grids = [grid] if grid else [SMOKE] if smoke else [FULL, VORONOI]
+    g = {k: sorted({v for gr in grids for v in gr[k]}, key=str) for k in FULL}
+    rim = rim or default_scene().substrate.rim
     rows = []
-    for rings, n, lat, bp, tess in itertools.product(g["rings"], g["refinement"], g["lateral"], g["basal_peak"],
-                                                     g["tessellation"]):
-        scene = default_scene().updated(case_overrides(rings, n, lat, bp, tess))
+    for rings, n, lat, bp, tess in (c for gr in grids for c in _cases(gr)):
+        scene = default_scene().updated(case_overrides(rings, n, lat, bp, tess, rim))
         mono = build_monolayer_from_scene(scene)
         neumann = float(neumann_margin(mono, tension_pattern(mono, scene))["min_margin"])
-        warned = (not pattern_clearance(scene, mono)["ok"]) or neumann < 0
+        rows_clear = 1.5 if rim == "elastic" else 1.0
+        warned = (not pattern_clearance(scene, mono, rows=rows_clear)["ok"]) or neumann < 0
         t0 = time.perf_counter()
-        sim = simulate(scene)
-        outcome, mech = classify(sim)
+        try:
+            sim = simulate(scene)
+            outcome, mech = classify(sim)
+        except SceneError as exc:   # refused before the run (e.g. no elastic margin holds the rim)
+            sim, outcome, mech = None, "refused", str(exc).split(": ", 1)[-1][:100]
         rows.append({"rings": rings, "refinement": n, "lateral": lat, "basal_peak": bp, "tessellation": tess,
                      "outcome": outcome, "mechanism": mech, "warned": warned, "neumann_margin": neumann,
-                     "outer": int(sim["result"].n_outer),
+                     "outer": int(sim["result"].n_outer) if sim else 0,
                      "wall_s": time.perf_counter() - t0})
         print(f"{rings:2d} rings n={n} lateral={lat:g} basal={bp:g} {tess:11s}: {outcome} {mech}"
               f"{' (warned)' if warned else ''} in {rows[-1]['wall_s']:.1f} s", flush=True)
     table = markdown_table(rows, ["rings", "refinement", "lateral", "basal_peak", "tessellation", "outcome",
                                   "mechanism", "warned", "outer", "wall_s"])
-    result = {"rows": rows, "grid": {k: list(v) for k, v in g.items()}, "rim": default_scene().substrate.rim,
+    result = {"rows": rows, "grids": [{k: list(v) for k, v in gr.items()} for gr in grids], "rim": rim,
               "torch": torch.__version__, "date": time.strftime("%Y-%m-%d")}
     if out is not None:
         out = Path(out)
@@ -96,7 +114,7 @@ def _figure(path, rows, g):
     from cryptinfer.plots import _figure as figure
     fig = figure(figsize=(max(5.0, 3.2 * len(g["tessellation"])), 3.6))
     marker = {1: "o", 2: "s", 3: "^"}
-    color = {"converged": "C2", "collapse": "C3", "failed": "k"}
+    color = {"converged": "C2", "collapse": "C3", "failed": "k", "refused": "C1"}
     for k, tess in enumerate(g["tessellation"]):
         ax = fig.add_subplot(1, len(g["tessellation"]), k + 1)
         for r in rows:
@@ -109,7 +127,8 @@ def _figure(path, rows, g):
         ax.set_xlabel("rings")
         if k == 0:
             ax.set_ylabel("lateral tension (gamma_max)")
-    fig.suptitle("green: converged, red: collapse\no / s / ^: refinement 1 / 2 / 3; black edge: warned before the run",
+    fig.suptitle("green: converged, red: collapse, orange: refused before the run\n"
+                 "o / s / ^: refinement 1 / 2 / 3; black edge: warned before the run",
                  fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -120,6 +139,9 @@ if __name__ == "__main__":
     ap.add_argument("--out", default="experiments/results/robustness_map")
     ap.add_argument("--smoke", action="store_true")
     ap.add_argument("--tessellation", nargs="*", default=None, help="subset of the tessellations")
+    ap.add_argument("--rim", default=None, help="the rim (default: the scene's default)")
     a = ap.parse_args()
-    grid = None if a.tessellation is None else dict(FULL, tessellation=tuple(a.tessellation))
-    main(a.out, a.smoke, grid)
+    grid = None
+    if a.tessellation is not None:
+        grid = dict(FULL if a.tessellation == ["hexagonal"] else VORONOI, tessellation=tuple(a.tessellation))
+    main(a.out, a.smoke, grid, a.rim)

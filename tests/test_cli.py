@@ -39,7 +39,7 @@ def test_rerun_removes_outputs_a_run_does_not_write_and_modes_follow_the_umask(t
     (out / "gel_profiles.png").write_text("old")
     (out / "notes.txt").write_text("the user's own file")
     scene = tmp_path / "s.toml"
-    scene.write_text("[tissue]\nrings = 2\nrefinement = 1\n")
+    scene.write_text("[tissue]\nrings = 2\nrefinement = 1\n[substrate]\nrim = 'rollers'\n")
     assert main(["run", str(scene), "--out", str(out)]) in (0, 1)
     names = sorted(p.name for p in out.iterdir())
     assert "gel.vtu" not in names and "gel_profiles.png" not in names and "notes.txt" in names

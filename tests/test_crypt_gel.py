@@ -9,8 +9,8 @@ from cryptinfer.archive import read_archive
 from cryptinfer.scene import default_scene
 from cryptinfer.scene.run import run_scene, simulate
 
-SMALL = {"tissue.rings": 2, "tissue.refinement": 1, "substrate.kind": "neo-hookean", "substrate.thickness_um": 20.0,
-         "substrate.layers": 3, "output.png": False}
+SMALL = {"tissue.rings": 2, "tissue.refinement": 1, "substrate.rim": "rollers", "substrate.kind": "neo-hookean",
+         "substrate.thickness_um": 20.0, "substrate.layers": 3, "output.png": False}
 
 
 def _gel(rigid=None, **kw):
@@ -30,7 +30,8 @@ def _check_stable(sim):
 
 @pytest.fixture(scope="module")
 def soft_and_rigid():
-    rigid = simulate(default_scene().updated({k: v for k, v in SMALL.items() if not k.startswith("substrate")}))
+    rigid = simulate(default_scene().updated({k: v for k, v in SMALL.items()
+                                              if not k.startswith("substrate") or k == "substrate.rim"}))
     return _gel(rigid, E_kPa=1.0), rigid
 
 
@@ -100,7 +101,8 @@ def test_gel_outputs_are_written_and_rigid_scenes_build_no_gel(tmp_path):
     assert np.abs(m.point_data["displacement"]).max() > 0
     # rigid scene: no gel mesh, no gel term, no gel file
     out2 = tmp_path / "rigid"
-    run_scene(default_scene().updated({"tissue.rings": 1, "tissue.refinement": 1, "output.png": False}), out2)
+    run_scene(default_scene().updated({"tissue.rings": 1, "tissue.refinement": 1, "substrate.rim": "rollers",
+                                       "output.png": False}), out2)
     assert not (out2 / "gel.vtu").exists() and read_archive(out2 / "crypt.h5")["gel"] is None
 
 

@@ -11,7 +11,8 @@ from cryptinfer.cli import main as cli_main
 from cryptinfer.scene import default_scene
 from cryptinfer.scene.run import simulate
 
-SMOKE = {"tissue.rings": 4, "tissue.refinement": 1}
+# 4 rings are too small for the elastic rim with the default pattern (docs/robustness.md)
+SMOKE = {"tissue.rings": 4, "tissue.refinement": 1, "substrate.rim": "rollers"}
 
 
 @pytest.fixture(scope="module")
@@ -38,10 +39,10 @@ def test_centre_pushes_axisymmetric_balanced(crypt):
 
 def test_traction_profile_converges_under_refinement():
     """The default 127-cell crypt at refinements 1, 2, 3 (the pattern needs the full patch:
-    on smaller patches the transit-amplifying ring sits against the fixed rim). The centre
+    on smaller patches the transit-amplifying ring sits against the rim). The centre
     pushes and the transit-amplifying ring (3-5 cell widths; basal ring at 3) pulls at every
-    refinement. The clamped rim's reactions are not substrate tractions and carry no weight
-    in the profile; with them, the filter smeared a spurious pull over the outer rings."""
+    refinement. The rim's reactions are not substrate tractions and carry no weight in the
+    profile; with them, the filter smeared a spurious pull over the outer rings."""
     profiles = []
     for n in (1, 2, 3):
         sim = simulate(default_scene().updated({"tissue.refinement": n, "output.profile_bins": 8}))
@@ -58,7 +59,8 @@ def test_traction_profile_converges_under_refinement():
 def test_continuation_reaches_the_direct_equilibrium():
     """``[solver] continuation = 1`` (relax at n = 1, prolong, finish at n = 2) ends at the same
     equilibrium as a direct relax at n = 2, to well under the profile's refinement change."""
-    base = default_scene().updated({"tissue.rings": 4, "tissue.refinement": 2, "output.profile_bins": 8})
+    base = default_scene().updated({"tissue.rings": 4, "tissue.refinement": 2, "output.profile_bins": 8,
+                                    "substrate.rim": "rollers"})
     direct = simulate(base)
     c2f = simulate(base.updated({"solver.continuation": 1}))
     assert direct["result"].success and c2f["result"].success, c2f["result"].message
@@ -77,7 +79,7 @@ def test_continuation_reports_a_collapse_at_a_coarse_level(tmp_path):
     the collapse named (not a crash), the positions prolonged to the scene's mesh, and the
     main job writes its outputs and exits 1 (not converged), as without continuation."""
     bad = {"tissue.rings": 3, "tissue.refinement": 2, "tension.lateral": 0.02, "tension.apical_width": 1.0,
-           "solver.max_outer": 40}
+           "solver.max_outer": 40, "substrate.rim": "rollers"}
     for levels in (0, 1):
         sim = simulate(default_scene().updated(dict(bad, **{"solver.continuation": levels})))
         r = sim["result"]
@@ -85,8 +87,8 @@ def test_continuation_reports_a_collapse_at_a_coarse_level(tmp_path):
         assert tuple(r.x.shape) == (sim["mono"].n_nodes, 3)
     assert "coarse level n=1 failed" in r.message and tuple(r.x_coarse.shape)[0] < sim["mono"].n_nodes
     scene = tmp_path / "bad.toml"
-    scene.write_text("[tissue]\nrings = 3\nrefinement = 2\n[tension]\nlateral = 0.02\napical_width = 1.0\n"
-                     "[solver]\nmax_outer = 40\ncontinuation = 1\n[output]\nvtu = false\npng = false\n")
+    scene.write_text("[tissue]\nrings = 3\nrefinement = 2\n[substrate]\nrim = 'rollers'\n"
+                     "[tension]\nlateral = 0.02\napical_width = 1.0\n[solver]\nmax_outer = 40\ncontinuation = 1\n[output]\nvtu = false\npng = false\n")
     assert cli_main(["run", str(scene), "--out", str(tmp_path / "out")]) == 1
     assert (tmp_path / "out" / "crypt.h5").exists()
 
@@ -130,7 +132,7 @@ def test_profile_file_with_nan_fails_cleanly(tmp_path):
 
 def test_main_job_end_to_end_and_archive_reads_back(tmp_path):
     scene = tmp_path / "smoke.toml"
-    scene.write_text("[tissue]\nrings = 4\nrefinement = 1\n")
+    scene.write_text("[tissue]\nrings = 4\nrefinement = 1\n[substrate]\nrim = 'rollers'\n")
     out = tmp_path / "run"
     rc = cli_main(["run", str(scene), "--out", str(out)])
     assert rc == 0
@@ -152,7 +154,7 @@ def test_experiment_smoke(tmp_path):
     spec = importlib.util.spec_from_file_location("crypt_rigid", Path(__file__).parents[1] / "experiments" / "crypt_rigid.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    s = mod.main(tmp_path / "e", smoke=True, overrides={"tissue.rings": 4})
+    s = mod.main(tmp_path / "e", smoke=True, overrides={"tissue.rings": 4, "substrate.rim": "rollers"})
     assert s["success"] and s["peak_push_kPa"] > 0 and s["peak_push_kPa"] > s["peak_pull_kPa"]
     assert (tmp_path / "e" / "summary.json").exists()
 

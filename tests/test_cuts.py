@@ -16,7 +16,7 @@ SEG = CutRegion(shape="segment", center_um=(12.0, 0.0), angle_deg=90.0, length_u
 
 @pytest.fixture(scope="module")
 def eq():
-    sim = simulate(default_scene().updated({"tissue.rings": 4, "tissue.refinement": 1, "tension.lateral": 0.15,
+    sim = simulate(default_scene().updated({"tissue.rings": 4, "tissue.refinement": 1, "tension.lateral": 0.15, "substrate.rim": "rollers",
                                              "tissue.cell_height_um": 12.0, "solver.continuation": 0}))
     assert sim["result"].success
     model = sim["model"]
@@ -112,7 +112,7 @@ def test_a_scene_with_a_cut_section_writes_the_recoil(tmp_path):
     from cryptinfer.cli import main
     import h5py
     s = tmp_path / "cut.toml"
-    s.write_text("[tissue]\nrings = 4\nrefinement = 1\n[cut]\nshape = 'segment'\n"
+    s.write_text("[tissue]\nrings = 4\nrefinement = 1\n[substrate]\nrim = 'rollers'\n[cut]\nshape = 'segment'\n"
                  "center_um = [12.0, 0.0]\nangle_deg = 90.0\nlength_um = 12.0\nwidth_um = 3.0\n")
     out = tmp_path / "o"
     assert main(["run", str(s), "--out", str(out)]) == 0
@@ -128,7 +128,7 @@ def test_a_scene_with_a_cut_section_writes_the_recoil(tmp_path):
 def test_cut_command_reads_an_archived_equilibrium(tmp_path, capsys):
     from cryptinfer.cli import main
     import h5py
-    base = "[tissue]\nrings = 4\nrefinement = 1\n"
+    base = "[tissue]\nrings = 4\nrefinement = 1\n[substrate]\nrim = 'rollers'\n"
     cut = "[cut]\nshape = 'disc'\ncenter_um = [0.0, 0.0]\nradius_um = 6.0\n"
     s0, s1 = tmp_path / "s0.toml", tmp_path / "s1.toml"
     s0.write_text(base)

@@ -8,7 +8,7 @@ import pytest
 from cryptinfer.ensemble import EnsembleSpec, members, run_ensemble
 from cryptinfer.scene import default_scene
 
-SMALL = {"tissue.rings": 3, "tissue.refinement": 1, "tension.lateral": 0.15, "tissue.cell_height_um": 12.0,
+SMALL = {"tissue.rings": 3, "tissue.refinement": 1, "tension.lateral": 0.15, "tissue.cell_height_um": 12.0, "substrate.rim": "rollers",
          "output.vtu": False, "output.png": False}
 SPEC = EnsembleSpec(n=4, seed=7, sd={"basal_peak": 0.05, "apical_peak": 0.05})
 
@@ -52,7 +52,7 @@ def test_serial_and_pool_agree_failures_are_reported_and_runs_resume(tmp_path):
 def test_cli_ensemble(tmp_path, capsys):
     from cryptinfer.cli import main
     s = tmp_path / "s.toml"
-    s.write_text("[tissue]\nrings = 3\nrefinement = 1\ncell_height_um = 12.0\n[tension]\nlateral = 0.15\n"
+    s.write_text("[tissue]\nrings = 3\nrefinement = 1\ncell_height_um = 12.0\n[substrate]\nrim = 'rollers'\n[tension]\nlateral = 0.15\n"
                  "[output]\nvtu = false\npng = false\n")
     assert main(["ensemble", str(s), "--n", "2", "--out", str(tmp_path / "e"), "--sd", "basal_peak=0.02"]) == 0
     out = capsys.readouterr().out

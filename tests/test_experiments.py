@@ -78,8 +78,9 @@ def test_robustness_map_smoke(tmp_path):
     res = _load("robustness_map").main(tmp_path, smoke=True)
     assert (tmp_path / "robustness_map.json").exists() and (tmp_path / "robustness_map.png").exists()
     rows = {r["rings"]: r for r in res["rows"]}
-    assert rows[4]["outcome"] == "converged" and not rows[4]["warned"]
-    assert rows[3]["warned"]
+    assert res["rim"] == "elastic"
+    assert rows[5]["outcome"] == "converged" and not rows[5]["warned"]
+    assert rows[4]["warned"] and rows[4]["outcome"] == "collapse" and "rim cells" in rows[4]["mechanism"]
 
 
 def test_laser_cuts_smoke(tmp_path):

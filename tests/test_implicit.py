@@ -15,7 +15,7 @@ from cryptinfer.solver import RelaxOptions, relax
 
 R = np.arange(1.0, 17.0, 2.0)                       # data radii (um) inside the 4-ring patch
 TIGHT = {"solver.gtol": 1e-10, "solver.xtol": 1e-10, "solver.continuation": 0}
-SMALL = {"tissue.rings": 4, "tissue.refinement": 1, "tension.lateral": 0.15, **TIGHT}
+SMALL = {"tissue.rings": 4, "tissue.refinement": 1, "tension.lateral": 0.15, "substrate.rim": "rollers", **TIGHT}
 GEL = {"substrate.kind": "neo-hookean", "substrate.E_kPa": 1.0, "substrate.layers": 3}
 
 
@@ -161,7 +161,7 @@ def test_cli_fit_two_parameters_writes_the_documented_outputs(tmp_path, rigid, c
     f.write_text("# length_unit: um\n# traction_unit: Pa\nr,T_c1,T_c2\n"
                  + "".join(f"{r:g},{a:.17g},{b:.17g}\n" for r, a, b in zip(R, T1, T2)))
     scene = tmp_path / "s.toml"
-    scene.write_text("[tissue]\nrings = 4\nrefinement = 1\n[tension]\nlateral = 0.15\n[solver]\ncontinuation = 0\n"
+    scene.write_text("[tissue]\nrings = 4\nrefinement = 1\n[substrate]\nrim = 'rollers'\n[tension]\nlateral = 0.15\n[solver]\ncontinuation = 0\n"
                      "[output]\nvtu = false\npng = false\n")
     out = tmp_path / "fit"
     assert cli_main(["fit", str(f), "--scene", str(scene), "--out", str(out), "--fit", "gamma_max,lateral",

@@ -17,7 +17,7 @@ from cryptinfer.scene import default_scene
 from cryptinfer.scene.run import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
-SMALL = {"tissue.rings": 4, "tissue.refinement": 1}      # 61 cells, patch radius 24 um
+SMALL = {"tissue.rings": 4, "tissue.refinement": 1, "substrate.rim": "rollers"}      # 61 cells, patch radius 24 um
 R_SMALL = np.arange(1.0, 13.0 + 1e-9, 2.0)
 
 
@@ -133,7 +133,7 @@ def _write_csv(path, r, cols, units=("um", "Pa"), extra=""):
 def small_scene(tmp_path_factory):
     d = tmp_path_factory.mktemp("scene")
     p = d / "small.toml"
-    p.write_text("[tissue]\nrings = 4\nrefinement = 1\n[output]\nvtu = false\npng = false\n")
+    p.write_text("[tissue]\nrings = 4\nrefinement = 1\n[substrate]\nrim = 'rollers'\n[output]\nvtu = false\npng = false\n")
     return p
 
 

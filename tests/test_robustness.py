@@ -1,6 +1,6 @@
 """The forward model across patch sizes and in the study's tension regime (docs/robustness.md):
-the stress-free default margin, patch-size convergence of the profile with the rolling rim,
-the 8-ring patch at refinement 2, and the pre-run warning for a pattern that reaches the rim."""
+the stress-free default margin, patch-size convergence of the profile with the default (elastic)
+rim, the 8-ring patch at refinement 2, and the pre-run warning for a pattern that reaches the rim."""
 import logging
 
 import numpy as np
@@ -15,20 +15,20 @@ R = np.arange(2.0, 30.0 + 1e-9, 2.0)     # um, inside a 6-ring patch (36 um)
 
 def test_default_is_the_study_regime_with_a_stress_free_margin():
     s = default_scene()
-    assert s.tension.lateral <= 0.15 * s.tension.apical_peak and s.substrate.rim == "rollers"
+    assert s.tension.lateral <= 0.15 * s.tension.apical_peak and s.substrate.rim == "elastic"
     mt = margin_tension(s)
     assert abs(mt["tension"]) < 1e-12 and abs(mt["stress_free_height_um"] - s.tissue.cell_height_um) < 1e-9
     assert margin_tension(s.updated({"tension.lateral": 0.25}))["tension"] < -0.8   # the old default: compressed
 
 
 def test_profile_does_not_depend_on_the_patch_size():
-    """Refinement 1, the elastic rim: the profile inside r < 4 cell widths changes by less than
-    3% of its peak from 8 to 10 rings, and the transit-amplifying zone's pull has a stable sign
-    and magnitude (within 10%)."""
+    """Refinement 1, the default (elastic) rim: the profile inside r < 4 cell widths changes by
+    less than 3% of its peak from 8 to 10 rings, and the transit-amplifying zone's pull has a
+    stable sign and magnitude (within 10%)."""
+    assert default_scene().substrate.rim == "elastic"
     prof = {}
     for rings in (8, 10):
-        sim = simulate(default_scene().updated({"tissue.rings": rings, "tissue.refinement": 1,
-                                                "substrate.rim": "elastic"}))
+        sim = simulate(default_scene().updated({"tissue.rings": rings, "tissue.refinement": 1}))
         assert sim["result"].success, (rings, sim["result"].message)
         prof[rings] = 1e3 * unit_profile(sim, R, 6.0).numpy() * 4.6
     inside = R < 24.0
@@ -50,7 +50,7 @@ def test_pattern_on_the_rim_is_warned_about_before_the_run(caplog):
     warns before relaxing, naming the rim cells, and the collapse it predicts is among them."""
     with caplog.at_level(logging.WARNING, logger="cryptinfer.scene.run"):
         sim = simulate(default_scene().updated({"tissue.rings": 3, "output.vtu": False}))
-    warn = [r.getMessage() for r in caplog.records if "within one cell row of the rim" in r.getMessage()]
+    warn = [r.getMessage() for r in caplog.records if "cell rows of the rim" in r.getMessage()]
     assert warn and "basal ring" in warn[0]
     rim = set(range(19, 37))                         # ring 3 of a 37-cell patch
     assert str(sorted(rim))[:20] in warn[0].replace(" ", "").replace(",", ", ") or "19" in warn[0]

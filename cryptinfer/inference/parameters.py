@@ -67,8 +67,11 @@ class SceneParameters:
         self._V0 = model.volumes(model.x0()).detach()
         self._rim_mu = None
         if "rim" in model.energy.names:
+            from ..scene.profiles import rim_margin
             from ..scene.surroundings import margin_shear_modulus
-            self._rim_mu = margin_shear_modulus(scene)
+            rm = rim_margin(scene, mono)
+            self._rim = rm
+            self._rim_mu = margin_shear_modulus(scene, tensions=(rm["apical"], rm["basal"], rm["lateral"]))
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -117,21 +120,20 @@ class SceneParameters:
             raise ValueError(f"unknown parameters {sorted(unknown)}; this scene has {', '.join(self.names)}")
         return out
 
+    def _bump(self, th, kind: str, r):
+        """The parametric profile of ``kind`` (apical, basal) at ``r`` (cell widths), from ``th``."""
+        s2 = th[f"{kind}_width"] ** 2 + self.scene.tension.broadening ** 2
+        base, peak, r0 = th[f"{kind}_baseline"], th[f"{kind}_peak"], th[f"{kind}_peak_radius"]
+        return base + (peak - base) * torch.exp(-((r - r0) ** 2) / (2.0 * s2))
+
     def pattern(self, theta: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """(F, 2) tensions in units of gamma_max (the scene's profile, evaluated with ``theta``)."""
         th = self._full(theta)
         if self.scene.tension.source != "parametric":
             from ..scene.profiles import tension_pattern
             return tension_pattern(self.mono, self.scene, dtype=self.dtype, device=self.device)
-        b2 = self.scene.tension.broadening ** 2
-
-        def bump(kind):
-            s2 = th[f"{kind}_width"] ** 2 + b2
-            base, peak, r0 = th[f"{kind}_baseline"], th[f"{kind}_peak"], th[f"{kind}_peak_radius"]
-            return base + (peak - base) * torch.exp(-((self._r - r0) ** 2) / (2.0 * s2))
-
-        g = torch.where(self._kind["apical"][:, None], bump("apical"), torch.zeros_like(self._r))
-        g = torch.where(self._kind["basal"][:, None], bump("basal"), g)
+        g = torch.where(self._kind["apical"][:, None], self._bump(th, "apical", self._r), torch.zeros_like(self._r))
+        g = torch.where(self._kind["basal"][:, None], self._bump(th, "basal", self._r), g)
         g = torch.where(self._kind["lateral"][:, None], th["lateral"].expand_as(self._r), g)
         return torch.where(self._owner, g, torch.zeros_like(g))
 
@@ -140,7 +142,7 @@ class SceneParameters:
 
         Returns ``gamma`` (F, 2) nN/um, ``kappa`` (nN/um^5, ``kappa * gamma_max / w^4``),
         ``V0`` (C,) um^3 (the reference volumes), ``line_tension`` (E,) nN if the model has
-        it, ``rim_shear_modulus`` and ``rim_tension`` (nN/um) with an elastic rim, and on a
+        it, ``rim_shear_modulus``, ``rim_apical``, ``rim_basal`` and ``rim_lateral`` (nN/um) with an elastic rim, and on a
         gel ``gel_lam``, ``gel_mu`` (kPa); every entry differentiable in ``theta`` (the rim's
         shear modulus only through ``gamma_max``).
         """
@@ -155,16 +157,17 @@ class SceneParameters:
             p["line_tension"] = (sc.effects.line_tension_value * w * gmax).expand(len(self.mono.edges))
         if self._rim_mu is not None:
             # the surroundings: their shear modulus measured once at the scene's tensions (a
-            # boundary condition, held fixed), their tension that of the margin, dE/dA of
-            # docs/physics.md §6 (parametric margins: the baselines and the lateral tension)
+            # boundary condition, held fixed), their tensions the profile's at the rim
+            # (cryptinfer.scene.profiles.rim_margin; docs/physics.md §4)
             p["rim_shear_modulus"] = self._rim_mu * gmax
             if sc.tension.source == "parametric":
-                h = sc.tissue.cell_height_um
-                sig = th["apical_baseline"] + th["basal_baseline"] - 2.0 * th["lateral"] * h / w
+                R = torch.as_tensor(self._rim["radius"], dtype=self.dtype, device=self.device)
+                margin = (self._bump(th, "apical", R), self._bump(th, "basal", R), th["lateral"])
             else:
-                from ..scene.profiles import margin_tension
-                sig = torch.as_tensor(margin_tension(sc)["tension"], dtype=self.dtype, device=self.device)
-            p["rim_tension"] = sig * gmax
+                margin = tuple(torch.as_tensor(self._rim[k], dtype=self.dtype, device=self.device)
+                               for k in ("apical", "basal", "lateral"))
+            for k, v in zip(("rim_apical", "rim_basal", "rim_lateral"), margin):
+                p[k] = v * gmax
         if self.coupled is not None:
             E, nu = th["E_kPa"], sc.substrate.nu
             if not math.isfinite(float(E.detach())) or float(E.detach()) <= 0:

@@ -164,10 +164,11 @@ class SubstrateConfig:
 
     Attributes
     ----------
-    rim : the patch's outer rim on the rigid substrate: ``"rollers"`` (default: held in the
-        plane, free to rise or sink), ``"elastic"`` (the rim slides radially and is held by the
-        surrounding tissue, an unbounded margin of the same tissue, through its tension and
-        shear modulus; docs/physics.md §4), ``"clamped"`` (every rim node fixed),
+    rim : the patch's outer rim on the rigid substrate: ``"elastic"`` (default: the rim
+        slides radially, its vertical edges upright, and is held by the surrounding tissue, an
+        unbounded margin of the same tissue, through its tensions and shear modulus; the
+        profile does not depend on the patch size; docs/physics.md §4), ``"rollers"`` (held
+        in the plane, free to rise or sink), ``"clamped"`` (every rim node fixed),
         ``"sliding"`` (radially, with nothing holding it) or ``"free"``; see
         docs/robustness.md for what each does to the tractions. A gel run uses it for its
         rigid-substrate start and clamps the tissue's rim in the joint tissue-gel solve.
@@ -184,7 +185,7 @@ class SubstrateConfig:
     """
 
     kind: str = _choice("rigid", ("rigid", "neo-hookean"))
-    rim: str = _choice("rollers", ("clamped", "rollers", "elastic", "sliding", "free"))
+    rim: str = _choice("elastic", ("clamped", "rollers", "elastic", "sliding", "free"))
     E_kPa: float = _num(1.0, _pos)
     nu: float = _f(0.45, "float", "a number in (-1, 0.5)", lambda v: -1.0 < v < 0.5)
     thickness_um: float = _num(30.0, _pos)

@@ -152,12 +152,14 @@ def build(scene: Scene, device=None, profile=None, allow_large: bool = False) ->
                     "cell_height_um = %.3g or lateral = %.3g, or use rim = 'elastic'", "compressed" if mt["tension"] < 0 else "stretched",
                     mt["tension"], "holds" if mt["tension"] < 0 else "pulls", mt["stress_free_height_um"],
                     (mt["apical"] + mt["basal"]) * scene.tissue.cell_width_um / (2 * scene.tissue.cell_height_um))
-    clear = pattern_clearance(scene, mono)
+    rows = 1.5 if scene.substrate.rim == "elastic" else 1.0   # a sliding rim lets the ring pull the rim cells in
+    clear = pattern_clearance(scene, mono, rows=rows)
     if not clear["ok"]:
-        log.warning("the %s (radius %.3g cell widths) lies within one cell row of the rim (outermost cell centres at "
+        log.warning("the %s (radius %.3g cell widths) lies within %g cell rows of the rim (outermost cell centres at "
                     "%.3g cell widths): the outermost cells %s may lose a junction against the rim, a T1 the fixed "
-                    "topology cannot make (docs/robustness.md); use more rings", clear["feature"], clear["reach"],
-                    clear["patch"], clear["rim_cells"])
+                    "topology cannot make (docs/robustness.md); use more rings%s", clear["feature"], clear["reach"],
+                    rows, clear["patch"], clear["rim_cells"],
+                    " or rim = 'rollers'" if scene.substrate.rim == "elastic" else "")
     eff, sub = scene.effects, scene.substrate
     elastic = sub.rim == "elastic"
     model = VertexModel(mono, line_tension=eff.line_tension, volume=eff.volume, elastic_rim=elastic, device=device,
@@ -165,16 +167,20 @@ def build(scene: Scene, device=None, profile=None, allow_large: bool = False) ->
     kappa = eff.kappa * gmax / w**4
     rim_kw = {}
     if elastic:
+        from .profiles import rim_margin
         from .surroundings import margin_shear_modulus
-        mu = margin_shear_modulus(scene, profile)
+        rm = rim_margin(scene, mono, profile)
+        tens = (rm["apical"], rm["basal"], rm["lateral"])
+        mu = margin_shear_modulus(scene, profile, tensions=tens)
         if not mu > 0:
             from .config import SceneError
             raise SceneError(f"{scene.source}: [substrate] rim = 'elastic': the margin's shear modulus is {mu:.3g} "
-                             f"gamma_max (the uniform margin is unstable under shear, dE/dA = {mt['tension']:.3g}): "
+                             f"gamma_max (the uniform margin is unstable under shear, dE/dA = {rm['tension']:.3g}): "
                              f"no elastic surroundings hold it; use rim = 'rollers' or a stress-free margin")
-        rim_kw = {"rim_shear_modulus": mu * gmax, "rim_tension": mt["tension"] * gmax}
-        log.info("elastic rim: the surrounding margin's shear modulus %.4g gamma_max, tension %.3g gamma_max",
-                 mu, mt["tension"])
+        rim_kw = {"rim_shear_modulus": mu * gmax, "rim_tensions": tuple(v * gmax for v in tens)}
+        log.info("elastic rim: the margin beyond the rim (radius %.3g cell widths) has tensions apical %.3g, basal "
+                 "%.3g, lateral %.3g gamma_max, in-plane tension %.3g and shear modulus %.4g gamma_max",
+                 rm["radius"], *tens, rm["tension"], mu)
     params = model.params(gamma, kappa=kappa, line_tension=eff.line_tension_value * gmax * w if eff.line_tension else None,
                           **rim_kw)
     opts = RelaxOptions(gtol=scene.solver.gtol, xtol=scene.solver.xtol, max_outer=scene.solver.max_outer,

@@ -29,7 +29,7 @@ from ..patterns import radial_pattern
 from .config import Scene, SceneError, TensionConfig
 
 __all__ = ["ParametricProfile", "MeasuredProfile", "read_profile_csv", "scene_profile", "tension_pattern",
-           "neumann_margin", "margin_tension", "pattern_clearance"]
+           "neumann_margin", "margin_tension", "rim_margin", "pattern_clearance"]
 
 
 def _gauss_bump(r, baseline, peak, r0, sigma):
@@ -334,15 +334,40 @@ def margin_tension(scene: Scene, profile=None) -> dict:
             "stress_free_height_um": (ga + gb) * w / (2.0 * gl) if gl > 0 else math.inf}
 
 
+def rim_radius(mono: Monolayer) -> float:
+    """Mean distance of the rim's nodes from the crypt axis, in the mesh's length unit."""
+    X = np.asarray(mono.X)
+    return float(np.linalg.norm(X[np.asarray(mono.boundary)][:, :2], axis=1).mean())
+
+
+def rim_margin(scene: Scene, mono: Monolayer, profile=None) -> dict:
+    """The tensions of the margin just beyond the rim: the profile at the rim's radius.
+
+    The tissue around the patch continues the pattern's tail, so the margin that holds an
+    elastic rim (:class:`cryptinfer.energy.rim.ElasticRim`) has the pattern's tensions at
+    the rim, not its far-field ones; on a patch where the pattern has decayed at the rim the
+    two agree. Returns ``radius`` (cell widths), ``apical``, ``basal``, ``lateral`` (gamma_max)
+    and ``tension``, their ``dE/dA`` at the scene's cell size (:func:`margin_tension`).
+    """
+    prof = scene_profile(scene) if profile is None else profile
+    w, h = scene.tissue.cell_width_um, scene.tissue.cell_height_um
+    R = rim_radius(mono) / w
+    ga, gb, gl = (float(np.asarray(f(np.array([R])))[0]) for f in (prof.apical, prof.basal, prof.lateral))
+    return {"radius": R, "apical": ga, "basal": gb, "lateral": gl, "tension": ga + gb - 2.0 * gl * h / w}
+
+
 def pattern_clearance(scene: Scene, mono: Monolayer, rows: float = 1.0) -> dict:
     """Whether the tension pattern's features lie inside the patch, clear of the rim.
 
     The radius of the basal ring and of the apical peak (``*_peak_radius``, cell widths)
-    must lie at least ``rows`` cell rows inside the outermost cell centres. On a patch where the basal ring sits on the outermost ring, the
-    ring's basal faces shrink against the rim until a basal junction between two outermost
-    cells vanishes (a T1 the fixed topology cannot make): measured at refinements 1-4, with
-    every coordinate free and with a clamped or rolling rim (docs/robustness.md). Parametric
-    profiles only (a measured profile returns ``ok = True``).
+    must lie at least ``rows`` cell rows inside the outermost cell centres. On a patch where
+    the basal ring sits on the outermost ring, the ring's basal faces shrink against the rim
+    until a basal junction between two outermost cells vanishes (a T1 the fixed topology
+    cannot make): measured at refinements 1-4, with every coordinate free and with a clamped
+    or rolling rim (docs/robustness.md). The pipeline asks for 1 row with a held rim and 1.5
+    with the elastic one, whose rim the ring pulls in (the default pattern collapses on 4
+    rings there and converges on 5). Parametric profiles only (a measured profile returns
+    ``ok = True``).
 
     Returns
     -------

@@ -51,11 +51,17 @@ def _shear_modulus(w: float, h: float, ga: float, gb: float, gl: float, kappa: f
     return dE / (2.0 * strain**2 * area)
 
 
-def margin_shear_modulus(scene: Scene, profile=None, strain: float = 0.01) -> float:
-    """2D shear modulus of the scene's margin, in units of gamma_max (multiply for nN/um)."""
-    mt = margin_tension(scene, profile)
+def margin_shear_modulus(scene: Scene, profile=None, strain: float = 0.01, tensions=None) -> float:
+    """2D shear modulus of the scene's margin, in units of gamma_max (multiply for nN/um).
+
+    ``tensions``: the margin's ``(apical, basal, lateral)`` in gamma_max; default its
+    far-field ones (:func:`~cryptinfer.scene.margin_tension`)."""
+    if tensions is None:
+        mt = margin_tension(scene, profile)
+        tensions = (mt["apical"], mt["basal"], mt["lateral"])
     t = scene.tissue
-    mu = _shear_modulus(float(t.cell_width_um), float(t.cell_height_um), mt["apical"], mt["basal"], mt["lateral"],
+    ga, gb, gl = (round(float(v), 12) for v in tensions)
+    mu = _shear_modulus(float(t.cell_width_um), float(t.cell_height_um), ga, gb, gl,
                         float(scene.effects.kappa), float(strain))
     log.info("margin shear modulus %.4g gamma_max (hexagonal patch of 4 rings, pure shear %g)", mu, strain)
     return mu

@@ -93,7 +93,9 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
     x, summary, counts = None, [], dict(nit=0, nhvp=0, ncg=0, nfev=0, ngev=0, nprecond=0)
     mult = params.get("vol_multiplier")  # per cell: the same at every level
     elastic = "rim" in model.energy.names
-    rim_kw = {k: float(params[k]) for k in ("rim_shear_modulus", "rim_tension")} if elastic else {}
+    rim_kw = ({"rim_shear_modulus": float(params["rim_shear_modulus"]),
+               "rim_tensions": tuple(float(params[k]) for k in ("rim_apical", "rim_basal", "rim_lateral"))}
+              if elastic else {})
     for i, m in enumerate(chain):
         fine = i == len(chain) - 1
         vm = model if fine else VertexModel(m, volume=model.volume_mode, elastic_rim=elastic, device=model.device,

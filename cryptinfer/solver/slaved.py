@@ -182,7 +182,19 @@ class _Template:
         cmask[corner & radial, 1] = False
         ccol = -np.ones((N, 3), np.int64)
         ccol[cmask] = np.arange(cmask.sum())
-        self.nc = int(cmask.sum())
+        # the rim's vertical edges stay vertical: an apical radially sliding vertex shares the
+        # radial coordinate of the basal one below it (a sliding rim wall does not tilt)
+        top, bot = np.nonzero(corner & radial & ~pinned & ~fixed)[0], np.nonzero(corner & radial & pinned & ~fixed)[0]
+        if len(top) and len(bot):
+            from scipy.spatial import cKDTree
+            d, j = cKDTree(np.asarray(mono.X)[bot, :2]).query(np.asarray(mono.X)[top, :2])
+            m = d <= 1e-9 * max(mono.width, mono.height)
+            ccol[top[m], 0] = ccol[bot[j[m]], 0]
+            used = np.unique(ccol[ccol >= 0])
+            remap = -np.ones(int(ccol.max()) + 1, np.int64)
+            remap[used] = np.arange(len(used))
+            ccol = np.where(ccol >= 0, remap[np.maximum(ccol, 0)], -1)
+        self.nc = int(ccol.max()) + 1 if (ccol >= 0).any() else 0
         r, c, v = [], [], []
         ci, cd = np.nonzero(cmask)  # vertices
         rad = radial[ci] & (cd == 0)
