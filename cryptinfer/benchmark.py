@@ -6,7 +6,7 @@ import json
 import resource
 from pathlib import Path
 
-__all__ = ["markdown_table", "peak_rss_mb", "write_json"]
+__all__ = ["markdown_table", "machine", "peak_rss_mb", "write_json"]
 
 
 def markdown_table(rows, cols) -> str:
@@ -17,6 +17,19 @@ def markdown_table(rows, cols) -> str:
         cells = [f"{v:.3g}" if isinstance(v, float) else str(v) for v in (r.get(c) for c in cols)]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def machine(dtype: str = "float64") -> dict:
+    """The machine and versions a benchmark ran on: platform, processor, CPU count, torch
+    threads, the dtype, and the package versions of :func:`cryptinfer.io.versions`."""
+    import os
+    import platform
+
+    import torch
+
+    from .io import versions
+    return {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count(),
+            "threads": torch.get_num_threads(), "dtype": dtype, **versions()}
 
 
 def peak_rss_mb() -> float:

@@ -58,6 +58,10 @@ def _run_scene(args) -> int:
         print(f"  gel ({s['gel_tetrahedra']} tetrahedra, E = {scene.substrate.E_kPa:g} kPa, nu = {scene.substrate.nu:g}): "
               f"indentation depth {s['indentation_depth_um']:.3f} um, max uplift {s['max_uplift_um']:.3f} um, "
               f"peak radial traction {1e3 * s['peak_radial_traction_kPa']:.1f} Pa, min J {s['gel_min_J']:.3f}")
+    if "cut_triangles" in s:
+        print(f"  cut: {s['cut_triangles']} triangles; first step {'ok' if s['cut_step_ok'] else 'FAILED'}, largest "
+              f"in-plane recoil {s['cut_max_inplane_recoil_um']:.3g} um (the pattern's shape, not its magnitude)"
+              + (f"; relaxed after the cut: {s['cut_relax_message']}" if "cut_relax_message" in s else ""))
     print(f"  max cell volume error {s['max_volume_error']:.1e}; force balance residual "
           f"{s['force_balance_relative_residual']:.1e} (relative); energy terms: {', '.join(s['energy_terms'])}")
     print("  files: " + ", ".join(s["files"]))
@@ -65,34 +69,45 @@ def _run_scene(args) -> int:
 
 
 def _ensemble(args) -> int:
-    from .ensemble import EnsembleSpec, run_ensemble
+    from .ensemble import EnsembleSpec, members, run_ensemble
     from .io import check_output_dir
     from .scene import SceneError, load_scene
     try:
         scene = load_scene(args.scene)
-        sd = {}
-        for item in args.sd:
-            k, sep, v = item.partition("=")
-            if not sep:
-                raise ValueError(f"--sd {item!r}: expected FIELD=SD")
-            sd[k.strip()] = float(v)
-        spec = EnsembleSpec(n=args.n, seed=args.seed, sd=sd)
+        sd = None
+        if args.sd:
+            sd = dict(scene.ensemble.sd) if scene.ensemble is not None else {}
+            for item in args.sd:
+                k, sep, v = item.partition("=")
+                if not sep:
+                    raise ValueError(f"--sd {item!r}: expected FIELD=SD")
+                sd[k.strip()] = float(v)
+        sweep = None
+        if args.sweep is not None:
+            k, sep, v = args.sweep.partition("=")
+            if not sep or not v.strip():
+                raise ValueError(f"--sweep {args.sweep!r}: expected SECTION.KEY=V1,V2,...")
+            num = lambda u: int(u) if u.strip().lstrip("+-").isdigit() else float(u)   # rings stay integers
+            sweep = (k.strip(), tuple(num(u) for u in v.split(",")))
+        spec = EnsembleSpec.from_scene(scene, n=args.n, seed=args.seed, sd=sd, cell_cv=args.cell_cv, sweep=sweep)
         if args.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {args.workers}")
+        members(scene, spec)   # every member's scene is valid before anything runs
         check_output_dir(args.out)
     except (SceneError, ValueError) as e:
         print(f"cryptinfer ensemble: error: {e}", file=sys.stderr)
         return 2
     try:
         r = run_ensemble(scene, spec, args.out, workers=args.workers, scheduler=args.scheduler,
-                         progress=lambda line: print("  " + line, flush=True))
+                         progress=lambda line: print("  " + line, flush=True), bar=True)
     except ValueError as e:
         print(f"cryptinfer ensemble: error: {e}", file=sys.stderr)
         return 2
-    obs = r["observables"]
-    print(f"  {r['n_converged']} of {r['n_members']} members converged"
-          + "".join(f"; {k} {v['mean']:.4g} +- {v['sd']:.2g} (n = {v['n']})" for k, v in obs.items())
-          + f"; {args.out}/ensemble.json")
+    for g in r["groups"]:
+        head = f"  {spec.sweep[0]} = {g['sweep_value']:g}: " if spec.sweep else "  "
+        print(head + f"{g['n_converged']} of {g['n_members']} members converged"
+              + "".join(f"; {k} {v['mean']:.4g} +- {v['sd']:.2g} (n = {v['n']})" for k, v in g["observables"].items()))
+    print(f"  {args.out}/ensemble.json, ensemble.h5, ensemble.png")
     return 0 if r["n_converged"] == r["n_members"] else 1
 
 
@@ -143,13 +158,18 @@ def build_parser() -> argparse.ArgumentParser:
     cu.add_argument("--out", default="cryptinfer-cut", help="output directory (default: ./cryptinfer-cut)")
     cu.add_argument("--allow-large", action="store_true", help="as for run")
     cu.set_defaults(func=_run_scene)
-    en = sub.add_parser("ensemble", help="N members of a scene with jittered tension patterns, in parallel")
-    en.add_argument("scene", help="scene TOML file")
-    en.add_argument("--n", type=int, required=True, help="number of members")
-    en.add_argument("--out", required=True, help="output directory (member_000/, member_001/, ... and ensemble.json)")
-    en.add_argument("--seed", type=int, default=0, help="root seed (numpy SeedSequence)")
+    en = sub.add_parser("ensemble", help="N members of a scene with perturbed tension patterns, in parallel")
+    en.add_argument("scene", help="scene TOML file (its [ensemble] section, if any, gives the defaults below)")
+    en.add_argument("--n", type=int, default=None, help="members (per sweep value); required without [ensemble] n")
+    en.add_argument("--out", required=True,
+                    help="output directory (member_000/, member_001/, ..., ensemble.json, ensemble.h5, ensemble.png)")
+    en.add_argument("--seed", type=int, default=None, help="root seed (numpy SeedSequence; default 0)")
     en.add_argument("--sd", action="append", default=[], metavar="FIELD=SD",
                     help="jitter a [tension] field by a Gaussian of this SD (repeatable), e.g. --sd basal_peak=0.05")
+    en.add_argument("--cell-cv", type=float, default=None, metavar="CV",
+                    help="per-cell multiplicative tension noise of this coefficient of variation")
+    en.add_argument("--sweep", default=None, metavar="SECTION.KEY=V1,V2,...",
+                    help="run the members at each value of one scene key, e.g. --sweep tension.basal_baseline=0.3,0.4")
     en.add_argument("--workers", type=int, default=1, help="parallel processes (1: in this process)")
     en.add_argument("--scheduler", default=None, metavar="ADDRESS", help="a dask.distributed scheduler to run on")
     en.set_defaults(func=_ensemble)

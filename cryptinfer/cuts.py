@@ -203,4 +203,27 @@ def cut_simulation(sim: dict) -> dict:
     out = recoil(model, params, dofs, res.x, region, residual=cfg.residual, viscosity=cfg.viscosity,
                  gamma_ref=sim["scene"].tension.gamma_max_mN_per_m, options=opts)
     out["region"] = region
+    if cfg.relax:
+        out["relaxed"] = relax_after_cut(model, out, dofs, replace(opts, gamma_ref=sim["scene"].tension.gamma_max_mN_per_m,
+                                                                    max_outer=sim["scene"].solver.max_outer))
     return out
+
+
+def relax_after_cut(model, cut: dict, dofs, options: RelaxOptions) -> dict:
+    """Relax from the first step after a cut (``cut`` from :func:`recoil`) to the new
+    equilibrium with the cut's tensions (the opened cut).
+
+    Returns ``success``, ``message`` (a collapse names its cells and faces), ``x`` (N, 3) um
+    (finite: the last accepted positions), ``displacement`` (Na, 3) um of the apical nodes
+    from the equilibrium before the cut, ``collapsed_cells`` and ``n_outer``. A near-zero
+    residual tension either converges or collapses; the solver's non-finite guard keeps NaN
+    out of ``x``, and ``success`` is False for anything but convergence.
+    """
+    res = relax(model, cut["params"], dofs, x0=cut["x_step"], options=options)
+    x = res.x.detach()
+    finite = bool(torch.isfinite(x).all())
+    q = res.quality or {}
+    a = torch.as_tensor(cut["apical"], device=x.device)
+    return {"success": bool(res.success) and finite, "message": res.message if finite else
+            f"non-finite positions after the cut ({res.message})", "x": x, "n_outer": int(res.n_outer),
+            "displacement": (x[a] - cut["points"]).detach(), "collapsed_cells": list(q.get("collapsed_cells", []))}

@@ -16,8 +16,9 @@ SEG = CutRegion(shape="segment", center_um=(12.0, 0.0), angle_deg=90.0, length_u
 
 @pytest.fixture(scope="module")
 def eq():
-    sim = simulate(default_scene().updated({"tissue.rings": 4, "tissue.refinement": 1, "tension.lateral": 0.15, "substrate.rim": "rollers",
-                                             "tissue.cell_height_um": 12.0, "solver.continuation": 0}))
+    sim = simulate(default_scene().updated({"tissue.rings": 4, "tissue.refinement": 1, "tension.lateral": 0.15,
+                                            "substrate.rim": "rollers", "tissue.cell_height_um": 12.0,
+                                            "solver.continuation": 0}))
     assert sim["result"].success
     model = sim["model"]
     return sim, model, sim["result"].params, model.rigid_substrate_dofs(rim=sim["scene"].substrate.rim)
@@ -96,9 +97,14 @@ def test_near_zero_tension_stays_finite_then_relaxes_or_reports(eq):
     disc = CutRegion(shape="disc", center_um=(0.0, 0.0), radius_um=7.0, faces="apical+lateral", depth_um=3.0)
     out = _cut(eq, region=disc, residual=1e-6)
     assert out["ok"] and bool(torch.isfinite(out["recoil"]).all())
-    res = relax(model, out["params"], dofs, x0=sim["result"].x)
-    assert bool(torch.isfinite(res.x).all())
-    assert res.success or "collapsed" in res.message, res.message
+    from cryptinfer.cuts import relax_after_cut
+    from cryptinfer.solver import RelaxOptions
+    rx = relax_after_cut(model, out, dofs, RelaxOptions(gtol=1e-8, xtol=1e-8, gamma_ref=4.6, width=6.0))
+    assert bool(torch.isfinite(rx["x"]).all()) and bool(torch.isfinite(rx["displacement"]).all())
+    if rx["success"]:   # converged: a true equilibrium of the cut tissue, its gradient at the tolerance
+        assert "converged" in rx["message"] and not rx["collapsed_cells"]
+    else:               # or a collapse report that names the cells, never a false "converged"
+        assert "collapsed" in rx["message"] and rx["collapsed_cells"], rx["message"]
 
 
 def test_bad_cut_regions_are_refused():
@@ -113,12 +119,16 @@ def test_a_scene_with_a_cut_section_writes_the_recoil(tmp_path):
     import h5py
     s = tmp_path / "cut.toml"
     s.write_text("[tissue]\nrings = 4\nrefinement = 1\n[substrate]\nrim = 'rollers'\n[cut]\nshape = 'segment'\n"
-                 "center_um = [12.0, 0.0]\nangle_deg = 90.0\nlength_um = 12.0\nwidth_um = 3.0\n")
+                 "center_um = [12.0, 0.0]\nangle_deg = 90.0\nlength_um = 12.0\nwidth_um = 3.0\nrelax = true\n")
     out = tmp_path / "o"
     assert main(["run", str(s), "--out", str(out)]) == 0
     with h5py.File(out / "crypt.h5") as h:
         assert h["cut/recoil"].shape == h["cut/points"].shape and h["cut/recoil"].attrs["units"] == "um"
         assert len(h["cut/cut_triangles"]) > 0 and "perpendicular_profile" in h["cut"]
+        rx = h["cut/relaxed"]   # the opened cut: converged, or a collapse naming its cells
+        assert rx["positions"].shape == h["mesh/final_positions"].shape and np.isfinite(rx["positions"][()]).all()
+        msg = str(rx.attrs["message"])
+        assert ("converged" in msg) == bool(rx.attrs["success"]) and ("converged" in msg or "collapsed" in msg)
     assert (out / "cut.png").stat().st_size > 0
     bad = tmp_path / "bad.toml"
     bad.write_text("[cut]\nresidual = 0\n")

@@ -90,3 +90,26 @@ def test_laser_cuts_smoke(tmp_path):
     assert max(r["peak_relative"] for r in rows) == 1.0
     assert all(0 < r["decay_length_um"] < 30 for r in rows)
     assert (tmp_path / "laser_cuts.json").exists()
+
+
+def test_basal_tension_sensitivity_smoke(tmp_path):
+    """The directions the full run measured (docs/benchmarks.md), at smoke size (4 rings on
+    rollers, lateral 0.15): raising the baseline lowers the peak on both substrates and the
+    indentation; raising the ring raises all three; a uniform shift lowers the gel's peak and
+    indentation, and with the rim held leaves the rigid profile exactly unchanged (the basal
+    area inside a held rim is fixed; the full run's elastic rim moves it by +0.1%)."""
+    res = _load("basal_tension_sensitivity").main(tmp_path, smoke=True)
+    v = {r["condition"]: r for r in res["verdict"]}
+    assert (v["baseline"]["rigid_peak"], v["baseline"]["gel_peak"], v["baseline"]["gel_indentation"]) == \
+           ("falls", "falls", "falls") and v["baseline"]["claim_holds"]
+    assert (v["ring"]["rigid_peak"], v["ring"]["gel_peak"], v["ring"]["gel_indentation"]) == ("rises",) * 3
+    assert (v["uniform"]["rigid_peak"], v["uniform"]["gel_peak"], v["uniform"]["gel_indentation"]) == \
+           ("unchanged", "falls", "falls")
+    assert all(r["converged"] == r["members"] for r in res["rows"])
+    assert (tmp_path / "basal_tension_sensitivity.json").exists()
+
+
+def test_bench_ensemble_smoke(tmp_path):
+    res = _load("bench_ensemble").main(smoke=True, out=tmp_path / "e.json")
+    assert res["summary"]["same_results"] and {r["path"] for r in res["rows"]} == {"serial", "pool", "dask"}
+    assert all(r["converged"] == r["members"] for r in res["rows"]) and res["machine"]["dtype"] == "float64"

@@ -202,3 +202,23 @@ def test_gradients_of_a_subset_are_those_of_the_whole_away_from_the_scene_values
     x = equilibrium_positions(eq, th)
     (x * v).sum().backward()
     assert abs(float(th["apical_width"].grad) - float(full["apical_width"])) <= 1e-9 * abs(float(full["apical_width"]))
+
+
+def test_parameter_map_with_cell_noise_and_the_elastic_rim():
+    """The differentiable map reproduces a member's noisy pattern and the elastic rim's
+    margin (the pattern's tensions at the rim), and the rim's tensions follow theta."""
+    from cryptinfer.inference.parameters import SceneParameters
+    from cryptinfer.scene.pipeline import build
+    sc = default_scene().updated({"tissue.rings": 5, "tissue.refinement": 1, "tension.cell_noise_cv": 0.1,
+                                  "tension.cell_noise_seed": 3})
+    b = build(sc)
+    sp = SceneParameters(sc, b.mono, b.model)
+    p = sp(sp.theta())
+    for k in ("gamma", "rim_shear_modulus", "rim_apical", "rim_basal", "rim_lateral"):
+        assert torch.allclose(torch.as_tensor(p[k]), torch.as_tensor(b.params[k]), rtol=1e-12, atol=0), k
+    th = sp.theta(requires_grad=True)
+    (g,) = torch.autograd.grad(sp(th)["rim_apical"], th["apical_peak"])
+    from cryptinfer.scene.profiles import rim_margin
+    R = rim_margin(sc, b.mono)["radius"]            # cell widths; the peak's Gaussian tail at the rim
+    t = sc.tension
+    assert float(g) == pytest.approx(t.gamma_max_mN_per_m * np.exp(-R**2 / (2 * t.apical_width**2)), rel=1e-12)

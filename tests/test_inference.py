@@ -212,3 +212,29 @@ def test_normal_traction_map_is_averaged_around_the_axis(tmp_path):
     assert abs(d.T[0, 0] - 0.1) < 2e-3 * 0.1                       # the axis disc (radius 1 um)
     assert cli_main(["msm", str(f), "--out", str(tmp_path / "m.h5"), "--pixel-size", "0.5"]) == 2
     assert not (tmp_path / "m.h5").exists()
+
+
+def test_cli_fit_with_an_ensemble_combines_the_data_and_the_pattern_spread(tmp_path, pair, capsys):
+    """``--ensemble N``: each member (the scene's [ensemble] perturbations) is fitted; the
+    estimate is their mean and SE_total^2 = mean SE_j^2 + var_j g_j (docs/inference.md)."""
+    scene = tmp_path / "ens.toml"
+    scene.write_text("[tissue]\nrings = 4\nrefinement = 1\ncell_height_um = 12.0\n[tension]\nlateral = 0.15\n"
+                     "[substrate]\nrim = 'rollers'\n[output]\nvtu = false\npng = false\n"
+                     "[ensemble]\nseed = 1\nsd = { apical_peak = 0.1 }\n")
+    T = 1e3 * 3.1 * unit_profile(pair[0], R_SMALL, 6.0).numpy()        # Pa, made by the unperturbed model
+    f = _write_csv(tmp_path / "t.csv", R_SMALL, {"T_c1": T, "T_c2": 1.1 * T, "T_c3": 0.95 * T})
+    out = tmp_path / "fit"
+    assert cli_main(["fit", str(f), "--scene", str(scene), "--out", str(out), "--bootstrap", "0",
+                     "--ensemble", "3", "--no-png"]) == 0
+    e = json.loads((out / "fit.json").read_text())["ensemble"]
+    g = np.array([m["gamma_max_mN_per_m"] for m in e["members"]])
+    s = np.array([m["se_mN_per_m"] for m in e["members"]])
+    assert e["n_converged"] == 3 and np.ptp(g) > 0
+    assert e["gamma_max_mN_per_m"] == pytest.approx(g.mean(), rel=1e-12)
+    assert e["se_total_mN_per_m"] ** 2 == pytest.approx(np.mean(s**2) + g.var(ddof=1), rel=1e-9)
+    assert e["interval"]["low"] < e["gamma_max_mN_per_m"] < e["interval"]["high"]
+    assert "ensemble of 3 crypts" in capsys.readouterr().out
+    plain = tmp_path / "plain.toml"
+    plain.write_text("[tissue]\nrings = 4\nrefinement = 1\n[substrate]\nrim = 'rollers'\n")
+    assert cli_main(["fit", str(f), "--scene", str(plain), "--out", str(tmp_path / "x"), "--ensemble", "3"]) == 2
+    assert "declares no perturbation" in capsys.readouterr().err

@@ -50,6 +50,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="crypt axis in file coordinates (default: the file's center, else the map's centre)")
     m.add_argument("--bin-width", type=float, default=None, metavar="UM", help="ring width in um (default: grid spacing)")
     m.add_argument("--r-max", type=float, default=None, metavar="UM", help="largest radius in um")
+    p.add_argument("--ensemble", type=int, default=None, metavar="N",
+                   help="fit with N model crypts whose patterns are drawn as the scene's [ensemble] section says "
+                        "(rigid gamma_max fits): the pattern's spread enters the uncertainty")
     p.add_argument("--no-png", action="store_true", help="do not write fit.png")
     p.set_defaults(func=run)
     return p
@@ -121,6 +124,18 @@ def run(args) -> int:
                                      pixel_size=args.pixel_size, center=args.center, bin_width=args.bin_width,
                                      r_max=args.r_max)
         check_data_against_model(data, scene)
+        spec = None
+        if args.ensemble is not None:
+            from ..ensemble import EnsembleSpec, members
+            if not linear:
+                raise _Bad("--ensemble: only the rigid gamma_max fit takes an ensemble")
+            spec = EnsembleSpec.from_scene(scene, n=args.ensemble)
+            if not spec.sd and spec.cell_cv == 0 and scene.tissue.tessellation != "voronoi":
+                raise _Bad(f"--ensemble: the scene {scene.source} declares no perturbation; give it an [ensemble] "
+                           f"section (sd, cell_cv) or a Voronoi tessellation")
+            if spec.n < 2:
+                raise _Bad(f"--ensemble needs at least 2 members, got {spec.n}")
+            members(scene, spec)
     except (MSMInputError, SceneError, _Bad, ValueError) as exc:
         print(f"cryptinfer fit: error: {exc}", file=sys.stderr)
         return 2
@@ -145,6 +160,18 @@ def run(args) -> int:
             return 1
         options["filter_width_um"] = out["filter_width_um"]
         summary = fit_summary(out, data, scene, options)
+        if spec is not None:
+            from .ensemble_fit import fit_rigid_ensemble
+            try:
+                ens = fit_rigid_ensemble(scene, data, spec, filter_width=args.filter_width, level=args.level,
+                                         progress=lambda line: print("  ensemble " + line, flush=True))
+            except ValueError as exc:
+                print(f"cryptinfer fit: {exc}", file=sys.stderr)
+                return 1
+            summary["ensemble"] = ens
+            print(f"  ensemble of {ens['n_converged']} crypts: gamma_max = {ens['gamma_max_mN_per_m']:.4g} mN/m, "
+                  f"SE {ens['se_total_mN_per_m']:.3g} (data {ens['se_data_mN_per_m']:.3g}, pattern "
+                  f"{ens['sd_pattern_mN_per_m']:.3g}) mN/m")
         files = write_fit(args.out, data, summary, rigid_arrays(out, data), png=not args.no_png)
         f = out["fit"]
         b = f.bootstrap

@@ -65,6 +65,12 @@ class SceneParameters:
         self._kind = {k: torch.as_tensor(np.isin(mono.face_kind, kinds), device=self.device)
                       for k, kinds in (("apical", (APICAL,)), ("basal", (BASAL,)), ("lateral", (LATERAL, BOUNDARY)))}
         self._V0 = model.volumes(model.x0()).detach()
+        t = scene.tension
+        self._noise = None
+        if t.cell_noise_cv > 0:   # the member's fixed per-cell factors (cryptinfer.scene.profiles.owner_noise)
+            from ..scene.profiles import owner_noise
+            self._noise = torch.as_tensor(owner_noise(mono, t.cell_noise_cv, t.cell_noise_seed), dtype=self.dtype,
+                                          device=self.device)
         self._rim_mu = None
         if "rim" in model.energy.names:
             from ..scene.profiles import rim_margin
@@ -135,7 +141,8 @@ class SceneParameters:
         g = torch.where(self._kind["apical"][:, None], self._bump(th, "apical", self._r), torch.zeros_like(self._r))
         g = torch.where(self._kind["basal"][:, None], self._bump(th, "basal", self._r), g)
         g = torch.where(self._kind["lateral"][:, None], th["lateral"].expand_as(self._r), g)
-        return torch.where(self._owner, g, torch.zeros_like(g))
+        g = torch.where(self._owner, g, torch.zeros_like(g))
+        return g if self._noise is None else g * self._noise
 
     def __call__(self, theta: Mapping[str, torch.Tensor]) -> dict:
         """The energy's parameter mapping at ``theta`` (missing names take the scene's values).

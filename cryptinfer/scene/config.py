@@ -28,14 +28,14 @@ from __future__ import annotations
 import math
 import os
 import tomllib
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Mapping
 
 __all__ = [
     "SceneError", "Scene", "TissueConfig", "TensionConfig", "SubstrateConfig", "EffectsConfig",
-    "SolverConfig", "OutputConfig", "CutConfig", "load_scene", "parse_scene", "scene_from_toml_string",
-    "default_scene", "DEFAULT_SCENE_PATH",
+    "SolverConfig", "OutputConfig", "CutConfig", "EnsembleConfig", "JITTERABLE", "load_scene", "parse_scene",
+    "scene_from_toml_string", "default_scene", "DEFAULT_SCENE_PATH",
 ]
 
 #: The shipped default scene (identical to :func:`default_scene`).
@@ -128,6 +128,10 @@ class TensionConfig:
         carries ``2 * lateral``.
     broadening : float >= 0, extra Gaussian width added in quadrature to both peaks (cell
         widths); parametric profiles only.
+    cell_noise_cv : float in [0, 1), per-cell multiplicative noise: every tension of cell
+        ``c`` is scaled by ``max(0.05, 1 + cell_noise_cv * xi_c)``, ``xi_c`` standard normal
+        from ``numpy.random.default_rng(cell_noise_seed)`` in cell order (0: off).
+    cell_noise_seed : int >= 0, the seed of that noise.
 
     Notes
     -----
@@ -151,6 +155,8 @@ class TensionConfig:
     basal_width: float = _num(1.5, _pos)
     lateral: float = _num(0.1)
     broadening: float = _num(0.0)
+    cell_noise_cv: float = _f(0.0, "float", "a number in [0, 1)", lambda v: 0 <= v < 1)
+    cell_noise_seed: int = _int(0, 0)
 
 
 @dataclass(frozen=True)
@@ -281,6 +287,8 @@ class CutConfig:
         apical surface).
     residual : tension factor of the cut triangles, in (0, 1] (1e-3: nearly zero).
     viscosity : the recoil step's membrane modulus (units of gamma_max), > 0.
+    relax : also relax to the new equilibrium after the cut (the opened cut): it converges or
+        ends in a collapse report naming the cells (false: the first step only).
     """
 
     shape: str = _choice("segment", ("segment", "disc"))
@@ -293,13 +301,46 @@ class CutConfig:
     depth_um: float = _num(0.0)
     residual: float = _f(1e-3, "float", "a number in (0, 1]", lambda v: 0 < v <= 1)
     viscosity: float = _num(20.0, _pos)
+    relax: bool = _f(False, "bool", "a boolean (true or false)")
+
+
+#: the ``[tension]`` fields an ensemble member may jitter
+JITTERABLE = ("apical_baseline", "apical_peak", "apical_width", "basal_baseline", "basal_peak", "basal_peak_radius",
+              "basal_width", "lateral")
+
+
+@dataclass(frozen=True)
+class EnsembleConfig:
+    """``[ensemble]``: the perturbations of an ensemble's members (off unless the section is
+    given; read by ``cryptinfer ensemble``, :mod:`cryptinfer.ensemble`; a single run ignores it).
+
+    Attributes
+    ----------
+    n : int >= 1, members (per sweep value).
+    seed : int >= 0, the root seed (``numpy.random.SeedSequence``).
+    sd : table ``{field = SD}`` of jittered ``[tension]`` fields (:data:`JITTERABLE`), SDs
+        >= 0 in the field's unit.
+    cell_cv : float in [0, 1), per-cell multiplicative tension noise (``[tension]
+        cell_noise_cv`` of each member, with its own seed).
+    sweep_key : ``"section.key"`` of a scene value to sweep, or omitted.
+    sweep_values : array of the swept values, numbers (required with ``sweep_key``; integers
+        for an integer key such as ``tissue.rings``).
+    """
+
+    n: int = _int(8, 1)
+    seed: int = _int(0, 0)
+    sd: tuple = _f((), "table", "a table of [tension] fields and SDs, e.g. {basal_peak = 0.05}")
+    cell_cv: float = _f(0.0, "float", "a number in [0, 1)", lambda v: 0 <= v < 1)
+    sweep_key: str | None = _f(None, "string", "a scene key 'section.key' (a string)", optional=True)
+    sweep_values: tuple = _f((), "numbers", "an array of numbers")
 
 
 _SECTIONS: dict[str, type] = {
     "tissue": TissueConfig, "tension": TensionConfig, "substrate": SubstrateConfig,
     "effects": EffectsConfig, "solver": SolverConfig, "output": OutputConfig, "cut": CutConfig,
+    "ensemble": EnsembleConfig,
 }
-_OPTIONAL_SECTIONS = ("cut",)   # off unless given
+_OPTIONAL_SECTIONS = ("cut", "ensemble")   # off unless given
 
 
 @dataclass(frozen=True)
@@ -317,6 +358,7 @@ class Scene:
     solver: SolverConfig = field(default_factory=SolverConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
     cut: CutConfig | None = None
+    ensemble: EnsembleConfig | None = None
     source: str = field(default="<default>", compare=False)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
@@ -327,7 +369,16 @@ class Scene:
         d = {name: asdict(getattr(self, name)) for name in _SECTIONS if getattr(self, name) is not None}
         if "cut" in d:
             d["cut"]["center_um"] = list(d["cut"]["center_um"])
+        if "ensemble" in d:
+            d["ensemble"]["sd"] = dict(d["ensemble"]["sd"])
+            d["ensemble"]["sweep_values"] = list(d["ensemble"]["sweep_values"])
+            if d["ensemble"]["sweep_key"] is None:
+                del d["ensemble"]["sweep_key"]
         return d
+
+    def without_ensemble(self) -> "Scene":
+        """This scene without its ``[ensemble]`` section (what each member runs)."""
+        return replace(self, ensemble=None)
 
     def updated(self, overrides: Mapping[str, Any]) -> "Scene":
         """A validated copy with ``{"section.key": value}`` overrides (e.g. for ensembles).
@@ -409,6 +460,27 @@ def _convert(src: str, section: str, f, v: Any) -> Any:
         if not isinstance(v, (str, os.PathLike)) or str(v) == "":
             raise bad()
         return os.fspath(v)
+    if kind == "string":
+        if not isinstance(v, str) or not v:
+            raise bad()
+        return v
+    if kind == "numbers":
+        if not isinstance(v, (list, tuple)) or any(isinstance(u, bool) or not isinstance(u, (int, float))
+                                                   or not math.isfinite(float(u)) for u in v):
+            raise bad()
+        return tuple(u if isinstance(u, int) else float(u) for u in v)   # integers stay integers (rings)
+    if kind == "table":
+        if not isinstance(v, Mapping):
+            raise bad()
+        out = []
+        for k, u in v.items():
+            if k not in JITTERABLE:
+                raise SceneError(f"{src}: [{section}] {f.name}: cannot jitter {k!r}; jitterable [tension] fields: "
+                                 + ", ".join(JITTERABLE))
+            if isinstance(u, bool) or not isinstance(u, (int, float)) or not math.isfinite(float(u)) or u < 0:
+                raise SceneError(f"{src}: [{section}] {f.name}: the SD of {k} must be a number >= 0, got {u!r}")
+            out.append((str(k), float(u)))
+        return tuple(sorted(out))
     raise AssertionError(kind)  # pragma: no cover
 
 
@@ -483,13 +555,23 @@ def parse_scene(data: Mapping[str, Any], source: str = "<string>", base_dir: str
     if levels and parts["effects"].get("line_tension", False):
         raise SceneError(f"{src}: [solver] continuation = {levels} cannot carry [effects] line_tension across "
                          f"refinements; set continuation = 0 or line_tension = false")
+    ens = parts["ensemble"]
+    if ens is not None:
+        key, vals = ens.get("sweep_key"), ens.get("sweep_values", ())
+        if (key is None) != (not vals):
+            raise SceneError(f"{src}: [ensemble] sweep_key and sweep_values go together (a key and at least one value)")
+        if key is not None:
+            sec, _, k = key.partition(".")
+            if sec not in _SECTIONS or sec in _OPTIONAL_SECTIONS or k not in {f.name for f in fields(_SECTIONS[sec])}:
+                raise SceneError(f"{src}: [ensemble] sweep_key {key!r} is not a scene key 'section.key' (sections: "
+                                 + ", ".join(s for s in _SECTIONS if s not in _OPTIONAL_SECTIONS) + ")")
     out = parts["output"]
     if out.get("traction_filter_width_um") is None:
         out["traction_filter_width_um"] = tissue.cell_width_um
     return Scene(tissue=tissue, tension=TensionConfig(**ten), substrate=SubstrateConfig(**parts["substrate"]),
                  effects=EffectsConfig(**parts["effects"]), solver=SolverConfig(**parts["solver"]),
                  output=OutputConfig(**out), cut=None if parts["cut"] is None else CutConfig(**parts["cut"]),
-                 source=src)
+                 ensemble=None if ens is None else EnsembleConfig(**ens), source=src)
 
 
 def scene_from_toml_string(text: str, source: str = "<string>", base_dir: str | os.PathLike | None = None) -> Scene:

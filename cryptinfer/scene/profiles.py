@@ -29,7 +29,7 @@ from ..patterns import radial_pattern
 from .config import Scene, SceneError, TensionConfig
 
 __all__ = ["ParametricProfile", "MeasuredProfile", "read_profile_csv", "scene_profile", "tension_pattern",
-           "neumann_margin", "margin_tension", "rim_margin", "pattern_clearance"]
+           "neumann_margin", "margin_tension", "rim_margin", "pattern_clearance", "cell_noise", "owner_noise"]
 
 
 def _gauss_bump(r, baseline, peak, r0, sigma):
@@ -251,8 +251,26 @@ def tension_pattern(mono: Monolayer, scene: Scene, profile=None, cell_width: flo
         raise ValueError(f"mesh cell width {mono.width:g} does not match the scene's cell width {w:g}; build the "
                          f"mesh in micrometres from the scene, or pass cell_width in the mesh's length unit")
     prof = scene_profile(scene) if profile is None else profile
-    return radial_pattern(mono, apical=lambda r: prof.apical(r / w), basal=lambda r: prof.basal(r / w),
-                          lateral=lambda r: prof.lateral(r / w), dtype=dtype, device=device)
+    g = radial_pattern(mono, apical=lambda r: prof.apical(r / w), basal=lambda r: prof.basal(r / w),
+                       lateral=lambda r: prof.lateral(r / w), dtype=dtype, device=device)
+    t = scene.tension
+    if t.cell_noise_cv > 0:
+        g = g * torch.as_tensor(owner_noise(mono, t.cell_noise_cv, t.cell_noise_seed), dtype=dtype, device=device)
+    return g
+
+
+def cell_noise(n_cells: int, cv: float, seed: int) -> np.ndarray:
+    """(C,) per-cell tension factors ``max(0.05, 1 + cv xi_c)``, ``xi_c`` standard normal
+    from ``numpy.random.default_rng(seed)`` in cell order."""
+    xi = np.random.default_rng(int(seed)).standard_normal(int(n_cells))
+    return np.maximum(0.05, 1.0 + float(cv) * xi)
+
+
+def owner_noise(mono: Monolayer, cv: float, seed: int) -> np.ndarray:
+    """(F, 2) the per-cell factor of :func:`cell_noise` at each (face, owner); 1 where there is no owner."""
+    f = cell_noise(mono.n_cells, cv, seed)
+    fc = np.asarray(mono.face_cells)
+    return np.where(fc >= 0, f[np.maximum(fc, 0)], 1.0)
 
 
 def neumann_margin(mono: Monolayer, gamma) -> dict:

@@ -91,6 +91,11 @@ def _cut_tree(cut: dict | None) -> dict | None:
             "region": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(reg).items()}}
     if "profile" in cut:
         tree["perpendicular_profile"] = cut["profile"]
+    if "relaxed" in cut:
+        rx = cut["relaxed"]
+        tree["relaxed"] = {"success": rx["success"], "message": rx["message"], "n_outer": rx["n_outer"],
+                           "positions": rx["x"], "displacement": rx["displacement"],
+                           "collapsed_cells": np.asarray(rx["collapsed_cells"], np.int64)}
     return tree
 
 
@@ -128,7 +133,9 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
         units.update({"/cut/points": "um", "/cut/recoil": "um", "/cut/apical_nodes": "1", "/cut/cut_triangles": "1",
                       "/cut/viscosity_gamma_max": "gamma_max", "/cut/residual": "1",
                       "/cut/perpendicular_profile/distance_um": "um", "/cut/perpendicular_profile/perpendicular_um": "um",
-                      "/cut/perpendicular_profile/count": "1"})
+                      "/cut/perpendicular_profile/count": "1", "/cut/relaxed/positions": "um",
+                      "/cut/relaxed/displacement": "um", "/cut/relaxed/collapsed_cells": "1",
+                      "/cut/relaxed/n_outer": "1"})
     if gel_tree is not None:
         units.update({"/gel/profiles/indentation/mean": "um", "/gel/profiles/indentation/std": "um",
                       "/gel/profiles/indentation/sector_means": "um"})
@@ -239,6 +246,9 @@ def run_scene(scene: Scene, out_dir, device=None, profile=None, rigid_start=None
         summary["cut_triangles"] = int(sim["cut"]["cut"].sum())
         summary["cut_max_inplane_recoil_um"] = float(sim["cut"]["recoil"][:, :2].abs().max())
         summary["cut_step_ok"] = bool(sim["cut"]["ok"])
+        if "relaxed" in sim["cut"]:
+            summary["cut_relax_success"] = sim["cut"]["relaxed"]["success"]
+            summary["cut_relax_message"] = sim["cut"]["relaxed"]["message"]
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}-", dir=out_dir.parent))
     try:
