@@ -49,6 +49,9 @@ __all__ = ["EnsembleSpec", "members", "run_ensemble", "JITTERABLE", "OBSERVABLES
 
 log = logging.getLogger(__name__)
 
+#: keys a sweep may not set: each member sets them itself
+_NOT_SWEPT = ("solver.threads", "tissue.seed", "tension.cell_noise_seed", "tension.cell_noise_cv")
+
 #: per-member observables (units in the names): peak push and pull of the filtered normal
 #: traction, the indentation depth on a gel, the radius where the profile turns from push to pull
 OBSERVABLES = ("peak_push_kPa", "peak_pull_kPa", "indentation_depth_um", "sign_change_um")
@@ -85,6 +88,12 @@ class EnsembleSpec:
                 raise ValueError(f"the sweep key must be 'section.key', got {key!r}")
             if not len(values):
                 raise ValueError(f"the sweep over {key} has no values")
+            sec, _, field_ = key.partition(".")
+            if sec in ("cut", "ensemble") or key in _NOT_SWEPT:
+                raise ValueError(f"cannot sweep {key}: each member sets it itself (seeds, threads) or it is not a "
+                                 f"physics key")
+            if sec == "tension" and field_ in self.sd:
+                raise ValueError(f"cannot both jitter and sweep {field_}: the sweep would replace the jitter")
             object.__setattr__(self, "sweep", (key, tuple(values)))
 
     @property
@@ -116,6 +125,10 @@ def members(scene: Scene, spec: EnsembleSpec) -> list[dict]:
     Raises :class:`~cryptinfer.scene.SceneError` if a sweep value or a jittered value is not
     valid for the scene."""
     base = scene.without_ensemble()
+    if spec.sd and scene.tension.source != "parametric":
+        from .scene import SceneError
+        raise SceneError(f"{scene.source}: jittered fields ({', '.join(spec.sd)}) need [tension] source = "
+                         f"'parametric'; a measured profile has no pattern fields")
     draws = []
     for ss in np.random.SeedSequence(spec.seed).spawn(spec.n):
         rng = np.random.default_rng(ss)
@@ -183,7 +196,7 @@ def _run_member(scene_dict: dict, source: str, out_dir: str, threads: int) -> di
 
 def _executor(workers: int, scheduler: str | None):
     """``(executor, closer, slots)``: None for this process; ``closer()`` releases what it
-    holds; ``slots`` the members it runs at once (a cluster's worker threads)."""
+    holds; ``slots()`` the members it runs at once (a cluster's worker threads, now)."""
     if scheduler is not None:
         try:
             from distributed import Client
@@ -194,13 +207,13 @@ def _executor(workers: int, scheduler: str | None):
         except Exception as exc:
             raise ValueError(f"--scheduler {scheduler!r}: cannot connect ({type(exc).__name__}: {exc})") from None
         ex = client.get_executor(pure=False)
-        slots = max(1, sum(client.nthreads().values()))
+        slots = lambda: max(1, sum(client.nthreads().values()))   # workers may join while it runs
         return ex, lambda: (ex.shutdown(wait=True), client.close()), slots
     if workers > 1:
         import multiprocessing as mp
         ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
-        return ex, lambda: ex.shutdown(wait=True), workers
-    return None, lambda: None, 1
+        return ex, lambda: ex.shutdown(wait=True), lambda: workers
+    return None, lambda: None, lambda: 1
 
 
 def _json_safe(v):
@@ -355,7 +368,8 @@ def run_ensemble(scene: Scene, spec: EnsembleSpec, out_dir, workers: int = 1, sc
                 rec = json.loads(f.read_text())
             except (OSError, ValueError):
                 rec = {}
-            if rec.get("scene_key") == m["key"]:
+            lost = not rec.get("ok") and str(rec.get("message", "")).startswith(("worker failed", "not run"))
+            if rec.get("scene_key") == m["key"] and not lost:   # a member lost with its worker runs again
                 done[m["index"]] = rec
                 continue
         todo.append(m)
@@ -392,9 +406,18 @@ def run_ensemble(scene: Scene, spec: EnsembleSpec, out_dir, workers: int = 1, sc
             # task up front (dask) would otherwise balance unknown durations badly
             queue, futs = list(args), {}
             while queue or futs:
-                while queue and len(futs) < slots:
-                    m, a = queue.pop(0)
-                    futs[ex.submit(_run_member, *a)] = m
+                try:
+                    while queue and len(futs) < slots():
+                        m, a = queue[0]
+                        futs[ex.submit(_run_member, *a)] = m
+                        queue.pop(0)
+                except Exception as exc:   # the executor itself broke (a pool whose worker died)
+                    for m, _ in queue:
+                        finish(m, {"ok": False, "message": f"not run: the executor failed ({type(exc).__name__}: "
+                                                          f"{exc}); rerun to resume", "wall_time_s": 0.0})
+                    queue = []
+                if not futs:
+                    break
                 finished, _ = wait(list(futs), return_when=FIRST_COMPLETED)
                 for fut in finished:
                     m = futs.pop(fut)

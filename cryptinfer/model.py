@@ -134,7 +134,8 @@ class VertexModel:
           then fixed, since they are also on the substrate);
         * ``"elastic"`` and ``"sliding"``: rim nodes held azimuthally (around the crypt axis,
           the z axis) and free radially and in z (basal rim nodes radially only; needs the
-          slaved parametrisation). With ``"elastic"`` the model's
+          slaved parametrisation, in which each vertical rim edge stays upright: its apical
+          vertex shares the basal vertex's radial coordinate). With ``"elastic"`` the model's
           :class:`~cryptinfer.energy.rim.ElasticRim` term holds the rim as the surrounding
           tissue would; ``"sliding"`` alone leaves it free to slide;
         * ``fix_boundary=False`` (or ``rim="free"``): the rim is free.

@@ -93,11 +93,11 @@ def test_cell_noise_sweep_and_common_random_numbers():
 def test_scene_ensemble_section_and_its_errors(tmp_path):
     from cryptinfer.scene import SceneError, scene_from_toml_string
     text = ("[ensemble]\nn = 3\nseed = 4\nsd = { basal_peak = 0.05 }\ncell_cv = 0.05\n"
-            "sweep_key = 'tension.basal_peak'\nsweep_values = [0.45, 0.6]\n")
+            "sweep_key = 'tension.basal_baseline'\nsweep_values = [0.3, 0.33]\n")
     sc = scene_from_toml_string(text)
     spec = EnsembleSpec.from_scene(sc)
     assert spec == EnsembleSpec(n=3, seed=4, sd={"basal_peak": 0.05}, cell_cv=0.05,
-                                sweep=("tension.basal_peak", (0.45, 0.6)))
+                                sweep=("tension.basal_baseline", (0.3, 0.33)))
     assert EnsembleSpec.from_scene(sc, n=5).n == 5
     from cryptinfer.scene.config import parse_scene
     assert parse_scene(sc.to_dict()) == sc and sc.without_ensemble().ensemble is None
@@ -161,3 +161,31 @@ def test_cli_ensemble_sweep_and_bad_input(tmp_path, capsys):
         d = tmp_path / ("bad" + str(len(what)))
         assert main(["ensemble", str(s), "--out", str(d), *bad]) == 2
         assert what in capsys.readouterr().err and not d.exists()
+
+
+def test_sweeps_that_would_be_overridden_and_jitter_without_a_pattern_are_refused(tmp_path):
+    from cryptinfer.scene import SceneError
+    with pytest.raises(ValueError, match="both jitter and sweep"):
+        EnsembleSpec(n=2, sd={"basal_peak": 0.05}, sweep=("tension.basal_peak", (0.45, 0.5)))
+    for key in ("tissue.seed", "tension.cell_noise_seed", "solver.threads", "cut.radius_um"):
+        with pytest.raises(ValueError, match="cannot sweep"):
+            EnsembleSpec(n=2, sweep=(key, (1,)))
+    csv = tmp_path / "p.csv"
+    csv.write_text("radius,apical,basal\n0,1,0.3\n6,0.3,0.3\n")
+    sc = default_scene().updated({"tension.source": "profile", "tension.profile_file": str(csv)})
+    with pytest.raises(SceneError, match="parametric"):
+        members(sc, EnsembleSpec(n=2, sd={"apical_peak": 0.05}))
+
+
+def test_a_member_lost_with_its_worker_runs_again(tmp_path):
+    sc = default_scene().updated(SMALL)
+    spec = EnsembleSpec(n=2, seed=5, sd={"apical_peak": 0.02})
+    first = run_ensemble(sc, spec, tmp_path / "e")
+    rec = tmp_path / "e" / "member_001" / "member.json"
+    lost = dict(json.loads(rec.read_text()), ok=False, message="worker failed: BrokenProcessPool: gone")
+    rec.write_text(json.dumps(lost))
+    lines = []
+    again = run_ensemble(sc, spec, tmp_path / "e", progress=lines.append)
+    assert "resuming: 1 of 2" in lines[0] and any("index 1" in ln for ln in lines[1:])
+    assert again["n_converged"] == 2
+    assert again["members"][1]["peak_push_kPa"] == pytest.approx(first["members"][1]["peak_push_kPa"], rel=1e-9)

@@ -10,8 +10,8 @@ parts.
 cells of apical, basal and (per owner) lateral tensions ``g_a, g_b, g_l`` (nN/um) in their
 stress-free reference shape (width ``w``, height ``h``). Their apical and basal membranes
 pull the apical and basal rim lines outward with ``g_a`` and ``g_b`` per unit length; their
-cells' pressure ``P = 4 g_l / w`` (that of a regular hexagonal prism, ``dE/dh / A`` at
-fixed volume) pushes the rim faces inward; their walls, meeting the rim along the vertical
+cells' pressure ``P = 4 g_l / w`` (that of a regular hexagonal prism: ``dE/dh / A`` at fixed
+basal area, which the volume constraint balances) pushes the rim faces inward; their walls, meeting the rim along the vertical
 edges at the cell vertices, pull those outward with ``f_w = 2 g_l h / w`` per unit length of
 rim (the walls' share of the margin's in-plane stress). The rim's nodes lie on ``n + 1``
 rows at the reference heights ``z_k = k h / n`` (``n`` the refinement); with ``A_k`` the
@@ -38,7 +38,8 @@ hole's edge with the traction ``-2 mu u / R`` per unit length (the Lame solution
 ``u ~ 1/r`` is a pure shear, so the bulk modulus does not enter). The rim's vertical edge
 ``i`` at distance ``r_i`` from the axis, with a share ``l_i`` of the rim's length (half of
 its two basal vertex-polygon edges), gets the spring ``k_i = 2 mu l_i / r_i`` on the radial
-displacement of its basal vertex, which the whole edge shares:
+displacement of its basal vertex, which its apical vertex shares (nodes inside the edge
+follow the two through the slaved parametrisation, with offsets of their own):
 ``W_springs = sum_i k_i / 2 ((x_i - X_i) . e_r,i)^2``. The nodes between the vertical edges
 carry no spring of their own: they follow the edges through the rim faces, loaded by the
 margin's forces above (a spring on each node would pin the rim faces' interiors to their

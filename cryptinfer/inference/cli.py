@@ -130,6 +130,9 @@ def run(args) -> int:
             if not linear:
                 raise _Bad("--ensemble: only the rigid gamma_max fit takes an ensemble")
             spec = EnsembleSpec.from_scene(scene, n=args.ensemble)
+            if spec.sweep is not None:
+                raise _Bad(f"--ensemble: the scene's [ensemble] section sweeps {spec.sweep[0]}; a fit draws "
+                           f"patterns of one scene (remove sweep_key)")
             if not spec.sd and spec.cell_cv == 0 and scene.tissue.tessellation != "voronoi":
                 raise _Bad(f"--ensemble: the scene {scene.source} declares no perturbation; give it an [ensemble] "
                            f"section (sd, cell_cv) or a Voronoi tessellation")

@@ -34,21 +34,21 @@ def fit_rigid_ensemble(scene: Scene, data, spec: EnsembleSpec, filter_width: flo
     or ``error`` for a member whose relax failed), ``gamma_max_mN_per_m`` (the mean over the
     members that converged), ``se_data_mN_per_m`` (``sqrt(mean s_j^2)``),
     ``sd_pattern_mN_per_m`` (``sd_j g_j``), ``se_total_mN_per_m``, ``interval`` (``low``,
-    ``high``, ``level``) and ``n_members``/``n_converged``. Raises ValueError for a sweep (one
-    scene is fitted, not a family) or when fewer than two members converge.
+    ``high``, ``level``; NaN with a single crypt, which has no data SE) and
+    ``n_members``/``n_converged``. Raises ValueError for a sweep (one scene is fitted, not a
+    family) or when fewer than two members converge.
     """
     if spec.sweep is not None:
         raise ValueError("an ensemble fit draws patterns of one scene: remove the sweep")
     from statistics import NormalDist
-    from .rigid import RigidFitError
     rows = []
     for m in members(scene, spec):
         try:
             f = fit_rigid(m["scene"], data, filter_width=filter_width)["fit"]
             rows.append({"index": m["index"], "overrides": m["overrides"], "gamma_max_mN_per_m": float(f.pooled),
                          "se_mN_per_m": float(f.se)})
-        except RigidFitError as exc:
-            rows.append({"index": m["index"], "overrides": m["overrides"], "error": str(exc)})
+        except Exception as exc:   # a member that does not converge or is refused; the others go on
+            rows.append({"index": m["index"], "overrides": m["overrides"], "error": f"{type(exc).__name__}: {exc}"})
         if progress:
             r = rows[-1]
             progress(f"member {m['index'] + 1}/{spec.n}: " + (f"gamma_max = {r['gamma_max_mN_per_m']:.4g} mN/m"
@@ -58,9 +58,9 @@ def fit_rigid_ensemble(scene: Scene, data, spec: EnsembleSpec, filter_width: flo
         raise ValueError(f"only {len(ok)} of {len(rows)} ensemble members converged: no pattern spread to combine")
     g = np.array([r["gamma_max_mN_per_m"] for r in ok])
     s = np.array([r["se_mN_per_m"] for r in ok])
-    se_data = float(np.sqrt(np.nanmean(s**2))) if np.isfinite(s).any() else float("nan")
+    se_data = float(np.sqrt(np.mean(s**2)))   # NaN with one crypt: no data spread to combine
     sd_pat = float(g.std(ddof=1))
-    se_tot = math.sqrt((se_data if math.isfinite(se_data) else 0.0) ** 2 + sd_pat**2)
+    se_tot = math.sqrt(se_data**2 + sd_pat**2) if math.isfinite(se_data) else float("nan")
     z = NormalDist().inv_cdf(0.5 + level / 2)
     est = float(g.mean())
     return {"members": rows, "n_members": len(rows), "n_converged": len(ok), "gamma_max_mN_per_m": est,

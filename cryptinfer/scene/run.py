@@ -134,8 +134,7 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
                       "/cut/viscosity_gamma_max": "gamma_max", "/cut/residual": "1",
                       "/cut/perpendicular_profile/distance_um": "um", "/cut/perpendicular_profile/perpendicular_um": "um",
                       "/cut/perpendicular_profile/count": "1", "/cut/relaxed/positions": "um",
-                      "/cut/relaxed/displacement": "um", "/cut/relaxed/collapsed_cells": "1",
-                      "/cut/relaxed/n_outer": "1"})
+                      "/cut/relaxed/displacement": "um", "/cut/relaxed/collapsed_cells": "1"})
     if gel_tree is not None:
         units.update({"/gel/profiles/indentation/mean": "um", "/gel/profiles/indentation/std": "um",
                       "/gel/profiles/indentation/sector_means": "um"})
