@@ -227,9 +227,9 @@ def _json_safe(v):
 
 
 def _write_json(path: Path, obj) -> None:
-    from .io import atomic_path
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(_json_safe(obj), indent=2))
+    """Atomic, strict JSON (NaN and inf as null)."""
+    from .io import write_json_atomic
+    write_json_atomic(path, _json_safe(obj))
 
 
 def _stats(values) -> dict:

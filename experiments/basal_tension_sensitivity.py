@@ -32,7 +32,6 @@ Reproduce::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import tempfile
 import time
@@ -40,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cryptinfer.benchmark import markdown_table, machine
+from cryptinfer.benchmark import machine, markdown_table, write_json
 from cryptinfer.ensemble import EnsembleSpec, run_ensemble
 from cryptinfer.scene import default_scene
 
@@ -121,8 +120,7 @@ def main(out=None, smoke: bool = False, refinements=(1, 2), n=(6, 2), workers: i
               "date": time.strftime("%Y-%m-%d"), "command": "python experiments/basal_tension_sensitivity.py"
               + (" --smoke" if smoke else "")}
     if out is not None:
-        Path(out).mkdir(parents=True, exist_ok=True)
-        (Path(out) / "basal_tension_sensitivity.json").write_text(json.dumps(result, indent=2, default=float))
+        write_json(result, Path(out) / "basal_tension_sensitivity.json")
         (Path(out) / "basal_tension_sensitivity.md").write_text(table + "\n\n" + vtable + "\n")
     return result
 

@@ -24,25 +24,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import warnings
 
-import numpy as np
-import scipy
 import torch
 
-from cryptinfer.benchmark import markdown_table, write_json
+from cryptinfer.benchmark import machine, markdown_table, write_json
 from cryptinfer.gel.verify import solve_layer
 
 warnings.filterwarnings("ignore")
-
-
-def machine():
-    return {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count(),
-            "torch": torch.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
-            "threads": torch.get_num_threads(), "dtype": "float64"}
 
 
 def locking_table(ns, nus):

@@ -36,16 +36,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import platform
 import time
 import warnings
 
 import numpy as np
-import scipy
 import torch
 
-from cryptinfer.benchmark import markdown_table, write_json
+from cryptinfer.benchmark import machine as _machine, markdown_table, write_json
 from cryptinfer.energy import Energy
 from cryptinfer.mesh import hex_monolayer, single_cell
 from cryptinfer.model import VertexModel
@@ -55,12 +52,6 @@ from cryptinfer.solver.newton_cg import NewtonOptions
 
 warnings.filterwarnings("ignore")
 KAPPA = 1e4
-
-
-def machine(dtype):
-    return {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count(),
-            "torch": torch.__version__, "numpy": np.__version__, "scipy": scipy.__version__,
-            "threads": torch.get_num_threads(), "dtype": str(dtype)}
 
 
 def _timeit(fn, reps):
@@ -267,7 +258,7 @@ def main(smoke: bool = False, out: str | None = None, threads: int = 1, dtype=to
         sph = sphere_table([4, 8, 16], dtype, c2f_runs=runs, reps=reps)
         crypt = crypt_table([1, 2])
     sol = solver_table(cases, dtype, reps)
-    result = {"machine": dict(machine(dtype), solver_reps=reps, solver_statistic="min wall over reps"), "hvp": hv, "solvers": sol, "sphere": sph, "crypt": crypt,
+    result = {"machine": dict(_machine(str(dtype)), solver_reps=reps, solver_statistic="min wall over reps"), "hvp": hv, "solvers": sol, "sphere": sph, "crypt": crypt,
               "surface_evolver_reference": [{"facets": 24576, "area_rel_error": 5.8e-5, "wall_s": 1.2},
                                             {"facets": 98304, "area_rel_error": 1.4e-5, "wall_s": 7.7}]}
     print("## HVP cost\n" + markdown_table(hv, ["mode", "triangles", "free_dofs", "t_grad_ms", "t_setup_ms", "t_hvp_ms", "hvp_over_grad"]))

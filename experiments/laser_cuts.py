@@ -15,14 +15,13 @@ Reproduce::
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from cryptinfer.benchmark import markdown_table
+from cryptinfer.benchmark import markdown_table, write_json
 from cryptinfer.cuts import CutRegion, recoil, recoil_profile
 from cryptinfer.scene import default_scene
 from cryptinfer.scene.run import simulate
@@ -79,8 +78,7 @@ def main(out: str | Path | None = None, smoke: bool = False) -> dict:
     result = {"rows": rows, "viscosity_gamma_max": 20.0, "scene": scene.to_dict(),
               "note": "first-step displacement: the shape of the recoil pattern, not its physical magnitude"}
     if out is not None:
-        Path(out).mkdir(parents=True, exist_ok=True)
-        (Path(out) / "laser_cuts.json").write_text(json.dumps(result, indent=2))
+        write_json(result, Path(out) / "laser_cuts.json")
     return result
 
 

@@ -83,8 +83,7 @@ def main(out=None, smoke: bool = False, grid: dict | None = None, rim: str | Non
         scene = default_scene().updated(case_overrides(rings, n, lat, bp, tess, rim))
         mono = build_monolayer_from_scene(scene)
         neumann = float(neumann_margin(mono, tension_pattern(mono, scene))["min_margin"])
-        rows_clear = 1.5 if rim == "elastic" else 1.0
-        warned = (not pattern_clearance(scene, mono, rows=rows_clear)["ok"]) or neumann < 0
+        warned = (not pattern_clearance(scene, mono)["ok"]) or neumann < 0
         t0 = time.perf_counter()
         try:
             sim = simulate(scene)

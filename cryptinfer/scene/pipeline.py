@@ -152,13 +152,12 @@ def build(scene: Scene, device=None, profile=None, allow_large: bool = False) ->
                     "cell_height_um = %.3g or lateral = %.3g, or use rim = 'elastic'", "compressed" if mt["tension"] < 0 else "stretched",
                     mt["tension"], "holds" if mt["tension"] < 0 else "pulls", mt["stress_free_height_um"],
                     (mt["apical"] + mt["basal"]) * scene.tissue.cell_width_um / (2 * scene.tissue.cell_height_um))
-    rows = 1.5 if scene.substrate.rim == "elastic" else 1.0   # a sliding rim lets the ring pull the rim cells in
-    clear = pattern_clearance(scene, mono, rows=rows)
+    clear = pattern_clearance(scene, mono)
     if not clear["ok"]:
         log.warning("the %s (radius %.3g cell widths) lies within %g cell rows of the rim (outermost cell centres at "
                     "%.3g cell widths): the outermost cells %s may lose a junction against the rim, a T1 the fixed "
                     "topology cannot make (docs/robustness.md); use more rings%s", clear["feature"], clear["reach"],
-                    rows, clear["patch"], clear["rim_cells"],
+                    clear["rows"], clear["patch"], clear["rim_cells"],
                     " or rim = 'rollers'" if scene.substrate.rim == "elastic" else "")
     eff, sub = scene.effects, scene.substrate
     elastic = sub.rim == "elastic"
@@ -203,7 +202,7 @@ def solve(built: Built, callback=None, rigid_start=None) -> Solved:
         return Solved(built=built, result=res, dofs=built.model.rigid_substrate_dofs(rim=sub.rim))
     rigid = rigid_start
     scene, mono, model, params, opts = built.scene, built.mono, built.model, built.params, built.options
-    sub, w = scene.substrate, scene.tissue.cell_width_um
+    sub = scene.substrate
     x_start = None
     if sub.start != "rigid":
         rigid = None

@@ -374,7 +374,7 @@ def rim_margin(scene: Scene, mono: Monolayer, profile=None) -> dict:
     return {"radius": R, "apical": ga, "basal": gb, "lateral": gl, "tension": ga + gb - 2.0 * gl * h / w}
 
 
-def pattern_clearance(scene: Scene, mono: Monolayer, rows: float = 1.0) -> dict:
+def pattern_clearance(scene: Scene, mono: Monolayer, rows: float | None = None) -> dict:
     """Whether the tension pattern's features lie inside the patch, clear of the rim.
 
     The radius of the basal ring and of the apical peak (``*_peak_radius``, cell widths)
@@ -382,9 +382,9 @@ def pattern_clearance(scene: Scene, mono: Monolayer, rows: float = 1.0) -> dict:
     the basal ring sits on the outermost ring, the ring's basal faces shrink against the rim
     until a basal junction between two outermost cells vanishes (a T1 the fixed topology
     cannot make): measured at refinements 1-4, with every coordinate free and with a clamped
-    or rolling rim (docs/robustness.md). The pipeline asks for 1 row with a held rim and 1.5
-    with the elastic one, whose rim the ring pulls in (the default pattern collapses on 4
-    rings there and converges on 5). Parametric profiles only (a measured profile returns
+    or rolling rim (docs/robustness.md). ``rows`` defaults to 1 with a held rim and 1.5 with
+    the elastic one, whose rim the ring pulls in (the default pattern collapses on 4 rings
+    there and converges on 5). Parametric profiles only (a measured profile returns
     ``ok = True``).
 
     Returns
@@ -394,6 +394,8 @@ def pattern_clearance(scene: Scene, mono: Monolayer, rows: float = 1.0) -> dict:
     peak"``) and ``rim_cells`` (the cells on the rim, among which the collapse happens).
     """
     t = scene.tension
+    if rows is None:
+        rows = 1.5 if scene.substrate.rim == "elastic" else 1.0
     r = np.linalg.norm(mono.cell_centres, axis=1) / mono.width
     patch = float(r.max())
     if t.source != "parametric":
@@ -408,4 +410,4 @@ def pattern_clearance(scene: Scene, mono: Monolayer, rows: float = 1.0) -> dict:
     from ..mesh import BOUNDARY
     rim = np.unique(mono.face_cells[mono.face_kind == BOUNDARY, 0])
     return {"ok": reach <= patch - rows or feature is None, "reach": float(reach), "patch": patch,
-            "feature": feature, "rim_cells": rim.tolist()}
+            "feature": feature, "rim_cells": rim.tolist(), "rows": float(rows)}

@@ -14,7 +14,6 @@ from __future__ import annotations
 import functools
 import logging
 
-import numpy as np
 import torch
 
 from .config import Scene
