@@ -16,6 +16,24 @@ from . import __version__
 __all__ = ["main", "build_parser"]
 
 
+def apply_cli_overrides(scene, args):
+    """``scene`` with the command line's ``--threads`` and ``--preset`` (when given)."""
+    o = {}
+    if getattr(args, "threads_given", False):
+        o["solver.threads"] = args.threads
+    if getattr(args, "preset", None) is not None:
+        o["solver.preset"] = args.preset
+    return scene.updated(o) if o else scene
+
+
+def add_preset_option(p) -> None:
+    """``--preset`` of the commands that relax a scene."""
+    from .scene import PRESETS
+    p.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                   help="solver preset (refinement, tolerances, continuation; docs/accuracy.md); keys the scene "
+                        "gives override it (default: the scene's [solver] preset, else balanced)")
+
+
 def _run_scene(args) -> int:
     from .scene import SceneError, default_scene, load_scene, scene_profile
     from .scene.run import run_scene
@@ -27,8 +45,7 @@ def _run_scene(args) -> int:
     except SceneError as e:
         print(f"{cmd}: {e}", file=sys.stderr)
         return 2
-    if args.threads_given:
-        scene = scene.updated({"solver.threads": args.threads})
+    scene = apply_cli_overrides(scene, args)
     from .io import check_output_dir
     try:
         check_output_dir(args.out)
@@ -73,7 +90,7 @@ def _ensemble(args) -> int:
     from .io import check_output_dir
     from .scene import SceneError, load_scene
     try:
-        scene = load_scene(args.scene)
+        scene = apply_cli_overrides(load_scene(args.scene), args)
         sd = None
         if args.sd:
             sd = dict(scene.ensemble.sd) if scene.ensemble is not None else {}
@@ -150,6 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", default="cryptinfer-out", help="output directory (default: ./cryptinfer-out)")
     run.add_argument("--allow-large", action="store_true",
                      help="build scenes of more than a million triangles and tetrahedra (about 1 GB)")
+    add_preset_option(run)
     run.set_defaults(func=_run_scene, from_archive=None)
     cu = sub.add_parser("cut", help="a laser cut ([cut] section of the scene) of the scene's equilibrium")
     cu.add_argument("scene", help="scene TOML file with a [cut] section")
@@ -157,6 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="cut the equilibrium of this archive of the same scene instead of relaxing it (rigid substrate)")
     cu.add_argument("--out", default="cryptinfer-cut", help="output directory (default: ./cryptinfer-cut)")
     cu.add_argument("--allow-large", action="store_true", help="as for run")
+    add_preset_option(cu)
     cu.set_defaults(func=_run_scene)
     en = sub.add_parser("ensemble", help="N members of a scene with perturbed tension patterns, in parallel")
     en.add_argument("scene", help="scene TOML file (its [ensemble] section, if any, gives the defaults below)")
@@ -172,6 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run the members at each value of one scene key, e.g. --sweep tension.basal_baseline=0.3,0.4")
     en.add_argument("--workers", type=int, default=1, help="parallel processes (1: in this process)")
     en.add_argument("--scheduler", default=None, metavar="ADDRESS", help="a dask.distributed scheduler to run on")
+    add_preset_option(en)
     en.set_defaults(func=_ensemble)
     sh = sub.add_parser("shapes", help="relax the cases with exact answers (sphere, spherical cap, monolayer)")
     sh.add_argument("--out", default="cryptinfer-shapes", help="output directory (default: ./cryptinfer-shapes)")

@@ -145,7 +145,8 @@ def recoil(model, params: dict, dofs, x: torch.Tensor, region: CutRegion, residu
     opts = replace(base, reg_eta=float(viscosity), max_outer=1, max_retries=0, inner_rtol=1e-6,
                    gamma_ref=g_ref, width=base.width or mono.width)
     res = relax(model, p, dofs, x0=x, options=opts)
-    ok = res.n_outer == 1 and "inner solve failed" not in res.message and bool(torch.isfinite(res.x).all())
+    ok = res.n_outer == 1 and not res.message.startswith(("inner solve failed", "stalled")) \
+        and bool(torch.isfinite(res.x).all())
     apical = np.nonzero(np.asarray(mono.apical))[0]
     a = torch.as_tensor(apical, device=x.device)
     return {"cut": mask, "apical": apical, "points": x[a].detach().clone(), "recoil": (res.x[a] - x[a]).detach(),
@@ -198,14 +199,13 @@ def cut_simulation(sim: dict) -> dict:
     else:
         model, params = sim["model"], res.params
         dofs = model.rigid_substrate_dofs(rim=sim["scene"].substrate.rim)
-    opts = RelaxOptions(gtol=sim["scene"].solver.gtol, xtol=sim["scene"].solver.xtol,
-                        width=sim["scene"].tissue.cell_width_um)
+    from .scene.pipeline import relax_options
+    opts = relax_options(sim["scene"])
     out = recoil(model, params, dofs, res.x, region, residual=cfg.residual, viscosity=cfg.viscosity,
                  gamma_ref=sim["scene"].tension.gamma_max_mN_per_m, options=opts)
     out["region"] = region
     if cfg.relax:
-        out["relaxed"] = relax_after_cut(model, out, dofs, replace(opts, gamma_ref=sim["scene"].tension.gamma_max_mN_per_m,
-                                                                    max_outer=sim["scene"].solver.max_outer))
+        out["relaxed"] = relax_after_cut(model, out, dofs, opts)
     return out
 
 

@@ -62,6 +62,16 @@ class VertexModel:
         t = self.topo
         return cell_volumes(x, t.tri, t.tri_cells, t.tri_sign, t.n_cells)
 
+    def node_areas(self, x: torch.Tensor) -> torch.Tensor:
+        """(N,) lumped nodal areas (um^2) over every triangle of every face at positions ``x``
+        (N, 3): ``A_i = sum over triangles t containing i of |t| / 3``. A nodal force (nN)
+        divided by ``A_i`` is a traction (nN/um^2 = kPa), the unit of the stopping rule
+        ``traction_tol`` (:func:`~cryptinfer.solver.relax`)."""
+        with torch.no_grad():
+            a = triangle_areas(x, self.topo.tri) / 3.0
+            return torch.zeros(x.shape[0], dtype=x.dtype, device=x.device).index_add_(
+                0, self.topo.tri.reshape(-1), a.repeat_interleave(3))
+
     def uniform_gamma(self, value: float) -> torch.Tensor:
         """(F, 2) tensions with every (face, owner) equal to ``value``."""
         return torch.full((self.mono.n_faces, 2), float(value), dtype=self.dtype, device=self.device)

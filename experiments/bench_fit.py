@@ -37,8 +37,9 @@ from cryptinfer.inference import (Equilibrium, ForwardModel, TractionDataset, fi
                                   read_traction_dataset)
 from cryptinfer.inference.observe import observe_normal_traction
 from cryptinfer.scene import default_scene
+from cryptinfer.scene.pipeline import relax_options
 from cryptinfer.scene.run import simulate
-from cryptinfer.solver import RelaxOptions, relax
+from cryptinfer.solver import relax
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "tractions" / "synthetic_normal_tractions.csv"
 GRAD_PARAMS = ("gamma_max", "apical_peak", "lateral")
@@ -82,8 +83,7 @@ def _adjoint(sim, t_relax, reps):
     grad, t_adj = _best(adjoint, reps)
     eq = Equilibrium.from_simulation(sim)
     dofs = sim["model"].rigid_substrate_dofs(rim=scene.substrate.rim)
-    opts = RelaxOptions(gtol=scene.solver.gtol, xtol=scene.solver.xtol, gamma_ref=scene.tension.gamma_max_mN_per_m,
-                        width=scene.tissue.cell_width_um)
+    opts = relax_options(scene)
 
     def fd():
         out = {}
@@ -109,9 +109,8 @@ def _adjoint(sim, t_relax, reps):
 
 def _gel_fit(scene, reps):
     sim, _ = _best(lambda: simulate(scene), 1)
-    coupled, res = sim["coupled"], sim["result"]
-    opts = RelaxOptions(gtol=scene.solver.gtol, xtol=scene.solver.xtol, gamma_ref=scene.tension.gamma_max_mN_per_m,
-                        width=scene.tissue.cell_width_um)
+    coupled = sim["coupled"]
+    opts = relax_options(scene)
     _, t_relax = _best(lambda: relax(coupled, sim["gel_params"], coupled.dofs(), x0=coupled.x0(), options=opts), reps)
     r = np.arange(1.0, 0.6 * scene.tissue.rings * scene.tissue.cell_width_um, 2.0)
     fm = ForwardModel(scene, r, 6.0, sim=sim)

@@ -17,7 +17,9 @@ from cryptinfer.scene import default_scene
 from cryptinfer.scene.run import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
-SMALL = {"tissue.rings": 4, "tissue.refinement": 1, "substrate.rim": "rollers"}      # 61 cells, patch radius 24 um
+# 61 cells, patch radius 24 um; exact-recovery checks need equilibria far tighter than any preset
+SMALL = {"tissue.rings": 4, "tissue.refinement": 1, "substrate.rim": "rollers", "solver.traction_tol_kPa": 1e-8,
+         "solver.xtol": 1e-8}
 R_SMALL = np.arange(1.0, 13.0 + 1e-9, 2.0)
 
 

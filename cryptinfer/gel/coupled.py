@@ -96,6 +96,19 @@ class TissueOnGel:
     def volumes(self, x: torch.Tensor) -> torch.Tensor:
         return self.tissue.volumes(x)
 
+    def node_areas(self, x: torch.Tensor) -> torch.Tensor:
+        """(N_t + G,) the area (um^2) that turns a nodal force into a traction for the stopping
+        rule: the tissue's lumped surface areas (:meth:`VertexModel.node_areas`; the interface
+        nodes are tissue nodes) and, for the gel's own nodes, ``V_i^(2/3)`` of the lumped
+        reference volume ``V_i`` (a quarter of each adjacent tetrahedron's), the area of a
+        face of the node's share of the block."""
+        Nt = self.n_tissue
+        a = torch.zeros(self.n_nodes, dtype=x.dtype, device=x.device)
+        a[:Nt] = self.tissue.node_areas(x[:Nt])
+        own = self.gel_term.nodes >= Nt
+        a[self.gel_term.nodes[own]] = self.gel_term.Va[own].to(x.dtype) ** (2.0 / 3.0)
+        return a
+
     # -- constraints -------------------------------------------------------------------------------
     def dofs(self) -> DofMap:
         """Tissue boundary fixed, gel bottom fixed, gel sides fixed or on rollers."""

@@ -28,6 +28,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                                            "[, sd_<crypt>]), h5/npz/mat with arrays r, T[, T_sd], or 2D maps "
                                            "(x y tz text, or arrays x, y, tz)")
     p.add_argument("--scene", default=None, help="scene TOML (default: the built-in default crypt)")
+    from ..cli import add_preset_option
+    add_preset_option(p)
     p.add_argument("--out", required=True, help="output directory (fit.json, fit.h5, fit.png)")
     p.add_argument("--fit", default="gamma_max", help="parameters to fit, comma separated: gamma_max, the [tension] "
                                                       "pattern fields (apical_peak, basal_width, lateral, ...), E_kPa "
@@ -113,8 +115,8 @@ def run(args) -> int:
             pattern = [n for n in names if n not in ("gamma_max", "E_kPa")]
             if pattern and scene.tension.source != "parametric":
                 raise _Bad(f"{scene.source}: --fit {', '.join(pattern)} needs [tension] source = 'parametric'")
-        if args.threads_given:
-            scene = scene.updated({"solver.threads": args.threads})
+        from ..cli import apply_cli_overrides
+        scene = apply_cli_overrides(scene, args)
         for k in ("pixel_size", "bin_width", "r_max"):
             v = getattr(args, k)
             if v is not None and not (math.isfinite(v) and v > 0):
@@ -147,7 +149,7 @@ def run(args) -> int:
           flush=True)
 
     def progress(info):
-        print(f"  relax outer {info['outer']:3d}: max|grad W| = {info['grad_max']:.3e} nN, "
+        print(f"  relax outer {info['outer']:3d}: residual traction {info['traction_residual']:.3e} kPa, "
               f"step = {info['step_max']:.3e} um", flush=True)
 
     options = {"fit": names, "bootstrap": args.bootstrap, "seed": args.seed, "level": args.level,

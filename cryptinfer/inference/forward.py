@@ -12,11 +12,11 @@ import math
 from typing import Mapping, Sequence
 
 import numpy as np
-import torch
 
 from ..scene import Scene
+from ..scene.pipeline import relax_options
 from ..scene.run import simulate
-from ..solver import RelaxOptions, relax
+from ..solver import relax
 from .implicit import AdjointError, Equilibrium
 from .observe import bin_edges, model_radius, observe_gel_normal_traction, observe_normal_traction
 
@@ -67,9 +67,7 @@ class ForwardModel:
         self.parameters = first.parameters
         self.dofs = (self.coupled.dofs() if self.coupled is not None
                      else self.sim["model"].rigid_substrate_dofs(rim=scene.substrate.rim))
-        s = scene.solver
-        self.options = RelaxOptions(gtol=s.gtol, xtol=s.xtol, max_outer=s.max_outer,
-                                    gamma_ref=scene.tension.gamma_max_mN_per_m, width=scene.tissue.cell_width_um)
+        self.options = relax_options(scene)
         self._cache: list[Equilibrium] = [first]
         self.n_relax = 1
 

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 __all__ = [
-    "SceneError", "Scene", "TissueConfig", "TensionConfig", "SubstrateConfig", "EffectsConfig",
+    "SceneError", "Scene", "PRESETS", "PRESET_TOLERANCE_ERROR", "TissueConfig", "TensionConfig", "SubstrateConfig", "EffectsConfig",
     "SolverConfig", "OutputConfig", "CutConfig", "EnsembleConfig", "JITTERABLE", "load_scene", "parse_scene",
     "scene_from_toml_string", "default_scene", "DEFAULT_SCENE_PATH",
 ]
@@ -222,27 +222,59 @@ class EffectsConfig:
     kappa: float = _num(1e4, _pos)
 
 
+#: Solver presets (docs/accuracy.md): the settings each stands for. A preset fills every key
+#: it names that the scene does not give; ``balanced`` is the default and equals the
+#: dataclass defaults. ``solver.continuation`` is capped where the refinement is not divisible
+#: by ``2**continuation`` and set to 0 with line tension.
+PRESETS: dict[str, dict[str, Any]] = {
+    "fast": {"tissue.refinement": 1, "solver.traction_tol_kPa": 1e-3,
+             "solver.continuation": 0},
+    "balanced": {"tissue.refinement": 2, "solver.traction_tol_kPa": 1e-4,
+                 "solver.continuation": 0},
+    "accurate": {"tissue.refinement": 4, "solver.traction_tol_kPa": 1e-5,
+                 "solver.continuation": 1},
+}
+
+#: The largest change of the traction profile, relative to its peak, that each preset's
+#: tolerances leave against the same refinement solved 100x tighter (docs/accuracy.md;
+#: tests/test_accuracy.py). The discretisation error of each preset's refinement is measured
+#: against the reference in the same page.
+PRESET_TOLERANCE_ERROR = 1e-3
+
+
 @dataclass(frozen=True)
 class SolverConfig:
     """``[solver]``: relaxation options.
 
     Attributes
     ----------
-    gtol : float > 0, stopping tolerance on ``||grad||_inf`` of the free DOFs relative to
-        ``gamma_max * cell_width``.
+    preset : ``"fast"``, ``"balanced"`` (default) or ``"accurate"``: the refinement,
+        tolerances and continuation of :data:`PRESETS`, measured in docs/accuracy.md; keys
+        the scene gives override the preset's.
+    traction_tol_kPa : float > 0, the stopping tolerance on the residual traction (kPa): the
+        largest residual force of ``W`` on a reduced coordinate per area it carries
+        (:func:`~cryptinfer.solver.relax`), in the unit of the normal-traction output and the
+        same at every refinement. From the preset unless given.
+    gtol : float > 0 or omitted: the relative rule instead, ``||grad||_inf`` of the reduced
+        coordinates relative to ``gamma_max * cell_width`` (a nodal force, which shrinks as
+        the mesh is refined). Not with ``traction_tol_kPa``.
     xtol : float > 0, stopping tolerance on the outer-step displacement relative to the
-        cell width.
+        cell width (default 1e-4: 0.6 nm for 6 um cells; the residual traction is the
+        criterion that decides, docs/accuracy.md).
     max_outer : int >= 1, maximum proximal (outer) steps.
     dtype : ``"float64"`` (default) or ``"float32"``.
     threads : int >= 1, torch intra-op threads (1 is usually fastest on 2-core machines).
     continuation : int >= 0, coarse-to-fine levels: relax first at refinement
-        ``n / 2**continuation`` (to 1e-4), prolong exactly, and so on up to ``n`` (to
-        ``gtol``; :func:`~cryptinfer.solver.relax_coarse_to_fine`). 0 = a direct relax.
-        ``[tissue] refinement`` must be divisible by ``2**continuation``; not with line tension.
+        ``n / 2**continuation`` (to a loose tolerance), prolong exactly, and so on up to
+        ``n`` (:func:`~cryptinfer.solver.relax_coarse_to_fine`). 0 = a direct relax.
+        ``[tissue] refinement`` must be divisible by ``2**continuation``; not with line
+        tension. From the preset unless given.
     """
 
-    gtol: float = _num(1e-8, _pos)
-    xtol: float = _num(1e-8, _pos)
+    preset: str = _choice("balanced", tuple(PRESETS))
+    traction_tol_kPa: float | None = _num(1e-4, _pos, optional=True)
+    gtol: float | None = _num(None, _pos, optional=True)
+    xtol: float = _num(1e-4, _pos)
     max_outer: int = _int(200, 1)
     dtype: str = _choice("float64", ("float64", "float32"))
     threads: int = _int(1, 1)
@@ -347,8 +379,9 @@ _OPTIONAL_SECTIONS = ("cut", "ensemble")   # off unless given
 class Scene:
     """A fully resolved scene (all sections, every field set).
 
-    ``source`` (the file it came from, or ``"<string>"``/``"<default>"``) is informative
-    only: it is not compared by ``==`` and not part of :meth:`to_dict`.
+    ``source`` (the file it came from, or ``"<string>"``/``"<default>"``) and ``explicit``
+    (the keys the source gave) are informative only: not compared by ``==`` and not part
+    of :meth:`to_dict`.
     """
 
     tissue: TissueConfig = field(default_factory=TissueConfig)
@@ -360,6 +393,8 @@ class Scene:
     cut: CutConfig | None = None
     ensemble: EnsembleConfig | None = None
     source: str = field(default="<default>", compare=False)
+    #: the ``"section.key"`` names the source gave (the rest are defaults or the preset's)
+    explicit: frozenset = field(default=frozenset(), compare=False, repr=False)
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Nested ``{section: {key: value}}``, JSON-serialisable (paths as strings).
@@ -383,9 +418,21 @@ class Scene:
     def updated(self, overrides: Mapping[str, Any]) -> "Scene":
         """A validated copy with ``{"section.key": value}`` overrides (e.g. for ensembles).
 
+        Overriding ``solver.preset`` re-resolves the keys the preset governs, except those the
+        scene gave explicitly (:attr:`explicit`) or the overrides give; overriding ``solver.gtol``
+        (the relative rule) switches ``traction_tol_kPa`` off and the other way round.
         Raises :class:`SceneError` like :func:`parse_scene` for invalid keys or values.
         """
         d = self.to_dict()
+        # the two stopping rules exclude each other: overriding one switches the other off
+        for key, other in (("solver.gtol", "traction_tol_kPa"), ("solver.traction_tol_kPa", "gtol")):
+            if overrides.get(key) is not None and f"solver.{other}" not in overrides:
+                d["solver"][other] = None
+        if "solver.preset" in overrides:
+            for dotted in PRESETS[self.solver.preset]:
+                sec, _, key = dotted.partition(".")
+                if dotted not in self.explicit and dotted not in overrides:
+                    d[sec].pop(key, None)
         for dotted, value in overrides.items():
             sec, _, key = str(dotted).partition(".")
             if sec in _OPTIONAL_SECTIONS and sec not in d and key:
@@ -398,7 +445,8 @@ class Scene:
         if "tissue.cell_width_um" in overrides and "output.traction_filter_width_um" not in overrides \
                 and self.output.traction_filter_width_um == self.tissue.cell_width_um:
             d["output"]["traction_filter_width_um"] = None
-        return parse_scene(d, source=self.source)
+        new = parse_scene(d, source=self.source)
+        return replace(new, explicit=self.explicit | frozenset(str(k) for k in overrides))
 
 
 # -- parsing -----------------------------------------------------------------------------
@@ -547,6 +595,8 @@ def parse_scene(data: Mapping[str, Any], source: str = "<string>", base_dir: str
         if not p.is_file():
             raise SceneError(f"{src}: [tension] profile_file {pf!r} does not exist (resolved to {str(p)!r})")
         ten["profile_file"] = str(p)
+    explicit = frozenset(f"{name}.{k}" for name, kw in parts.items() if kw is not None for k in kw)
+    _apply_preset(src, parts)
     tissue = TissueConfig(**parts["tissue"])
     levels = parts["solver"].get("continuation", 0)
     if levels and tissue.refinement % 2**levels:
@@ -571,7 +621,29 @@ def parse_scene(data: Mapping[str, Any], source: str = "<string>", base_dir: str
     return Scene(tissue=tissue, tension=TensionConfig(**ten), substrate=SubstrateConfig(**parts["substrate"]),
                  effects=EffectsConfig(**parts["effects"]), solver=SolverConfig(**parts["solver"]),
                  output=OutputConfig(**out), cut=None if parts["cut"] is None else CutConfig(**parts["cut"]),
-                 ensemble=None if ens is None else EnsembleConfig(**ens), source=src)
+                 ensemble=None if ens is None else EnsembleConfig(**ens), source=src, explicit=explicit)
+
+
+def _apply_preset(src: str, parts: dict) -> None:
+    """Fill the keys of ``[solver] preset`` (:data:`PRESETS`) that ``parts`` does not give,
+    in place; ``gtol`` (the relative rule) and ``traction_tol_kPa`` exclude each other."""
+    sol = parts["solver"]
+    if sol.get("gtol") is not None and sol.get("traction_tol_kPa") is not None:
+        raise SceneError(f"{src}: [solver] gtol (the relative rule) and traction_tol_kPa (the traction rule) "
+                         f"exclude each other; give one")
+    if sol.get("traction_tol_kPa", 0) is None:
+        del sol["traction_tol_kPa"]    # an explicit None (a written-out scene with gtol): the rule decides below
+    given_levels = "continuation" in sol
+    for dotted, value in PRESETS[sol.get("preset", "balanced")].items():
+        sec, _, key = dotted.partition(".")
+        parts[sec].setdefault(key, value)
+    if sol.get("gtol") is not None:
+        sol["traction_tol_kPa"] = None
+    if not given_levels:
+        n, levels = parts["tissue"]["refinement"], sol["continuation"]
+        while levels and n % 2**levels:
+            levels -= 1
+        sol["continuation"] = 0 if parts["effects"].get("line_tension", False) else levels
 
 
 def scene_from_toml_string(text: str, source: str = "<string>", base_dir: str | os.PathLike | None = None) -> Scene:

@@ -33,9 +33,26 @@ from .config import Scene
 from .profiles import margin_tension, neumann_margin, pattern_clearance, tension_pattern
 
 __all__ = ["Built", "Solved", "build", "solve", "observe", "simulate", "from_positions", "estimate_size", "MAX_TRIANGLES",
-           "build_monolayer_from_scene"]
+           "build_monolayer_from_scene", "relax_options", "FLOAT32_TRACTION_FLOOR"]
+
+#: The residual traction float32 resolves, per refinement and unit of ``gamma_max / cell width``
+#: (kPa for mN/m and um): the floor is about ``FLOAT32_TRACTION_FLOOR * n * gamma_max / width``
+#: (round-off of nodal forces ~ eps * gamma * width / n over areas ~ (width / n)^2;
+#: the constant is measured in docs/accuracy.md). A float32 scene with a tighter
+#: ``traction_tol_kPa`` is refused before it is built.
+FLOAT32_TRACTION_FLOOR = 0.04
 
 log = logging.getLogger("cryptinfer.scene.run")   # the run's log: one logger for a scene's pre-run checks and relax
+
+
+def relax_options(scene: Scene) -> RelaxOptions:
+    """The :class:`~cryptinfer.solver.RelaxOptions` of ``scene``'s ``[solver]`` section: the
+    traction rule (``traction_tol_kPa``, kPa = nN/um^2) or, with ``gtol``, the relative one;
+    ``gamma_ref = gamma_max`` and ``width = cell_width_um``."""
+    s = scene.solver
+    return RelaxOptions(gtol=1e-8 if s.gtol is None else s.gtol, traction_tol=s.traction_tol_kPa, xtol=s.xtol,
+                        max_outer=s.max_outer, gamma_ref=scene.tension.gamma_max_mN_per_m,
+                        width=scene.tissue.cell_width_um)
 
 
 def build_monolayer_from_scene(scene: Scene):
@@ -122,10 +139,19 @@ def build(scene: Scene, device=None, profile=None, allow_large: bool = False) ->
     refused (``SceneError``) before anything is built, unless ``allow_large``.
     """
     dtype = {"float64": torch.float64, "float32": torch.float32}[scene.solver.dtype]
-    if dtype == torch.float32 and scene.solver.gtol < 1e-5:
-        log.warning("float32 with gtol = %g: the gradient's round-off floor is about 1e-5 of the force scale, "
-                    "expect a stall; use gtol = xtol = 1e-4 and effects.volume = 'augmented'", scene.solver.gtol)
     w, gmax = scene.tissue.cell_width_um, scene.tension.gamma_max_mN_per_m
+    sol = scene.solver
+    if dtype == torch.float32:
+        from .config import SceneError
+        floor = FLOAT32_TRACTION_FLOOR * scene.tissue.refinement * gmax / w
+        if sol.traction_tol_kPa is not None and sol.traction_tol_kPa < floor:
+            raise SceneError(f"{scene.source}: [solver] traction_tol_kPa = {sol.traction_tol_kPa:g} is below what "
+                             f"float32 resolves at refinement {scene.tissue.refinement} (about {floor:.2g} kPa, "
+                             f"docs/accuracy.md): the solve would stall; use dtype = 'float64' or a tolerance "
+                             f">= {floor:.2g}")
+        if sol.gtol is not None and sol.gtol < 1e-5:
+            log.warning("float32 with gtol = %g: the gradient's round-off floor is about 1e-5 of the force scale, "
+                        "expect a stall; use gtol = xtol = 1e-4 and effects.volume = 'augmented'", sol.gtol)
     size = estimate_size(scene)
     log.info("size estimate: %d cells, %d triangles, %d gel tetrahedra, about %.2g GB", size["cells"],
              size["triangles"], size["tetrahedra"], size["memory_GB"])
@@ -182,8 +208,7 @@ def build(scene: Scene, device=None, profile=None, allow_large: bool = False) ->
                  rm["radius"], *tens, rm["tension"], mu)
     params = model.params(gamma, kappa=kappa, line_tension=eff.line_tension_value * gmax * w if eff.line_tension else None,
                           **rim_kw)
-    opts = RelaxOptions(gtol=scene.solver.gtol, xtol=scene.solver.xtol, max_outer=scene.solver.max_outer,
-                        gamma_ref=gmax, width=w)
+    opts = relax_options(scene)
     return Built(scene=scene, mono=mono, model=model, params=params, options=opts, gamma=gamma, neumann=margin,
                  margin_tension=mt, kappa_phys=kappa)
 
@@ -302,11 +327,19 @@ def from_positions(built: Built, x, source: str = "<positions>", config: dict | 
     dofs = model.rigid_substrate_dofs(rim=scene.substrate.rim)
     xx = x.detach().clone().requires_grad_(True)
     (g,) = torch.autograd.grad(model.energy(xx, params), xx)
-    gmax = float(model.reduced_dofs(x, dofs).restrict(g.reshape(-1)).abs().max())
-    tol = 10.0 * built.options.gtol * float(params["gamma"].abs().max()) * scene.tissue.cell_width_um
-    if not gmax <= tol:
-        raise ValueError(f"{source}: the positions are not an equilibrium of this scene (max|B^T grad W| = "
-                         f"{gmax:.3g} nN > {tol:.3g}): was it written by another scene?")
+    dk = model.reduced_dofs(x, dofs)
+    gr = dk.restrict(g.reshape(-1)).detach()
+    gmax = float(gr.abs().max())
+    opts = built.options
+    if opts.traction_tol is not None:
+        a = torch.as_tensor(abs(dk.B).T @ model.node_areas(x).repeat_interleave(3).cpu().numpy(),
+                            dtype=gr.dtype, device=gr.device)
+        measure, tol, unit = float((gr.abs() / a).max()), 10.0 * opts.traction_tol, "kPa (residual traction)"
+    else:
+        measure, tol, unit = gmax, 10.0 * opts.gtol * float(params["gamma"].abs().max()) * scene.tissue.cell_width_um, "nN"
+    if not measure <= tol:
+        raise ValueError(f"{source}: the positions are not an equilibrium of this scene (residual {measure:.3g} "
+                         f"{unit} > {tol:.3g}): was it written by another scene?")
     with torch.no_grad():
         V = model.volumes(x)
     res = OptimizeResult(x=x, success=True, status=0, message=f"equilibrium read from {source}", n_outer=0, nit=0,

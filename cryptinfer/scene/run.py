@@ -104,7 +104,7 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
     topo = {"tri": mono.tri, "tri_face": mono.tri_face, "face_kind": mono.face_kind, "face_cells": mono.face_cells,
             "face_sign": mono.face_sign, "basal": mono.basal, "apical": mono.apical, "boundary": mono.boundary}
     solver = {k: v for k, v in res.items() if k in ("success", "message", "n_outer", "nit", "nhvp", "ncg", "nfev",
-                                                    "ngev", "grad_max", "grad_max_full", "step_max", "gtol_abs",
+                                                    "ngev", "grad_max", "grad_max_full", "step_max", "traction_residual", "gtol_abs",
                                                     "xtol_abs", "wall_time", "options", "history", "quality",
                                                     "nprecond", "levels")}
     solver["force_balance"] = {k: np.asarray(v.detach().cpu() if hasattr(v, "detach") else v).tolist() for k, v in bal.items()}
@@ -208,8 +208,8 @@ def run_scene(scene: Scene, out_dir, device=None, profile=None, rigid_start=None
     t0 = time.perf_counter()
 
     def progress(info):
-        log.info("outer %3d: W = %.8g nN um, max|grad W| = %.3e nN, step = %.3e um", info["outer"], info["energy"],
-                 info["grad_max"], info["step_max"])
+        log.info("outer %3d: W = %.8g nN um, residual traction %.3e kPa (max|grad W| = %.3e nN), step = %.3e um",
+                 info["outer"], info["energy"], info["traction_residual"], info["grad_max"], info["step_max"])
 
     if from_archive is None:
         sim = simulate(scene, device=device, callback=progress, profile=profile, rigid_start=rigid_start,

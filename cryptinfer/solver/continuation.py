@@ -55,7 +55,8 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
     rim : the rim condition of a "rigid" constraint (:data:`cryptinfer.model.RIMS`); a model with
         the elastic-rim term carries it, with the same parameters, to every level.
     options : :class:`RelaxOptions` of the fine level (coarse levels use them with
-        ``gtol = xtol = coarse_tol``).
+        ``gtol = xtol = coarse_tol``; with the traction rule, ``traction_tol`` at least
+        ``coarse_tol * gamma_ref / width``, the traction unit of the tensions).
     levels : coarse levels (``n`` must be divisible by ``2**levels``); 0 is a plain relax.
     coarse_tol, fine_reg_eta : see the module docstring.
     fine_precond : the fine level's preconditioner (one of
@@ -107,8 +108,12 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
             opts = replace(options, newton=fine_newton, **({"reg_eta": fine_reg_eta} if i > 0 else {}))
         else:
             opts = replace(options, gtol=coarse_tol, xtol=coarse_tol)
-        log.info("continuation level %d/%d: refinement n = %d (%d triangles), tolerance %.1e",
-                 i + 1, len(chain), m.n, m.n_tri, opts.gtol)
+            if options.traction_tol is not None:   # coarse_tol in the traction unit gamma_ref / width
+                g_ref = options.gamma_ref or float(params["gamma"].abs().max())
+                opts = replace(opts, traction_tol=max(options.traction_tol, coarse_tol * g_ref / (options.width or m.width)))
+        log.info("continuation level %d/%d: refinement n = %d (%d triangles), tolerance %.1e%s",
+                 i + 1, len(chain), m.n, m.n_tri, opts.gtol if opts.traction_tol is None else opts.traction_tol,
+                 "" if opts.traction_tol is None else " kPa")
         res = relax(vm, pl, dofs_of(vm), x0=x, options=opts, callback=callback)
         summary.append({"n": m.n, "success": bool(res.success), "outer": int(res.n_outer), "newton": int(res.nit),
                         "hvp": int(res.nhvp), "nprecond": int(res.nprecond), "wall_time": float(res.wall_time),

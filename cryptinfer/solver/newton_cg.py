@@ -18,8 +18,9 @@ preconditioner):
    :meth:`~cryptinfer.energy.EnergyTerm.step_limit`) the search starts at 0.9 of it.
 
 Stopping (documented criterion, the same for every method in the benchmarks):
-``max_i |g_i| <= gtol`` over the free DOFs, ``gtol`` an absolute force in the energy's
-units (the callers make it relative to the force scale ``gamma_ref * width``).
+``max_i |g_i| / s_i <= gtol`` over the free DOFs, with per-DOF scales ``s`` (``gscale``;
+default 1, and ``gtol`` is an absolute force in the energy's units). With ``s_i`` the area a
+DOF carries, ``gtol`` is a traction (:func:`~cryptinfer.solver.relax`, ``traction_tol``).
 A run that stops for any other reason has ``success=False`` and says why.
 """
 from __future__ import annotations
@@ -57,8 +58,9 @@ class NewtonOptions:
     max_step : largest node displacement of one step (length; None: no cap).
     c1 : Armijo constant.  max_backtrack : halvings before the line search gives up.
     cg_rtol : largest relative CG residual (forcing term).
-    max_stall : consecutive accepted steps shorter than 1e-6 that do not lower ``max|grad|``
-        after which the solve stops (status 4): the energy can no longer resolve progress.
+    max_stall : consecutive accepted steps without progress (shorter than 1e-6, or an energy
+        change within 100 eps, and no lower ``max|grad|`` than the best so far) after which the
+        solve stops (status 4): the dtype can no longer resolve progress.
     precond_blocks : "auto" (default) | "projected" | "gauss-newton": the element blocks of
         an "lu" or "jacobi" preconditioner built by :func:`~cryptinfer.solver.relax`
         (:func:`~cryptinfer.solver.precond.build_preconditioner`). "auto" is resolved by
@@ -119,8 +121,11 @@ def pcg(hvp, b, M, rtol: float, maxiter: int):
 
 
 def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOptions = NewtonOptions(),
-              precond_builder=None, callback=None, precond=None) -> OptimizeResult:
-    """Minimise ``obj`` from ``z0`` (n_free,) until ``max|grad| <= gtol``.
+              precond_builder=None, callback=None, precond=None, gscale: torch.Tensor | None = None) -> OptimizeResult:
+    """Minimise ``obj`` from ``z0`` (n_free,) until ``max|grad / gscale| <= gtol``.
+
+    ``gscale`` (n_free,) positive per-DOF scales of the stopping measure (None: 1); the
+    line search's round-off acceptance and the stall test use the same measure.
 
     ``precond_builder(z, obj) -> M`` (called after ``obj.set_point(z, blocks=True)``) returns a
     callable approximating the inverse Hessian (None: identity). ``precond``: a warm start
@@ -135,6 +140,14 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
     count, for a warm start; None if none was built or used).
     """
     z = z0.detach().clone()
+    if gscale is not None and tuple(gscale.shape) != tuple(z.shape):
+        raise ValueError(f"gscale must have the shape of z0 {tuple(z.shape)}, got {tuple(gscale.shape)}")
+
+    def measure(gv):
+        if not gv.numel():
+            return 0.0
+        return float((gv.abs() if gscale is None else gv.abs() / gscale).max())
+
     f, g = obj.f_and_grad(z)
     eps = torch.finfo(z.dtype).eps
     if not math.isfinite(f) or not torch.isfinite(g).all():
@@ -147,9 +160,10 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
         M, cg_ref = precond
         rebuild = False
     status, message = 1, f"reached max_iter={options.max_iter} Newton steps"
+    g_best = math.inf
     k = 0
     for k in range(options.max_iter + 1):
-        gmax = float(g.abs().max()) if g.numel() else 0.0
+        gmax = measure(g)
         if gmax <= gtol:
             status, message = 0, f"converged: max|grad| = {gmax:.3e} <= gtol = {gtol:.3e}"
             break
@@ -189,7 +203,7 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
                 break
             if math.isfinite(ft) and abs(ft - f) <= 100 * eps * max(abs(f), 1e-300):
                 ft2, gt = obj.f_and_grad(zt)
-                if float(gt.abs().max()) < gmax:
+                if measure(gt) < gmax:
                     accepted = True
                     break
             t *= 0.5
@@ -198,20 +212,26 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
                                   f"gtol = {gtol:.3e}, CG: {cg_status})")
             break
         z = zt
+        f_prev = f
         f, g = obj.f_and_grad(z)
         if not math.isfinite(f) or not torch.isfinite(g).all():
             status, message = 3, f"non-finite energy or gradient after Newton step {k}"
             break
-        gnew = float(g.abs().max()) if g.numel() else 0.0
-        stall = stall + 1 if (t < 1e-6 and gnew >= 0.999 * gmax) else 0
+        gnew = measure(g)
+        # no progress: a tiny step, or an energy change within round-off, that does not lower
+        # the best gradient seen (round-off noise lets the gradient wander below the last one)
+        flat = t < 1e-6 or abs(f_prev - f) <= 100 * eps * max(abs(f), 1e-300)
+        stall = stall + 1 if (flat and gnew >= 0.999 * g_best) else 0
+        g_best = min(g_best, gnew)
         if stall >= options.max_stall:
-            status, message = 4, (f"stalled at Newton step {k + 1}: {stall} steps shorter than 1e-6 without lowering "
-                                  f"max|grad| = {gnew:.3e} (gtol = {gtol:.3e}); round-off floor above the tolerance?")
+            status, message = 4, (f"stalled at Newton step {k + 1}: {stall} steps without a measurable energy decrease "
+                                  f"or a lower max|grad| = {g_best:.3e} (gtol = {gtol:.3e}): the round-off floor of "
+                                  f"this dtype is above the tolerance")
             break
         if callback is not None:
-            callback({"nit": k + 1, "fun": f, "gmax": float(g.abs().max()), "step": t, "cg": it,
+            callback({"nit": k + 1, "fun": f, "gmax": gnew, "step": t, "cg": it,
                       "cg_status": cg_status})
-        log.debug("newton %d: f=%.10e max|g|=%.3e t=%.3g cg=%d (%s)", k + 1, f, float(g.abs().max()), t, it, cg_status)
+        log.debug("newton %d: f=%.10e max|g|=%.3e t=%.3g cg=%d (%s)", k + 1, f, gnew, t, it, cg_status)
     return OptimizeResult(x=z, fun=f, jac=g, success=status == 0, status=status, message=message,
                           nprecond=nbuild, precond=None if M is None or cg_ref is None else (M, cg_ref),
                           nit=k, nhvp=obj.nhvp, ncg=ncg, nfev=obj.nfev, ngev=obj.ngev)

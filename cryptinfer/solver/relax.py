@@ -7,13 +7,23 @@ comparison, scipy ``trust-krylov`` or ``L-BFGS-B`` on the same torch energy).
 
 Stopping criteria (both must hold, checked after every outer step):
 
-* ``max|B^T grad W(x_{k+1})| <= gtol * force_scale`` -- the gradient of ``W`` alone,
-  without the regulariser, on the reduced coordinates of :mod:`.slaved` (with
-  ``parametrisation="full"``: the full gradient on the free DOFs), so the result is an
-  equilibrium of ``W`` with the nodes distributed by the parametrisation; and
+* the residual of ``W`` alone (without the regulariser), ``g = B^T grad W(x_{k+1})`` on the
+  reduced coordinates of :mod:`.slaved` (with ``parametrisation="full"``: the gradient on
+  the free DOFs), so the result is an equilibrium of ``W`` with the nodes distributed by
+  the parametrisation, is small:
+
+  - with ``traction_tol`` (the traction rule, the scenes' default): ``max_j |g_j| / a_j
+    <= traction_tol``, where ``a_j = sum_i |B_ij| A_i`` is the area the coordinate carries
+    (``A_i`` the lumped nodal areas, ``model.node_areas``; one coordinate of a node with
+    every coordinate free carries ``A_i``). ``g_j / a_j`` is a force per area, a traction
+    (kPa for nN and um), so the same tolerance means the same thing at every refinement
+    and in the unit of the traction output; docs/solver.md;
+  - otherwise (the relative rule) ``max_j |g_j| <= gtol * force_scale``, ``force_scale``
+    (default ``gamma_ref * width``, ``gamma_ref`` the largest tension) a nodal force, which
+    shrinks with the nodes' areas as the mesh is refined; and
 * ``max|x_{k+1} - x_k| <= xtol * width``.
 
-``force_scale`` defaults to ``gamma_ref * width`` with ``gamma_ref`` the largest tension.
+``traction_residual`` (the traction measure above) is reported with either rule.
 With the augmented-Lagrangian volume term, multipliers are updated after every outer
 step (``lambda += kappa (V - V0)``) and the volume error enters the criteria through the
 gradient of ``W``.
@@ -49,8 +59,10 @@ METHODS = ("newton-cg", "trust-krylov", "l-bfgs-b")
 class RelaxOptions:
     """Options of :func:`relax` (all lengths relative to ``width``, forces to ``force_scale``).
 
-    gtol, xtol : stopping tolerances (see module docstring); defaults 1e-8 / 1e-8 in float64.
-        In float32 use about 1e-4 (round-off floor).
+    gtol, xtol : stopping tolerances of the relative rule and of the step (see module
+        docstring); defaults 1e-8 / 1e-8 in float64. In float32 use about 1e-4 (round-off floor).
+    traction_tol : the traction rule's tolerance (force per area in the model's units: kPa
+        for nN and um); None: the relative rule with ``gtol``.
     max_outer : outer (reference-update) steps.
     reg_eta : regulariser shear modulus relative to ``gamma_ref``; reg_lam_ratio: its
         ``lam / mu``. On an inner failure the modulus is raised 4x and the step retried
@@ -73,6 +85,7 @@ class RelaxOptions:
 
     gtol: float = 1e-8
     xtol: float = 1e-8
+    traction_tol: float | None = None
     max_outer: int = 200
     reg_eta: float = 0.05
     reg_eta_min: float = 1e-5
@@ -99,6 +112,9 @@ class RelaxOptions:
             v = getattr(self, k)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{k} must be positive, got {v!r}")
+        t = self.traction_tol
+        if t is not None and not (isinstance(t, (int, float)) and math.isfinite(t) and t > 0):
+            raise ValueError(f"traction_tol must be a positive number or None, got {t!r}")
 
 
 def _scipy_inner(method: str, obj: Objective, z0: torch.Tensor, gtol: float, max_iter: int):
@@ -151,7 +167,9 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
     OptimizeResult with ``x`` (N, 3) tensor, ``success``, ``message``, ``n_outer``, ``nit``
     (Newton steps, all outer steps), ``nhvp``, ``ncg``, ``nfev``, ``ngev``, ``nprecond``
     (preconditioner builds), ``grad_max``
-    (max|B^T grad W| at the end), ``grad_max_full`` (max|grad W| over all free DOFs), ``step_max``, ``volumes`` (C,), ``volume_rel_error`` (C,),
+    (max|B^T grad W| at the end, nN), ``traction_residual`` (max_j |g_j| / a_j at the end,
+    kPa for nN and um), ``gtol_abs`` (the tolerance of the rule in use: nN, or kPa with
+    ``traction_tol``), ``grad_max_full`` (max|grad W| over all free DOFs), ``step_max``, ``volumes`` (C,), ``volume_rel_error`` (C,),
     ``breakdown`` (energy per term of W), ``quality`` (degeneracy report), ``history``,
     ``params`` (with final multipliers), ``options`` (resolved) and ``wall_time`` (s).
     """
@@ -169,7 +187,9 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
     gamma_ref = options.gamma_ref or float(params["gamma"].abs().max())
     width = options.width or model.mono.width
     force_scale = options.force_scale or gamma_ref * width
-    gtol_abs, xtol_abs = options.gtol * force_scale, options.xtol * width
+    traction = options.traction_tol is not None
+    gtol_abs = options.traction_tol if traction else options.gtol * force_scale
+    xtol_abs = options.xtol * width
     resolved = replace(options, gamma_ref=gamma_ref, width=width, force_scale=force_scale)
     WR = Energy(list(W.terms) + [model.regulariser])
     reg_mu = options.reg_eta * gamma_ref
@@ -204,9 +224,23 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
         full = float(dofs.gather(G).abs().max()) if dofs.n_free else 0.0
         return e.item(), dk.restrict(G.reshape(-1)), full
 
+    def dof_areas(xc, dk):
+        """(n_q,) ``a_j = sum_i |B_ij| A_i``: the area each reduced coordinate carries."""
+        a3 = model.node_areas(xc).repeat_interleave(3).detach().cpu().numpy().astype(np.float64)
+        a = abs(dk.B).T @ a3
+        return torch.as_tensor(a, dtype=xc.dtype, device=xc.device).clamp_min(1e-300)
+
+    def measures(gW, a):
+        """(criterion measure, traction residual): max|g| or max|g|/a, and max|g|/a."""
+        if not gW.numel():
+            return 0.0, 0.0
+        t = float((gW.abs() / a).max())
+        return (t if traction else float(gW.abs().max())), t
+
     dk = reduced(x)
     _, gW, gfull = grad_W(x, dk)
-    gmax = float(gW.abs().max()) if gW.numel() else 0.0
+    areas = dof_areas(x, dk)
+    gmax, tres = measures(gW, areas)
     step = math.inf
     quality = model.quality(x, x_init, options.collapse_area, options.collapse_edge)
     k = 0
@@ -226,16 +260,19 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
                                                 block_kind=newton_opts.precond_blocks)
                 use = warm[:2] if (warm is not None and attempt == 0 and warm[2] == z0.numel()) else None
                 res = newton_cg(obj, z0, inner_gtol, newton_opts, precond=use,
-                                precond_builder=None if newton_opts.precond == "none" else pb)
-            else:
-                res = _scipy_inner(options.method, obj, z0, inner_gtol, newton_opts.max_iter)
+                                precond_builder=None if newton_opts.precond == "none" else pb,
+                                gscale=areas if traction else None)
+            else:   # scipy's measure is max|g|: the smallest area makes it at least as strict
+                res = _scipy_inner(options.method, obj, z0,
+                                   inner_gtol * (float(areas.min()) if traction else 1.0), newton_opts.max_iter)
             for c in counts:
                 counts[c] += int(res.get(c, 0))
-            if res.success:
-                break
+            if res.success or res.get("status") == 4:
+                break   # a stall is the round-off floor: a stiffer regulariser does not lower it
             log.info("outer %d: inner solve failed (%s); raising regulariser modulus to %.3g", k, res.message, 4 * reg_mu)
             reg_mu *= 4.0
-        if not res.success:
+        stalled = not res.success and res.get("status") == 4
+        if not res.success and not stalled:
             message = f"inner solve failed at outer step {k} after {options.max_retries} retries: {res.message}"
             break
         x_new = dk.scatter(res.x, x).detach()
@@ -250,13 +287,16 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
                 params["vol_multiplier"] = params["vol_multiplier"] + params["kappa"] * (model.volumes(x) - params["V0"])
         dk = reduced(x)
         fW, gW, gfull = grad_W(x, dk)
-        gmax = float(gW.abs().max()) if gW.numel() else 0.0
+        areas = dof_areas(x, dk)
+        gmax, tres = measures(gW, areas)
         quality = model.quality(x, x_init, options.collapse_area, options.collapse_edge)
-        info = {"outer": k, "energy": fW, "grad_max": gmax, "grad_max_full": gfull, "step_max": step, "newton": int(res.nit),
+        info = {"outer": k, "energy": fW, "grad_max": float(gW.abs().max()) if gW.numel() else 0.0,
+                "traction_residual": tres, "grad_max_full": gfull, "step_max": step, "newton": int(res.nit),
                 "reg_mu": reg_mu, "min_area_ratio": quality["min_area_ratio"]}
         history.append(info)
-        log.debug("outer %3d: W=%.10g max|grad W|=%.3e step=%.3e newton=%d min area ratio=%.3g",
-                 k, fW, gmax, step, res.nit, quality["min_area_ratio"])
+        log.debug("outer %3d: W=%.10g %s=%.3e step=%.3e newton=%d min area ratio=%.3g",
+                  k, fW, "residual traction" if traction else "max|grad W|", gmax, step, res.nit,
+                  quality["min_area_ratio"])
         if callback is not None:
             callback(info)
         if quality["collapsed"]:
@@ -269,15 +309,21 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
             break
         if gmax <= gtol_abs and step <= xtol_abs:
             success = True
-            message = (f"converged in {k} outer steps: max|grad W| = {gmax:.3e} <= {gtol_abs:.3e}, "
+            what = "residual traction" if traction else "max|grad W|"
+            message = (f"converged in {k} outer steps: {what} = {gmax:.3e} <= {gtol_abs:.3e}, "
                        f"max step = {step:.3e} <= {xtol_abs:.3e}")
+            break
+        if stalled:   # the stalled point is kept (it may already meet the criteria above)
+            message = (f"stalled at outer step {k}: {res.message}; the tolerance {gtol_abs:.3g}"
+                       f"{' kPa' if traction else ' nN'} is below what this dtype resolves")
             break
     with torch.no_grad():
         V = model.volumes(x)
         verr = ((V - params["V0"]) / params["V0"]).abs()
     return OptimizeResult(
         x=x, success=success, status=0 if success else 1, message=message, n_outer=k, **counts,
-        grad_max=gmax, grad_max_full=gfull, step_max=step, gtol_abs=gtol_abs, xtol_abs=xtol_abs,
+        grad_max=float(gW.abs().max()) if gW.numel() else 0.0, grad_max_full=gfull, step_max=step,
+        traction_residual=tres, gtol_abs=gtol_abs, xtol_abs=xtol_abs,
         volumes=V, volume_rel_error=verr, breakdown=W.breakdown(x, params), quality=quality,
         history=history, params=params, options=asdict(resolved), wall_time=time.perf_counter() - t0,
     )
