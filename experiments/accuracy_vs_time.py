@@ -362,6 +362,9 @@ def figure(tables: dict, path: Path) -> Path | None:
             ref = tables[wf]["reference"]
             ax.axhline(ref["gamma_se"] / ref["gamma_max"], color="C3", ls="--", lw=1, label="statistical SE / estimate")
             ax.legend(fontsize=7)
+        from matplotlib.ticker import NullFormatter
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.yaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("time (s)")
         ax.set_ylabel(label[wf])
         ax.set_title(wf)

@@ -35,6 +35,7 @@ import torch
 from cryptinfer.benchmark import markdown_table, write_json
 from cryptinfer.inference import (Equilibrium, ForwardModel, TractionDataset, fit_nonlinear, fit_rigid,
                                   read_traction_dataset)
+from cryptinfer.inference.forward import FIT_TRACTION_TOL_KPA
 from cryptinfer.inference.observe import observe_normal_traction
 from cryptinfer.scene import default_scene
 from cryptinfer.scene.pipeline import relax_options
@@ -134,12 +135,16 @@ def _gel_fit(scene, reps):
 
 def main(smoke: bool = False, reps: int = 2, out=None) -> dict:
     torch.set_num_threads(1)
-    scene = default_scene().updated({"tissue.refinement": 1} if smoke else {})
+    # every scene at the fits' equilibrium tolerance (FIT_TRACTION_TOL_KPA): the finite
+    # differences the adjoint is checked against need it
+    tight = {"solver.traction_tol_kPa": FIT_TRACTION_TOL_KPA, "solver.xtol": 1e-8}
+    scene = default_scene().updated({"tissue.refinement": 1, **tight} if smoke else tight)
     sim, fit, rows = _rigid_fit(scene, reps)
     r2, grad = _adjoint(sim, rows[0]["wall_s"], reps)
     rows += r2[1:]
     gel = default_scene().updated({"tissue.refinement": 1, "substrate.kind": "neo-hookean", "substrate.E_kPa": 1.0,
-                                   "substrate.layers": 3 if smoke else 4, **({"tissue.rings": 4, "substrate.rim": "rollers"} if smoke else {})})
+                                   "substrate.layers": 3 if smoke else 4, **tight,
+                                   **({"tissue.rings": 4, "substrate.rim": "rollers"} if smoke else {})})
     r3, gel_out = _gel_fit(gel, reps)
     rows += r3
     print(markdown_table(rows, ["comparison", "case", "wall_s", "ratio"]))

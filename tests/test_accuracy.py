@@ -99,16 +99,17 @@ def test_float32_below_its_floor_is_refused_and_a_stall_stops_early():
     opts = relax_options(ok).__class__(**{**relax_options(ok).__dict__, "traction_tol": 1e-7})
     res = relax(b.model, b.params, b.model.rigid_substrate_dofs(rim="rollers"), options=opts)
     assert not res.success
-    assert "stalled" in res.message
-    assert res.nit < 400
+    assert "stalled" in res.message and "below what this dtype resolves" in res.message
+    assert res.n_outer < 10   # reported at the outer step where it happens, not run to max_outer
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("preset", sorted(PRESETS))
 def test_preset_error_against_a_tighter_run(preset):
-    """Each preset on the small patch, against the same refinement with 100x tighter
-    tolerances: the tolerance's own error is below what docs/accuracy.md states
-    (:data:`PRESET_TOLERANCE_ERROR`, relative to the peak)."""
+    """Each preset on the small patch, against the same mesh with 100x tighter tolerances:
+    the tolerance's own error in the filtered normal traction (node by node: the meshes are
+    the same) is below what docs/accuracy.md states (PRESET_TOLERANCE_ERROR, relative to
+    the largest traction)."""
     from cryptinfer.scene.config import PRESET_TOLERANCE_ERROR
     scene = default_scene().updated(dict(SMALL, **{"solver.preset": preset}))
     assert scene.tissue.refinement == PRESETS[preset]["tissue.refinement"]
@@ -118,9 +119,9 @@ def test_preset_error_against_a_tighter_run(preset):
                            "solver.xtol": scene.solver.xtol / 100})
     b = simulate(tight)
     assert a["result"].success and b["result"].success
-    pa, pb = _profile(a), _profile(b)
-    err = np.nanmax(np.abs(pa - pb)) / np.nanmax(np.abs(pb))
-    assert err < PRESET_TOLERANCE_ERROR, err
+    ta, tb = (s["traction"]["traction_filtered"].numpy() for s in (a, b))
+    err = np.abs(ta - tb).max() / np.abs(tb).max()
+    assert err < PRESET_TOLERANCE_ERROR[preset], err
 
 
 def test_presets_resolve_and_explicit_keys_override():

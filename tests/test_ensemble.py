@@ -32,7 +32,9 @@ def test_serial_and_pool_agree_failures_are_reported_and_runs_resume(tmp_path):
     pool = run_ensemble(sc, SPEC, tmp_path / "pool", workers=2)
     for a, b in zip(serial["members"], pool["members"]):
         assert a["ok"] and b["ok"] and a["overrides"] == b["overrides"]
-        assert abs(a["peak_push_kPa"] - b["peak_push_kPa"]) <= 1e-9 * abs(a["peak_push_kPa"])
+        # the same members, solved in other processes: equal far below the stopping tolerance
+        # (1e-4 kPa of a 0.1 kPa peak), not bit for bit (round-off steers where a solve stops)
+        assert abs(a["peak_push_kPa"] - b["peak_push_kPa"]) <= 1e-6 * abs(a["peak_push_kPa"])
     assert serial["observables"]["peak_push_kPa"]["n"] == 4
     lines = []
     again = run_ensemble(sc, SPEC, tmp_path / "serial", progress=lines.append)
@@ -129,7 +131,9 @@ def test_dask_local_cluster_agrees_with_serial_and_writes_the_summary(tmp_path):
         dask = run_ensemble(sc, spec, tmp_path / "dask", scheduler=cluster.scheduler_address)
     for a, b in zip(serial["members"], dask["members"]):
         assert a["ok"] and b["ok"] and a["overrides"] == b["overrides"]
-        assert abs(a["peak_push_kPa"] - b["peak_push_kPa"]) <= 1e-9 * abs(a["peak_push_kPa"])
+        # the same members, solved in other processes: equal far below the stopping tolerance
+        # (1e-4 kPa of a 0.1 kPa peak), not bit for bit (round-off steers where a solve stops)
+        assert abs(a["peak_push_kPa"] - b["peak_push_kPa"]) <= 1e-6 * abs(a["peak_push_kPa"])
     assert dask["scheduler"] == cluster.scheduler_address
     import h5py
     with h5py.File(tmp_path / "serial" / "ensemble.h5", "r") as f:

@@ -135,7 +135,8 @@ def _write_csv(path, r, cols, units=("um", "Pa"), extra=""):
 def small_scene(tmp_path_factory):
     d = tmp_path_factory.mktemp("scene")
     p = d / "small.toml"
-    p.write_text("[tissue]\nrings = 4\nrefinement = 1\n[substrate]\nrim = 'rollers'\n[output]\nvtu = false\npng = false\n")
+    p.write_text("[tissue]\nrings = 4\nrefinement = 1\n[substrate]\nrim = 'rollers'\n[output]\nvtu = false\npng = false\n"
+                 "[solver]\ntraction_tol_kPa = 1e-8\nxtol = 1e-8\n")   # exact recovery: far tighter than a preset
     return p
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import replace
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -23,6 +24,9 @@ from .observe import bin_edges, model_radius, observe_gel_normal_traction, obser
 __all__ = ["ForwardModel", "ForwardError"]
 
 log = logging.getLogger(__name__)
+
+#: the residual traction (kPa) of every equilibrium a nonlinear fit relaxes to (docs/inference.md)
+FIT_TRACTION_TOL_KPA = 1e-8
 
 
 class ForwardError(RuntimeError):
@@ -53,7 +57,12 @@ class ForwardModel:
             raise ValueError(f"filter_width must be positive and finite (um), got {filter_width!r}")
         self.scene, self.r, self.filter_width = scene, np.asarray(r_data, dtype=np.float64), float(filter_width)
         bin_edges(self.r)
-        self.sim = simulate(scene, device=device, callback=callback) if sim is None else sim
+        if sim is None:   # the first equilibrium as tight as the others (self.options below)
+            tight = scene.updated({"solver.traction_tol_kPa": min(scene.solver.traction_tol_kPa or math.inf,
+                                                                  FIT_TRACTION_TOL_KPA),
+                                   "solver.xtol": min(scene.solver.xtol, 1e-8)})
+            sim = simulate(tight, device=device, callback=callback)
+        self.sim = sim
         if not self.sim["result"].success:
             raise ForwardError(f"the forward relax at the scene's parameters did not converge: "
                                f"{self.sim['result'].message}")
@@ -67,7 +76,11 @@ class ForwardModel:
         self.parameters = first.parameters
         self.dofs = (self.coupled.dofs() if self.coupled is not None
                      else self.sim["model"].rigid_substrate_dofs(rim=scene.substrate.rim))
-        self.options = relax_options(scene)
+        # the optimiser's steps and the implicit gradients need equilibria far tighter than an
+        # observable does: whatever the preset, the fit relaxes to FIT_TRACTION_TOL_KPA
+        o = relax_options(scene)
+        self.options = replace(o, traction_tol=min(o.traction_tol or math.inf, FIT_TRACTION_TOL_KPA),
+                               xtol=min(o.xtol, 1e-8))
         self._cache: list[Equilibrium] = [first]
         self.n_relax = 1
 

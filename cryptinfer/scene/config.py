@@ -227,19 +227,16 @@ class EffectsConfig:
 #: dataclass defaults. ``solver.continuation`` is capped where the refinement is not divisible
 #: by ``2**continuation`` and set to 0 with line tension.
 PRESETS: dict[str, dict[str, Any]] = {
-    "fast": {"tissue.refinement": 1, "solver.traction_tol_kPa": 1e-3,
-             "solver.continuation": 0},
-    "balanced": {"tissue.refinement": 2, "solver.traction_tol_kPa": 1e-4,
-                 "solver.continuation": 0},
-    "accurate": {"tissue.refinement": 4, "solver.traction_tol_kPa": 1e-5,
-                 "solver.continuation": 1},
+    "fast": {"tissue.refinement": 1, "solver.traction_tol_kPa": 1e-3, "solver.continuation": 0},
+    "balanced": {"tissue.refinement": 2, "solver.traction_tol_kPa": 1e-4, "solver.continuation": 1},
+    "accurate": {"tissue.refinement": 4, "solver.traction_tol_kPa": 1e-4, "solver.continuation": 2},
 }
 
-#: The largest change of the traction profile, relative to its peak, that each preset's
-#: tolerances leave against the same refinement solved 100x tighter (docs/accuracy.md;
-#: tests/test_accuracy.py). The discretisation error of each preset's refinement is measured
-#: against the reference in the same page.
-PRESET_TOLERANCE_ERROR = 1e-3
+#: The largest change of the filtered normal traction, relative to its largest value, that
+#: each preset's tolerance leaves against the same mesh solved 100x tighter
+#: (docs/accuracy.md; tests/test_accuracy.py). Each preset's discretisation error, far larger
+#: for ``fast`` and ``balanced``, is measured against the reference in the same page.
+PRESET_TOLERANCE_ERROR = {"fast": 5e-3, "balanced": 1e-3, "accurate": 1e-3}
 
 
 @dataclass(frozen=True)
@@ -278,7 +275,7 @@ class SolverConfig:
     max_outer: int = _int(200, 1)
     dtype: str = _choice("float64", ("float64", "float32"))
     threads: int = _int(1, 1)
-    continuation: int = _int(0, 0)
+    continuation: int = _int(1, 0)
 
 
 @dataclass(frozen=True)
@@ -428,6 +425,8 @@ class Scene:
         for key, other in (("solver.gtol", "traction_tol_kPa"), ("solver.traction_tol_kPa", "gtol")):
             if overrides.get(key) is not None and f"solver.{other}" not in overrides:
                 d["solver"][other] = None
+        if "solver.continuation" not in self.explicit and "solver.continuation" not in overrides:
+            d["solver"].pop("continuation", None)   # the preset's, re-capped to the (new) refinement
         if "solver.preset" in overrides:
             for dotted in PRESETS[self.solver.preset]:
                 sec, _, key = dotted.partition(".")

@@ -58,9 +58,8 @@ class NewtonOptions:
     max_step : largest node displacement of one step (length; None: no cap).
     c1 : Armijo constant.  max_backtrack : halvings before the line search gives up.
     cg_rtol : largest relative CG residual (forcing term).
-    max_stall : consecutive accepted steps without progress (shorter than 1e-6, or an energy
-        change within 100 eps, and no lower ``max|grad|`` than the best so far) after which the
-        solve stops (status 4): the dtype can no longer resolve progress.
+    max_stall : consecutive accepted steps shorter than 1e-6 that do not lower ``max|grad|``
+        after which the solve stops (status 4): the energy can no longer resolve progress.
     precond_blocks : "auto" (default) | "projected" | "gauss-newton": the element blocks of
         an "lu" or "jacobi" preconditioner built by :func:`~cryptinfer.solver.relax`
         (:func:`~cryptinfer.solver.precond.build_preconditioner`). "auto" is resolved by
@@ -160,7 +159,6 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
         M, cg_ref = precond
         rebuild = False
     status, message = 1, f"reached max_iter={options.max_iter} Newton steps"
-    g_best = math.inf
     k = 0
     for k in range(options.max_iter + 1):
         gmax = measure(g)
@@ -212,21 +210,15 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
                                   f"gtol = {gtol:.3e}, CG: {cg_status})")
             break
         z = zt
-        f_prev = f
         f, g = obj.f_and_grad(z)
         if not math.isfinite(f) or not torch.isfinite(g).all():
             status, message = 3, f"non-finite energy or gradient after Newton step {k}"
             break
         gnew = measure(g)
-        # no progress: a tiny step, or an energy change within round-off, that does not lower
-        # the best gradient seen (round-off noise lets the gradient wander below the last one)
-        flat = t < 1e-6 or abs(f_prev - f) <= 100 * eps * max(abs(f), 1e-300)
-        stall = stall + 1 if (flat and gnew >= 0.999 * g_best) else 0
-        g_best = min(g_best, gnew)
+        stall = stall + 1 if (t < 1e-6 and gnew >= 0.999 * gmax) else 0
         if stall >= options.max_stall:
-            status, message = 4, (f"stalled at Newton step {k + 1}: {stall} steps without a measurable energy decrease "
-                                  f"or a lower max|grad| = {g_best:.3e} (gtol = {gtol:.3e}): the round-off floor of "
-                                  f"this dtype is above the tolerance")
+            status, message = 4, (f"stalled at Newton step {k + 1}: {stall} steps shorter than 1e-6 without lowering "
+                                  f"max|grad| = {gnew:.3e} (gtol = {gtol:.3e}); round-off floor above the tolerance?")
             break
         if callback is not None:
             callback({"nit": k + 1, "fun": f, "gmax": gnew, "step": t, "cg": it,

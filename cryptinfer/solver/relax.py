@@ -267,10 +267,12 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
                                    inner_gtol * (float(areas.min()) if traction else 1.0), newton_opts.max_iter)
             for c in counts:
                 counts[c] += int(res.get(c, 0))
-            if res.success or res.get("status") == 4:
-                break   # a stall is the round-off floor: a stiffer regulariser does not lower it
+            if res.success:
+                break
             log.info("outer %d: inner solve failed (%s); raising regulariser modulus to %.3g", k, res.message, 4 * reg_mu)
             reg_mu *= 4.0
+        # a solve that still stalls with the stiffest regulariser keeps its point: it may
+        # already be an equilibrium of W to the outer tolerance, else the run ends as stalled
         stalled = not res.success and res.get("status") == 4
         if not res.success and not stalled:
             message = f"inner solve failed at outer step {k} after {options.max_retries} retries: {res.message}"
