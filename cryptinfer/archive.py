@@ -155,9 +155,10 @@ def _write(f: h5py.File, a: dict) -> None:
     f.attrs["format"] = FORMAT
     f.attrs["format_version"] = FORMAT_VERSION
     rep = a["solver_report"] if isinstance(a["solver_report"], dict) else {}
-    if "success" in rep:   # a failed run says so where a reader looks first
-        f.attrs["success"] = bool(rep["success"])
-        f.attrs["status"] = "converged" if rep["success"] else f"FAILED: {rep.get('message', '')}"
+    ok, msg = a["outcome"] if a.get("outcome") is not None else (rep.get("success"), rep.get("message", ""))
+    if ok is not None:   # a failed run says so where a reader looks first
+        f.attrs["success"] = bool(ok)
+        f.attrs["status"] = "converged" if ok else f"FAILED: {msg}"
     f.create_group("config").attrs["json"] = _dumps(a["config"], "config")
     meta = f.create_group("meta")
     meta.attrs["versions"] = _dumps(a["versions"], "versions")
@@ -222,7 +223,7 @@ def _write(f: h5py.File, a: dict) -> None:
 def write_archive(path, *, config: dict, versions: dict, units: dict, signs: dict, reference_positions,
                   final_positions, topology: dict, cell_volumes, volume_rel_error, energy_breakdown: dict,
                   solver_report: dict, traction: dict, profile: dict, extra: dict | None = None,
-                  gel: dict | None = None, cut: dict | None = None) -> Path:
+                  gel: dict | None = None, cut: dict | None = None, outcome: tuple | None = None) -> Path:
     """Write a scene's results to one HDF5 archive, atomically (layout: module docstring).
 
     Parameters
@@ -241,6 +242,9 @@ def write_archive(path, *, config: dict, versions: dict, units: dict, signs: dic
     extra : optional nested dict of arrays and scalars.
     gel : optional nested dict (deformable substrate only), written under ``/gel``.
     cut : optional nested dict (a scene with ``[cut]``), written under ``/cut``.
+    outcome : ``(success, message)`` of the whole run for the root attributes ``success`` and
+        ``status`` (default: the solver report's; a run with a failed cut fails though its
+        equilibrium converged).
 
     Returns the path. Raises ``ValueError`` for wrong shapes or names and ``TypeError`` for
     values that cannot be stored; in either case no file (and no temporary file) remains.
@@ -250,7 +254,8 @@ def write_archive(path, *, config: dict, versions: dict, units: dict, signs: dic
     args = dict(config=config, versions=versions, units=dict(units), signs=signs,
                 reference_positions=reference_positions, final_positions=final_positions, topology=topology,
                 cell_volumes=cell_volumes, volume_rel_error=volume_rel_error, energy_breakdown=energy_breakdown,
-                solver_report=solver_report, traction=traction, profile=profile, extra=extra, gel=gel, cut=cut)
+                solver_report=solver_report, traction=traction, profile=profile, extra=extra, gel=gel, cut=cut,
+                outcome=outcome)
     with atomic_path(path, ".h5") as tmp, h5py.File(tmp, "w") as f:
         _write(f, args)
     return path

@@ -6,12 +6,14 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import threading
 import time
 from pathlib import Path
 
 import torch
 
 from . import __version__
+from .textio import help_text
 
 __all__ = ["main", "build_parser"]
 
@@ -56,12 +58,14 @@ def _run_scene(args) -> int:
     print(f"cryptinfer {__version__}: {label}: {scene.tissue.rings} rings, refinement {scene.tissue.refinement}, "
           f"gamma_max = {scene.tension.gamma_max_mN_per_m:g} mN/m, cell {scene.tissue.cell_width_um:g} x "
           f"{scene.tissue.cell_height_um:g} um, substrate {scene.substrate.kind}")
+    from .io import output_lock
     try:
         if args.command == "cut" and scene.cut is None:
             raise SceneError(f"{args.scene}: cryptinfer cut needs a [cut] section in the scene")
-        s = run_scene(scene, args.out, profile=profile, allow_large=args.allow_large,
-                      from_archive=args.from_archive)
-    except SceneError as e:
+        with output_lock(args.out):
+            s = run_scene(scene, args.out, profile=profile, allow_large=args.allow_large,
+                          from_archive=args.from_archive)
+    except (SceneError, ValueError) as e:   # ValueError: the output is held by another run
         print(f"{cmd}: {e}", file=sys.stderr)
         return 2
     status = "converged" if s["success"] else "FAILED"
@@ -69,7 +73,8 @@ def _run_scene(args) -> int:
           f"{s['cells']} cells, {s['triangles']} triangles")
     if not s["success"]:
         print(f"  {s['message']}")
-    print(f"  normal traction (filtered): max {1e3 * s['peak_push_kPa']:.1f} Pa, "
+    where = "" if s["success"] else " at the last iterate, NOT an equilibrium"
+    print(f"  normal traction (filtered{where}): max {1e3 * s['peak_push_kPa']:.1f} Pa, "
           f"min {1e3 * s['peak_pull_kPa']:.1f} Pa (positive = pushing into the substrate, negative = pulling)")
     if s.get("substrate") == "neo-hookean":
         print(f"  gel ({s['gel_tetrahedra']} tetrahedra, E = {scene.substrate.E_kPa:g} kPa, nu = {scene.substrate.nu:g}): "
@@ -114,9 +119,11 @@ def _ensemble(args) -> int:
     except (SceneError, ValueError) as e:
         print(f"cryptinfer ensemble: error: {e}", file=sys.stderr)
         return 2
+    from .io import output_lock
     try:
-        r = run_ensemble(scene, spec, args.out, workers=args.workers, scheduler=args.scheduler,
-                         progress=lambda line: print("  " + line, flush=True), bar=True)
+        with output_lock(args.out):
+            r = run_ensemble(scene, spec, args.out, workers=args.workers, scheduler=args.scheduler,
+                             progress=lambda line: print("  " + line, flush=True), bar=True)
     except ValueError as e:
         print(f"cryptinfer ensemble: error: {e}", file=sys.stderr)
         return 2
@@ -130,16 +137,33 @@ def _ensemble(args) -> int:
 
 def _shapes(args) -> int:
     from .defaults import run_default_cases
-    from .io import write_json_atomic
+    from .io import OutputBusyError, check_output_dir, output_lock, staged_output, write_json_atomic
 
+    bad = []
+    if not 1 <= args.n <= 16:
+        bad.append(f"--n must be an integer in [1, 16] (segments per junction edge), got {args.n}")
+    if not 1 <= args.rings <= 6:
+        bad.append(f"--rings must be an integer in [1, 6] (rings of the monolayer case), got {args.rings}")
+    try:
+        check_output_dir(args.out)
+    except ValueError as e:
+        bad.append(str(e))
+    if bad:
+        print("cryptinfer shapes: " + "; ".join(bad), file=sys.stderr)
+        return 2
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     dtype = {"float64": torch.float64, "float32": torch.float32}[args.dtype]
     t0 = time.perf_counter()
-    res = run_default_cases(n=args.n, rings=args.rings, dtype=dtype, out_dir=out)
-    meta = {"cryptinfer": __version__, "torch": torch.__version__, "dtype": args.dtype, "threads": torch.get_num_threads(),
-            "units": "dimensionless: cell width 1, baseline tension 1", "options": {k: v for k, v in vars(args).items() if k != "func"}}
-    write_json_atomic(out / "summary.json", {"meta": meta, "cases": res})
+    try:
+        with output_lock(out), staged_output(out) as stage:
+            res = run_default_cases(n=args.n, rings=args.rings, dtype=dtype, out_dir=stage)
+            meta = {"cryptinfer": __version__, "torch": torch.__version__, "dtype": args.dtype,
+                    "threads": torch.get_num_threads(), "units": "dimensionless: cell width 1, baseline tension 1",
+                    "options": {k: v for k, v in vars(args).items() if k != "func"}}
+            write_json_atomic(stage / "summary.json", {"meta": meta, "cases": res})
+    except OutputBusyError as e:
+        print(f"cryptinfer shapes: {e}", file=sys.stderr)
+        return 2
     print(f"cryptinfer {__version__}: relaxation cases with exact answers (n={args.n}, {args.dtype}) in {time.perf_counter() - t0:.1f} s")
     for name, r in res.items():
         extra = ""
@@ -156,9 +180,11 @@ def _shapes(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="cryptinfer", description=__doc__)
+    ap = argparse.ArgumentParser(prog="cryptinfer", description=help_text(__doc__))
     ap.add_argument("--version", action="version", version=f"cryptinfer {__version__}")
-    ap.add_argument("-v", "--verbose", action="count", default=0, help="-v: progress per outer step; -vv: per Newton step")
+    ap.add_argument("-v", "--verbose", action="count", default=0,
+                    help="-v: progress per outer step and the pre-run checks; -vv: also every Newton step "
+                         "(default: warnings only)")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch intra-op threads (default: the scene's, else 1; 1 is fastest on shared 2-core machines)")
     sub = ap.add_subparsers(dest="command")
@@ -166,7 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("scene", nargs="?", default=None, help="scene TOML file (default: cryptinfer/scenes/default.toml)")
     run.add_argument("--out", default="cryptinfer-out", help="output directory (default: ./cryptinfer-out)")
     run.add_argument("--allow-large", action="store_true",
-                     help="build scenes of more than a million triangles and tetrahedra (about 1 GB)")
+                     help="build scenes estimated to need more than 8 GB of memory")
     add_preset_option(run)
     run.set_defaults(func=_run_scene, from_archive=None)
     cu = sub.add_parser("cut", help="a laser cut ([cut] section of the scene) of the scene's equilibrium")
@@ -215,13 +241,20 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.command is None:
         args = ap.parse_args(["run"] + list(argv if argv is not None else sys.argv[1:]))
-    logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose + 1, 2)],
-                        format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
-    if args.verbose == 0:
-        logging.getLogger("cryptinfer.solver").setLevel(logging.WARNING)
+    # the package's loggers follow -v; every other library's stay at WARNING
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    logging.getLogger("cryptinfer").setLevel([logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)])
     args.threads_given = args.threads is not None
-    args.threads = max(1, args.threads or 1)
+    if args.threads_given and args.threads < 1:
+        print(f"cryptinfer: --threads must be >= 1, got {args.threads}", file=sys.stderr)
+        return 2
+    args.threads = args.threads or 1
     torch.set_num_threads(args.threads)
+    import signal
+    if threading.current_thread() is threading.main_thread():
+        # SIGTERM (a job's time limit, ``timeout``) unwinds like Ctrl-C: temporary files and
+        # locks are removed by the ``finally`` blocks that SIGKILL would skip
+        signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     return args.func(args)
 
 

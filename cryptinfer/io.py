@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import socket
 import sys
 import tempfile
 from contextlib import contextmanager
@@ -56,11 +57,23 @@ def umask_mode() -> int:
     return 0o666 & ~mask
 
 
+def _probe_writable(d: str, what: str, out: str) -> None:
+    """Create and remove a file in directory ``d`` (``os.access`` misses read-only mounts,
+    ACLs and pseudo file systems)."""
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".cryptinfer-probe-", dir=d)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        raise ValueError(f"{what} {out!r}: cannot write in {d!r} ({e.strerror or e})") from None
+
+
 def check_output_dir(out, what: str = "--out") -> None:
     """Raise ValueError unless ``out`` can become (or is) a writable directory.
 
     Checked before any work: ``out`` must not be an existing file, its nearest existing
-    ancestor must be a writable directory (every missing level is created later)."""
+    ancestor must be a directory in which a file can be created (every missing level is
+    created later)."""
     out = os.path.abspath(str(out))
     if os.path.exists(out) and not os.path.isdir(out):
         raise ValueError(f"{what} {out!r} exists and is not a directory")
@@ -69,8 +82,78 @@ def check_output_dir(out, what: str = "--out") -> None:
         probe = os.path.dirname(probe)
     if not os.path.isdir(probe):
         raise ValueError(f"{what} {out!r}: {probe!r} is a file, not a directory")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise ValueError(f"{what} {out!r}: {probe!r} is not writable")
+    _probe_writable(probe, what, out)
+
+
+def check_output_file(out, what: str = "--out") -> None:
+    """Raise ValueError unless ``out`` can be written as a file: not a directory, its directory
+    existing and writable (an existing file is replaced when the run succeeds)."""
+    out = os.path.abspath(str(out))
+    if os.path.isdir(out):
+        raise ValueError(f"{what} {out!r} is a directory; name the output file")
+    d = os.path.dirname(out)
+    if os.path.exists(d) and not os.path.isdir(d):
+        raise ValueError(f"{what} {out!r}: {d!r} is a file, not a directory")
+    if not os.path.isdir(d):
+        raise ValueError(f"{what} {out!r}: the directory {d!r} does not exist")
+    _probe_writable(d, what, out)
+
+
+class OutputBusyError(ValueError):
+    """An output directory or file that another live run holds (:func:`output_lock`)."""
+
+
+@contextmanager
+def output_lock(out, what: str = "--out"):
+    """Hold ``out`` (an output directory or file) for one run: a lock file
+    ``.<name>.lock`` beside it, created exclusively and removed on exit (also on an error or
+    an interrupt). Another live run holding it raises :class:`OutputBusyError` naming its process; a lock
+    left by a process that no longer runs on this host is taken over."""
+    out = os.path.abspath(str(out))
+    os.makedirs(os.path.dirname(out), exist_ok=True)   # (check_output_dir has validated the path)
+    lock = os.path.join(os.path.dirname(out), f".{os.path.basename(out)}.lock")
+    host = socket.gethostname()
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                with open(lock, encoding="utf-8") as fh:
+                    pid_s, _, owner = fh.read().strip().partition(" ")
+                pid = int(pid_s)
+            except (OSError, ValueError):
+                pid, owner = -1, ""
+            alive = owner == host and pid > 0 and _pid_alive(pid)
+            if alive or (owner and owner != host):
+                raise OutputBusyError(f"{what} {out!r} is in use by another run (process {pid} on {owner or host}; "
+                                 f"lock file {lock}): choose another output or wait for it") from None
+            try:
+                os.unlink(lock)   # a stale lock of a run that ended without removing it
+            except FileNotFoundError:
+                pass
+            continue
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(f"{os.getpid()} {host}\n")
+        break
+    else:   # pragma: no cover - another process took the stale lock between our two tries
+        raise OutputBusyError(f"{what} {out!r} is in use by another run (lock file {lock})")
+    try:
+        yield
+    finally:
+        try:
+            os.unlink(lock)
+        except FileNotFoundError:
+            pass
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def atomic_replace(pairs) -> None:
@@ -90,6 +173,33 @@ def atomic_replace(pairs) -> None:
             if tmp is not None and os.path.exists(tmp):
                 os.unlink(tmp)
 
+
+
+@contextmanager
+def staged_output(out_dir, owned=()):
+    """Yield a private staging directory beside ``out_dir``; when the block succeeds, move
+    every file written there into ``out_dir`` (created if needed; each file with the mode of
+    a new file under the umask) and remove the files named in ``owned`` that this run did not
+    write (left by an earlier run into the same directory); on an error or an interrupt remove
+    the staging directory, so nothing half-written is left."""
+    import shutil
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}-", dir=out_dir.parent))
+    try:
+        yield stage
+        out_dir.mkdir(exist_ok=True)
+        mode = umask_mode()
+        written = sorted(p for p in stage.iterdir() if p.is_file())
+        for f in written:
+            os.chmod(f, mode)
+            os.replace(f, out_dir / f.name)
+        for name in set(owned) - {f.name for f in written}:
+            stale = out_dir / name
+            if stale.is_file():
+                stale.unlink()
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
 
 
 @contextmanager

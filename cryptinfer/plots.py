@@ -112,11 +112,19 @@ def plot_cross_section(path, mono, x, y_band: float, *, length_unit: str = "um")
     return path
 
 
+def _status(fig, status: str | None) -> None:
+    """A failed run's banner across the top of the figure (red), wrapped to its width."""
+    if status:
+        import textwrap
+        fig.suptitle("\n".join(textwrap.wrap(status, 110)), color="C3", fontweight="bold", fontsize=10)
+
+
 def plot_crypt(path, mono, x, profile: dict, y_band: float | None = None, title: str | None = None, *,
-               length_unit: str = "um", traction_unit: str = "kPa") -> Path:
+               length_unit: str = "um", traction_unit: str = "kPa", status: str | None = None) -> Path:
     """One PNG with two panels: the cross-section (left) and the traction profile (right).
 
-    ``y_band`` defaults to a quarter of the cell width ``mono.width``. Returns the path.
+    ``y_band`` defaults to a quarter of the cell width ``mono.width``. ``status``: a failure
+    to state across the top (None: the run converged). Returns the path.
     """
     if y_band is None:
         y_band = 0.25 * float(mono.width)
@@ -124,13 +132,14 @@ def plot_crypt(path, mono, x, profile: dict, y_band: float | None = None, title:
     a1, a2 = fig.subplots(1, 2, width_ratios=[1.4, 1.0])
     _draw_cross_section(a1, mono, x, y_band, length_unit)
     _draw_profile(a2, profile, title, length_unit, traction_unit)
+    _status(fig, status)
     path = Path(path)
     fig.savefig(path, dpi=120)
     return path
 
 
 def plot_gel_profiles(path, normal: dict, radial: dict, indentation: dict, title: str | None = None, *,
-                      length_unit: str = "um", traction_unit: str = "kPa") -> Path:
+                      length_unit: str = "um", traction_unit: str = "kPa", status: str | None = None) -> Path:
     """PNG with the three radial profiles of a crypt on a gel (each a
     :func:`cryptinfer.traction.radial_profile` dict): normal traction (+ into the gel),
     radial traction (+ pulling the gel surface outward) and indentation ``u_z`` (- down)."""
@@ -141,14 +150,15 @@ def plot_gel_profiles(path, normal: dict, radial: dict, indentation: dict, title
     _draw_profile(axes[1], radial, None, length_unit, traction_unit,
                   f"radial traction ({traction_unit}), + outward")
     _draw_profile(axes[2], indentation, None, length_unit, traction_unit, f"u_z of the gel surface ({length_unit})")
-    if title:
-        fig.suptitle(title)
+    if title or status:
+        fig.suptitle(title or "")
+    _status(fig, status if not title else (status and f"{status}\n{title}"))
     path = Path(path)
     fig.savefig(path, dpi=120)
     return path
 
 
-def plot_cut(path, cut: dict, profile: dict | None = None, title: str | None = None) -> Path:
+def plot_cut(path, cut: dict, profile: dict | None = None, title: str | None = None, status: str | None = None) -> Path:
     """The in-plane recoil of the apical nodes as arrows over the tissue, the cut region drawn
     (left), and for a segment the perpendicular recoil against the distance from it (right).
 
@@ -183,6 +193,7 @@ def plot_cut(path, cut: dict, profile: dict | None = None, title: str | None = N
         ax2.axvline(0, color="r", lw=0.8)
         ax2.set_xlabel("distance from the cut (um, along its normal)")
         ax2.set_ylabel("perpendicular recoil (um)")
+    _status(fig, status)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     return Path(path)

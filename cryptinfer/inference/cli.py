@@ -15,6 +15,8 @@ import math
 import sys
 import time
 
+from ..textio import help_text
+
 log = logging.getLogger(__name__)
 
 __all__ = ["add_parser", "run"]
@@ -23,7 +25,7 @@ __all__ = ["add_parser", "run"]
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("fit", help="fit gamma_max (and other scene parameters) to measured normal-traction profiles",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=help_text(__doc__), formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("data", nargs="+", help="normal-traction files (+ = pushing): radial-profile CSV (r, T_<crypt>"
                                            "[, sd_<crypt>]), h5/npz/mat with arrays r, T[, T_sd], or 2D maps "
                                            "(x y tz text, or arrays x, y, tz)")
@@ -93,6 +95,23 @@ def _validate(args) -> list[str]:
 
 
 def run(args) -> int:
+    """``cryptinfer fit``: 0 on a converged fit, 1 if a relax or the optimiser failed, 2 on bad
+    input or an output held by another run (nothing written)."""
+    from ..io import OutputBusyError, output_lock
+    try:
+        _check_out(args.out)
+    except _Bad as exc:
+        print(f"cryptinfer fit: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        with output_lock(args.out):
+            return _run(args)
+    except OutputBusyError as exc:
+        print(f"cryptinfer fit: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run(args) -> int:
     """Run ``cryptinfer fit``; returns the exit status."""
     from ..msm.io import MSMInputError
     from ..scene import SceneError, default_scene, load_scene

@@ -26,6 +26,9 @@ import time
 import numpy as np
 import torch
 
+from ..io import OutputBusyError, check_output_file, output_lock
+from ..textio import help_text
+
 from .io import LENGTH_UNITS, TRACTION_UNITS, MSMInputError, common_grid, read_profiles
 from .layer import SIGN_CONVENTION, msm_solve
 from .moduli import element_moduli, insert_node
@@ -87,7 +90,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register the ``msm`` subcommand on an argparse ``subparsers`` object."""
     p = subparsers.add_parser(
         "msm", help="monolayer stress microscopy from radial tractions",
-        description=__doc__.split("Examples")[0].strip(),
+        description=help_text(__doc__.split("Examples")[0].strip()),
         formatter_class=argparse.RawDescriptionHelpFormatter)
     return _configure(p)
 
@@ -104,6 +107,15 @@ def main_msm(argv=None) -> int:
 
 class _Bad(Exception):
     pass
+
+
+#: ``--bootstrap`` resamples at most; and ``resamples x nodes`` at most (memory of one (B, M) array)
+MAX_BOOTSTRAP, MAX_BOOTSTRAP_CELLS = 100_000, 50_000_000
+#: float32 solves: the tensions' error grows like the square of the node count (about
+#: 3e-10 M^2 of the largest tension up to a few thousand nodes, faster beyond; docs/accuracy.md):
+#: a warning above ``FLOAT32_WARN_NODES`` (about 0.1 %), a refusal above ``FLOAT32_MAX_NODES``
+#: (measured errors above 10 %)
+FLOAT32_WARN_NODES, FLOAT32_MAX_NODES = 2_000, 10_000
 
 
 def _options(args) -> dict:
@@ -128,30 +140,37 @@ def _validate(args):
         if v is not None and not (math.isfinite(v) and ok(v)):
             raise _Bad(f"--{name}: expected {expect}, got {v}")
 
+    # ranges that keep every quantity representable in the chosen dtype: a modulus of 1e308
+    # or 1e-320 passes a sign check and becomes inf or NaN inside the solve
+    big = 1e6 if args.dtype == "float32" else 1e12
     pos = (lambda v: v > 0, "a positive finite number")
+    mod = (lambda v: 1 / big <= v <= big, f"a number in [{1 / big:g}, {big:g}]")
     for name, v, (ok, expect) in (("pixel-size", args.pixel_size, pos), ("bin-width", args.bin_width, pos),
-                                  ("r-max", args.r_max, pos), ("mu", args.mu, pos),
-                                  ("lam-mu-ratio", args.lam_mu_ratio, (lambda v: v > -1.0, "a finite number > -1")),
-                                  ("crypt-radius", args.crypt_radius, pos), ("crypt-factor", args.crypt_factor, pos),
-                                  ("lam-crypt-factor", args.lam_crypt_factor, pos),
-                                  ("U", args.U, (lambda v: True, "a finite number (um)"))):
+                                  ("r-max", args.r_max, pos), ("mu", args.mu, mod),
+                                  ("lam-mu-ratio", args.lam_mu_ratio,
+                                   (lambda v: -1.0 < v <= big, f"a number in (-1, {big:g}]")),
+                                  ("crypt-radius", args.crypt_radius, pos), ("crypt-factor", args.crypt_factor, mod),
+                                  ("lam-crypt-factor", args.lam_crypt_factor, mod),
+                                  ("U", args.U, (lambda v: abs(v) <= big, f"a number in [-{big:g}, {big:g}] (um)"))):
         check(name, v, ok, expect)
     if args.center is not None:
         for c in args.center:
             check("center", c, lambda v: True, "two finite numbers")
     if args.sigma_0 != "min":
-        check("sigma-0", float(args.sigma_0), lambda v: True, "'min' or a finite number in mN/m")
-    if args.n_gauss < 1:
-        raise _Bad(f"--n-gauss: expected an integer >= 1, got {args.n_gauss}")
-    if os.path.isdir(args.out):
-        raise _Bad(f"--out {args.out!r} is a directory; give the archive's file name (e.g. {args.out}/msm.h5)")
-    out_dir = os.path.dirname(os.path.abspath(args.out))
-    if not os.path.isdir(out_dir):
-        raise _Bad(f"--out: directory '{out_dir}' does not exist")
-    if not os.access(out_dir, os.W_OK | os.X_OK):
-        raise _Bad(f"--out: directory '{out_dir}' is not writable")
-    if args.bootstrap < 0 or not (0 < args.level < 1):
-        raise _Bad("--bootstrap must be >= 0 and 0 < --level < 1")
+        check("sigma-0", float(args.sigma_0), lambda v: abs(v) <= big,
+              f"'min' or a number in [-{big:g}, {big:g}] mN/m")
+    if not 1 <= args.n_gauss <= 8:
+        raise _Bad(f"--n-gauss: expected an integer in [1, 8], got {args.n_gauss}")
+    if args.seed < 0:
+        raise _Bad(f"--seed: expected an integer >= 0, got {args.seed}")
+    if args.bootstrap < 0 or args.bootstrap == 1 or args.bootstrap > MAX_BOOTSTRAP:
+        raise _Bad(f"--bootstrap: expected 0 (none) or an integer in [2, {MAX_BOOTSTRAP}], got {args.bootstrap}")
+    if not (math.isfinite(args.level) and 0 < args.level < 1):
+        raise _Bad(f"--level: expected a number in (0, 1), got {args.level}")
+    try:
+        check_output_file(args.out)
+    except ValueError as e:
+        raise _Bad(str(e)) from None
 
 
 def run(args) -> int:
@@ -171,8 +190,8 @@ def run(args) -> int:
         r, T, sd, names, sources = common_grid(profs, resample=args.resample)
         inserted = False
         if args.crypt_radius is not None:
-            if not (0 < args.crypt_radius < r[-1]):
-                raise _Bad(f"--crypt-radius: expected 0 < R < r_max = {r[-1]:.6g} um, got "
+            if not (1e-6 * r[-1] <= args.crypt_radius < r[-1]):
+                raise _Bad(f"--crypt-radius: expected {1e-6 * r[-1]:.3g} <= R < r_max = {r[-1]:.6g} um, got "
                            f"{args.crypt_radius}")
             M0 = r.shape[0]
             rt, Tt = insert_node(torch.as_tensor(r), torch.as_tensor(T), args.crypt_radius)
@@ -184,6 +203,16 @@ def run(args) -> int:
             if inserted:
                 log.info("inserted a node at the crypt radius r = %g um (T_r interpolated)",
                          args.crypt_radius)
+        M = r.shape[0]
+        if args.dtype == "float32" and M > FLOAT32_MAX_NODES:
+            raise _Bad(f"--dtype float32 on {M} nodes: float32's error grows like the square of the node count and "
+                       f"exceeds 10 % of the tensions above {FLOAT32_MAX_NODES} nodes (docs/accuracy.md); use float64")
+        if args.dtype == "float32" and M > FLOAT32_WARN_NODES:
+            log.warning("--dtype float32 on %d nodes: expect an error of about %.1g of the largest tension or more "
+                        "(docs/accuracy.md); float64 costs little more", M, 3e-10 * M * M)
+        if args.bootstrap and args.bootstrap * M > MAX_BOOTSTRAP_CELLS:
+            raise _Bad(f"--bootstrap {args.bootstrap} on {M} nodes would hold {args.bootstrap * M:,} values per "
+                       f"array (more than {MAX_BOOTSTRAP_CELLS:,}): use fewer resamples or nodes")
         rt = torch.as_tensor(r, dtype=torch.float64)
         lam, mu = element_moduli(rt, mu=args.mu, lam_mu_ratio=args.lam_mu_ratio,
                                  crypt_radius=args.crypt_radius, crypt_factor=args.crypt_factor,
@@ -207,6 +236,13 @@ def run(args) -> int:
                                   mu.to(dt), n_boot=args.bootstrap, seed=args.seed,
                                   level=args.level, U=args.U, sigma_0=sigma_0,
                                   n_gauss=args.n_gauss)
+    bad = [k for k in ("sigma_rr", "sigma_tt", "u") if not bool(torch.isfinite(getattr(res, k)).all())]
+    if band is not None:
+        bad += [f"bootstrap/{k}" for k in ("sigma_rr_lo", "sigma_rr_hi") if not bool(torch.isfinite(band[k]).all())]
+    if bad:
+        print(f"cryptinfer msm: error: the solve gave non-finite {', '.join(bad)} in {args.dtype} (moduli, tractions "
+              f"or U out of what the dtype holds); nothing written", file=sys.stderr)
+        return 1
     npf = lambda t: None if t is None else t.detach().cpu().double().numpy()  # noqa: E731
     ds = {"r": r, "r_mid": npf(res.r_mid), "u": npf(res.u), "sigma_rr": npf(res.sigma_rr),
           "sigma_tt": npf(res.sigma_tt), "sigma_rr_mid": npf(res.sigma_rr_mid),
@@ -220,7 +256,8 @@ def run(args) -> int:
                   "sigma_tt_hi"):
             ds[f"bootstrap/{k}"] = npf(band[k])
     units = {"r": "um", "r_mid": "um", "u": "um", "lam": "mN/m", "mu": "mN/m",
-             "input/T_r": "kPa", "input/T_r_sd": "kPa", "sigma_0_node": "node index"}
+             "input/T_r": "kPa", "input/T_r_sd": "kPa", "sigma_0_node": "node index",
+             "input/profile_names": "none (labels)", "input/source_files": "none (paths)"}
     units.update({k: "mN/m" for k in ds if "sigma" in k and k != "sigma_0_node"})
     per_file = [{"file": p.source, **{k: v for k, v in p.meta.items()
                                        if k not in ("bin_counts", "T_azimuthal_sd_kPa")}}
@@ -244,16 +281,28 @@ def run(args) -> int:
             ds[f"input/fields/{os.path.basename(p.source)}/T_azimuthal_sd"] = \
                 p.meta["T_azimuthal_sd_kPa"]
             units[f"input/fields/{os.path.basename(p.source)}/T_azimuthal_sd"] = "kPa"
-    tmp_h5 = write_h5(args.out, ds, attrs, units)
+            units[f"input/fields/{os.path.basename(p.source)}/bin_counts"] = "1 (pixels per bin)"
     png = os.path.splitext(args.out)[0] + ".png"
-    tmp_png = None
-    if not args.no_png:
-        sdp = None if not use_sd else (ds["sigma_rr_sd"], ds["sigma_tt_sd"])
-        bp = None if band is None else ((ds["bootstrap/sigma_rr_lo"], ds["bootstrap/sigma_rr_hi"]),
-                                        (ds["bootstrap/sigma_tt_lo"], ds["bootstrap/sigma_tt_hi"]))
-        srr, stt = np.atleast_2d(ds["sigma_rr"]), np.atleast_2d(ds["sigma_tt"])
-        tmp_png = write_png(png, r, srr, stt, names, band=bp, sd=sdp)
-    atomic_replace([(tmp_h5, args.out), (tmp_png, png)])
+    tmp_h5 = tmp_png = None
+    try:
+        with output_lock(args.out):
+            tmp_h5 = write_h5(args.out, ds, attrs, units)
+            if not args.no_png:
+                sdp = None if not use_sd else (ds["sigma_rr_sd"], ds["sigma_tt_sd"])
+                bp = None if band is None else ((ds["bootstrap/sigma_rr_lo"], ds["bootstrap/sigma_rr_hi"]),
+                                                (ds["bootstrap/sigma_tt_lo"], ds["bootstrap/sigma_tt_hi"]))
+                srr, stt = np.atleast_2d(ds["sigma_rr"]), np.atleast_2d(ds["sigma_tt"])
+                tmp_png = write_png(png, r, srr, stt, names, band=bp, sd=sdp)
+            atomic_replace([(tmp_h5, args.out), (tmp_png, png)])
+            if tmp_png is None and os.path.isfile(png):
+                os.unlink(png)   # an earlier run's figure of the same archive name: not this result's
+    except OutputBusyError as exc:
+        print(f"cryptinfer msm: error: {exc}", file=sys.stderr)
+        return 2
+    finally:   # an error or an interrupt between writing and publishing leaves no temporary file
+        for t in (tmp_h5, tmp_png):
+            if t is not None and os.path.exists(t):
+                os.unlink(t)
     s0 = np.atleast_1d(ds["sigma_0"])
     print(f"cryptinfer msm: {T.shape[0]} profile(s), {r.shape[0]} nodes, r_max {r[-1]:.4g} um, "
           f"sigma_0 {s0.min():.4g}..{s0.max():.4g} mN/m, max sigma_rr "
@@ -263,5 +312,5 @@ def run(args) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     sys.exit(main_msm())

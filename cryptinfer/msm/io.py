@@ -32,6 +32,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..textio import TableError, read_text_table
+
 log = logging.getLogger(__name__)
 
 __all__ = ["MSMInputError", "Profiles", "read_profiles", "LENGTH_UNITS", "TRACTION_UNITS",
@@ -114,39 +116,14 @@ def _resolve_units(path, meta, length_unit, traction_unit):
 
 # ----------------------------------------------------------------------------- text files
 
-_META = re.compile(r"^\s*#\s*([A-Za-z_][A-Za-z0-9_ ]*?)\s*[:=]\s*(.+?)\s*$")
-
-
 def _read_text(path):
-    """Return (meta, header or None, rows: list of (line_no, fields), delimiter)."""
-    meta, header, rows, delim = {}, None, [], None
-    with open(path, encoding="utf-8-sig") as fh:
-        for ln, line in enumerate(fh, 1):
-            s = line.strip()
-            if not s:
-                continue
-            if s.startswith("#"):
-                m = _META.match(s)
-                if m:
-                    meta[m.group(1).strip().lower().replace(" ", "_")] = m.group(2)
-                continue
-            if delim is None:
-                delim = "," if "," in s else (";" if ";" in s else None)
-            fields = [f.strip() for f in (s.split(delim) if delim else s.split())]
-            if header is None and not rows and any(re.search(r"[A-Za-df-z_]", f) and
-                                                   not _is_number(f) for f in fields):
-                header = (ln, fields)
-                continue
-            rows.append((ln, fields))
-    return meta, header, rows
-
-
-def _is_number(s):
+    """Return (meta, header or None, rows: list of (line_no, fields)) by the package's one
+    table rule (:mod:`cryptinfer.textio`)."""
     try:
-        float(s)
-        return True
-    except ValueError:
-        return False
+        t = read_text_table(path)
+    except TableError as e:
+        raise MSMInputError(path, str(e) if e.line is None else f"(line {e.line}) {e}") from None
+    return t.meta, t.header, t.rows
 
 
 def _parse_table(path, names, rows):
@@ -225,6 +202,9 @@ def _finish_radial(path, r, T, sd, names, lf, tf, meta):
     r = r * lf
     T = T * tf
     sd = None if sd is None else sd * tf
+    _check_converted(path, names[0] if len(names) == 1 else "T", T, unit=None)
+    if sd is not None:
+        _check_converted(path, "sd", sd, unit=None)
     meta = dict(meta)
     if r[0] > 0:
         log.info("%s: r starts at %g um > 0: prepending the axis node r = 0 with T_r = 0 "
@@ -340,6 +320,15 @@ def _read_arrays(path):
     return arrays, meta
 
 
+def _check_converted(path, name, a, unit) -> None:
+    """A finite value that overflows when converted to um or kPa (1e306 MPa) is an input error."""
+    if not np.isfinite(a).all():
+        i = np.argwhere(~np.isfinite(a))[0]
+        raise MSMInputError(path, "a value overflows when converted to kPa"
+                            + (f" from {unit}" if unit else "") + " (out of float64's range)",
+                            column=name, row=int(i[-1]) + 1)
+
+
 def _check_finite(path, name, a):
     a = np.asarray(a)
     if a.dtype.kind not in "fiu":
@@ -360,7 +349,8 @@ def _read_array_file(path, lu_opt, tu_opt, **kw):
     if "r" in keys:
         r = _check_finite(path, keys["r"], arrays[keys["r"]]).ravel()
         if "t" not in keys:
-            raise MSMInputError(path, "radial profile needs an array 'T' next to 'r'", column="T")
+            raise MSMInputError(path, "radial profile needs an array 'T' next to 'r'; the file has: "
+                                + ", ".join(sorted(arrays)), column="T")
         T = _check_finite(path, keys["t"], arrays[keys["t"]])
         T = T.reshape(1, -1) if T.ndim == 1 or 1 in T.shape and T.ndim == 2 and \
             T.shape[0] == 1 else T
@@ -386,7 +376,8 @@ def _read_array_file(path, lu_opt, tu_opt, **kw):
     for c in names:
         if c not in keys:
             raise MSMInputError(path, "missing array for a 2D traction field (x, y, tx, ty), a normal-traction "
-                                      "map (x, y, tz) or a radial profile (r, T)", column=c)
+                                      "map (x, y, tz) or a radial profile (r, T); the file has: "
+                                      + (", ".join(sorted(arrays)) or "no arrays"), column=c)
         cols[c] = _check_finite(path, keys[c], arrays[keys[c]])
     val = names[2]
     if "x" in keys and cols["x"].ndim == 1 and cols[val].ndim == 2 and \
@@ -457,11 +448,23 @@ def _field_to_profile(path, cols, mag, meta, lu, tu, fmt, pixel_size=None, cente
     lf, tf = LENGTH_UNITS[lu], TRACTION_UNITS[tu]
     ps = pixel_size if pixel_size is not None else meta.get("pixel_size")
     ps_src = "option" if pixel_size is not None else ("file" if ps is not None else None)
-    scale = lf * (float(ps) if ps is not None else 1.0)  # file coordinate -> um
+    if ps is not None:
+        try:
+            ps = float(ps)
+        except (TypeError, ValueError):
+            ps = math.nan
+        if not (math.isfinite(ps) and ps > 0):
+            raise MSMInputError(path, f"pixel_size must be a positive number, got {meta.get('pixel_size')!r}",
+                                column="pixel_size")
+    scale = lf * (ps if ps is not None else 1.0)  # file coordinate -> um
     x, y = cols["x"] * scale, cols["y"] * scale
     normal = "tz" in cols
     if not normal:
         tx, ty = cols["tx"] * tf, cols["ty"] * tf
+        _check_converted(path, "tx", tx, tu)
+        _check_converted(path, "ty", ty, tu)
+    else:
+        _check_converted(path, "tz", cols["tz"] * tf, tu)
     if mag is not None:
         rel = np.abs(np.hypot(cols["tx"], cols["ty"]) - mag) > 1e-3 * max(np.abs(mag).max(),
                                                                          1e-300)
@@ -553,10 +556,7 @@ def read_profiles(path, *, length_unit=None, traction_unit=None, pixel_size=None
     field_kw = dict(pixel_size=pixel_size, center=center, bin_width=bin_width, r_max=r_max)
     if ext in (".h5", ".hdf5", ".npz", ".mat"):
         return _read_array_file(path, length_unit, traction_unit, **field_kw)
-    try:
-        meta, header, rows = _read_text(path)
-    except UnicodeDecodeError:
-        raise MSMInputError(path, "not a text file (and not .h5/.hdf5/.npz/.mat)") from None
+    meta, header, rows = _read_text(path)
     lu, tu = _resolve_units(path, meta, length_unit, traction_unit)
     if header is not None:
         low = [c.lower() for c in header[1]]

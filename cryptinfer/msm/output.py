@@ -32,7 +32,7 @@ def write_h5(path, datasets: dict, attrs: dict, units: dict) -> str:
                 ds = f.create_dataset(name, data=a)
                 if name in units:
                     ds.attrs["units"] = units[name]
-    except Exception:
+    except BaseException:   # also an interrupt: no hidden temporary file is left
         os.unlink(tmp)
         raise
     return tmp
@@ -68,8 +68,10 @@ def write_png(path, r, sigma_rr, sigma_tt, names, band=None, sd=None) -> str | N
         fig.tight_layout()
         fig.savefig(tmp, dpi=120, format="png")
         plt.close(fig)
-    except Exception as exc:
+    except BaseException as exc:   # also an interrupt: no hidden temporary file is left
         os.unlink(tmp)
+        if not isinstance(exc, Exception):
+            raise
         log.warning("plotting failed (%s): skipping the PNG", exc)
         return None
     return tmp

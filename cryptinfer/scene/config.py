@@ -59,6 +59,16 @@ _pos = (lambda v: v > 0, "a positive number")
 _nonneg = (lambda v: v >= 0, "a non-negative number")
 
 
+def _between(lo, hi, open_lo=False, unit=""):
+    """A rule for a number in ``[lo, hi]`` (``(lo, hi]`` with ``open_lo``): the bounds keep
+    every value in the range the model and its float64 arithmetic handle (a cell of 1e-9 um, a
+    tension of 1e300 mN/m would pass a sign check and fail deep inside the solve)."""
+    u = f" {unit}" if unit else ""
+    if open_lo:
+        return (lambda v: lo < v <= hi, f"a number in ({lo:g}, {hi:g}]{u}")
+    return (lambda v: lo <= v <= hi, f"a number in [{lo:g}, {hi:g}]{u}")
+
+
 def _num(default, rule=_nonneg, optional=False):
     ok, expect = rule
     return _f(default, "float", expect, ok, optional=optional)
@@ -72,6 +82,11 @@ def _choice(default, choices):
     return _f(default, "choice", "one of " + ", ".join(repr(c) for c in choices), choices=tuple(choices))
 
 
+_TENSION = _between(0.0, 100.0, unit="(gamma_max)")
+_LENGTH = _between(0.0, 1e3, unit="(cell widths)")
+_WIDTH = _between(0.05, 1e3, unit="(cell widths)")
+
+
 @dataclass(frozen=True)
 class TissueConfig:
     """``[tissue]``: the planar tessellation and the prismatic cells built on it.
@@ -79,19 +94,19 @@ class TissueConfig:
     Attributes
     ----------
     tessellation : ``"hexagonal"`` (regular hexagons) or ``"voronoi"`` (jittered seeds).
-    rings : int >= 0, rings of cells around the central cell (6 rings = 127 cells).
-    cell_width_um : float > 0, centre-to-centre distance of neighbouring cells (um); also the
+    rings : int >= 1, rings of cells around the central cell (6 rings = 127 cells).
+    cell_width_um : float in [0.5, 100], centre-to-centre distance of neighbouring cells (um); also the
         length unit of the tension pattern.
-    cell_height_um : float > 0, cell height (um).
+    cell_height_um : float in [0.5, 500], cell height (um); height / width in [0.1, 20].
     refinement : int >= 1, triangle segments per junction edge (``n`` of the mesh).
     voronoi_jitter : float in [0, 0.5), seed displacement in cell widths (voronoi only).
     seed : int >= 0, RNG seed of the voronoi jitter.
     """
 
     tessellation: str = _choice("hexagonal", ("hexagonal", "voronoi"))
-    rings: int = _int(6, 0)
-    cell_width_um: float = _num(6.0, _pos)
-    cell_height_um: float = _num(18.0, _pos)
+    rings: int = _int(6, 1)
+    cell_width_um: float = _num(6.0, _between(0.5, 100.0, unit="um"))
+    cell_height_um: float = _num(18.0, _between(0.5, 500.0, unit="um"))
     refinement: int = _int(2, 1)
     voronoi_jitter: float = _f(0.15, "float", "a number in [0, 0.5)", lambda v: 0 <= v < 0.5)
     seed: int = _int(0, 0)
@@ -113,7 +128,7 @@ class TensionConfig:
 
     Attributes
     ----------
-    gamma_max_mN_per_m : float > 0, the tension scale gamma_max (mN/m = nN/um).
+    gamma_max_mN_per_m : float in (0, 1000], the tension scale gamma_max (mN/m = nN/um).
     source : ``"parametric"`` (the fields below) or ``"profile"`` (``profile_file``).
     profile_file : path or None; required iff ``source == "profile"``. A CSV read by
         :func:`cryptinfer.scene.profiles.read_profile_csv`; relative paths resolve against
@@ -142,19 +157,19 @@ class TensionConfig:
     crypt stress-free at the default cell size (:func:`cryptinfer.scene.profiles.margin_tension`).
     """
 
-    gamma_max_mN_per_m: float = _num(4.6, _pos)
+    gamma_max_mN_per_m: float = _num(4.6, _between(0.0, 1e3, open_lo=True, unit="mN/m"))
     source: str = _choice("parametric", ("parametric", "profile"))
     profile_file: str | None = _f(None, "path", "a file path (string)", optional=True)
-    apical_baseline: float = _num(0.3)
-    apical_peak: float = _num(1.0)
-    apical_peak_radius: float = _num(0.0)
-    apical_width: float = _num(3.0, _pos)
-    basal_baseline: float = _num(0.3)
-    basal_peak: float = _num(0.45)
-    basal_peak_radius: float = _num(3.0)
-    basal_width: float = _num(1.5, _pos)
-    lateral: float = _num(0.1)
-    broadening: float = _num(0.0)
+    apical_baseline: float = _num(0.3, _TENSION)
+    apical_peak: float = _num(1.0, _TENSION)
+    apical_peak_radius: float = _num(0.0, _LENGTH)
+    apical_width: float = _num(3.0, _WIDTH)
+    basal_baseline: float = _num(0.3, _TENSION)
+    basal_peak: float = _num(0.45, _TENSION)
+    basal_peak_radius: float = _num(3.0, _LENGTH)
+    basal_width: float = _num(1.5, _WIDTH)
+    lateral: float = _num(0.1, _TENSION)
+    broadening: float = _num(0.0, _LENGTH)
     cell_noise_cv: float = _f(0.0, "float", "a number in [0, 1)", lambda v: 0 <= v < 1)
     cell_noise_seed: int = _int(0, 0)
 
@@ -192,11 +207,11 @@ class SubstrateConfig:
 
     kind: str = _choice("rigid", ("rigid", "neo-hookean"))
     rim: str = _choice("elastic", ("clamped", "rollers", "elastic", "sliding", "free"))
-    E_kPa: float = _num(1.0, _pos)
+    E_kPa: float = _num(1.0, _between(0.0, 1e6, open_lo=True, unit="kPa"))
     nu: float = _f(0.45, "float", "a number in (-1, 0.5)", lambda v: -1.0 < v < 0.5)
-    thickness_um: float = _num(30.0, _pos)
+    thickness_um: float = _num(30.0, _between(0.5, 1e4, unit="um"))
     layers: int = _int(4, 1)
-    grading: float = _f(1.5, "float", "a number >= 1", lambda v: v >= 1.0)
+    grading: float = _f(1.5, "float", "a number in [1, 10]", lambda v: 1.0 <= v <= 10.0)
     sides: str = _choice("rollers", ("rollers", "fixed"))
     volumetric: str = _choice("nodal", ("nodal", "element"))
     start: str = _choice("rigid", ("rigid", "flat"))
@@ -217,9 +232,9 @@ class EffectsConfig:
     """
 
     line_tension: bool = _f(False, "bool", "a boolean (true or false)")
-    line_tension_value: float = _num(0.05)
+    line_tension_value: float = _num(0.05, _between(0.0, 100.0))
     volume: str = _choice("penalty", ("penalty", "augmented"))
-    kappa: float = _num(1e4, _pos)
+    kappa: float = _num(1e4, _between(0.0, 1e10, open_lo=True))
 
 
 #: Solver presets (docs/accuracy.md): the settings each stands for. A preset fills every key
@@ -597,6 +612,11 @@ def parse_scene(data: Mapping[str, Any], source: str = "<string>", base_dir: str
     explicit = frozenset(f"{name}.{k}" for name, kw in parts.items() if kw is not None for k in kw)
     _apply_preset(src, parts)
     tissue = TissueConfig(**parts["tissue"])
+    aspect = tissue.cell_height_um / tissue.cell_width_um
+    if not 0.1 <= aspect <= 20.0:
+        raise SceneError(f"{src}: [tissue] cell_height_um / cell_width_um = {tissue.cell_height_um:g} / "
+                         f"{tissue.cell_width_um:g} = {aspect:.3g} is outside [0.1, 20]: cells that flat or that "
+                         f"tall degenerate the prism mesh")
     levels = parts["solver"].get("continuation", 0)
     if levels and tissue.refinement % 2**levels:
         raise SceneError(f"{src}: [solver] continuation = {levels} needs [tissue] refinement divisible by "

@@ -30,9 +30,9 @@ from ..model import VertexModel
 from ..solver import RelaxOptions, relax, relax_coarse_to_fine
 from ..traction import force_balance, normal_traction, radial_profile
 from .config import Scene
-from .profiles import margin_tension, neumann_margin, pattern_clearance, tension_pattern
+from .profiles import margin_tension, neumann_margin, pattern_clearance, scene_profile, tension_pattern
 
-__all__ = ["Built", "Solved", "build", "solve", "observe", "simulate", "from_positions", "estimate_size", "MAX_TRIANGLES",
+__all__ = ["Built", "Solved", "build", "solve", "observe", "simulate", "from_positions", "estimate_size", "MAX_MEMORY_GB",
            "build_monolayer_from_scene", "relax_options", "FLOAT32_TRACTION_FLOOR"]
 
 #: The residual traction float32 resolves, per refinement and unit of ``gamma_max / cell width``
@@ -104,22 +104,24 @@ class Solved:
         return self.result.x
 
 
-#: the largest tissue (triangles) a scene may build without ``allow_large``; about 1 GB of
-#: memory at float64 (a run needs on the order of 1 kB per triangle)
-MAX_TRIANGLES = 1_000_000
+#: the largest estimated memory (GB, :func:`estimate_size`) of a scene built without
+#: ``allow_large`` (``--allow-large``)
+MAX_MEMORY_GB = 8.0
 
 
 def estimate_size(scene: Scene) -> dict:
     """What the scene will build, before building it: ``cells``, ``triangles`` (about ``19
     n^2`` per cell at refinement ``n``), gel ``tetrahedra`` (three per basal triangle and
-    layer) and ``memory_GB`` (about 1 kB per triangle or tetrahedron)."""
+    layer) and ``memory_GB``, the peak resident memory of a float64 run: 0.35 GB for the
+    interpreter and libraries, 10 kB per triangle and 30 kB per tetrahedron (fitted to the
+    runs of docs/accuracy.md: 0.73 GB at 38 000 triangles, 2.6 GB at 73 000 tetrahedra)."""
     t = scene.tissue
     cells = 3 * t.rings * (t.rings + 1) + 1
     tri = int(19 * cells * t.refinement**2)
     tets = 0
     if scene.substrate.kind == "neo-hookean":
         tets = int(3 * 6 * cells * t.refinement**2 * scene.substrate.layers)
-    return {"cells": cells, "triangles": tri, "tetrahedra": tets, "memory_GB": 1e-6 * (tri + tets)}
+    return {"cells": cells, "triangles": tri, "tetrahedra": tets, "memory_GB": 0.35 + 1e-5 * tri + 3e-5 * tets}
 
 
 def json_equal(a, b) -> bool:
@@ -135,7 +137,7 @@ def build(scene: Scene, device=None, profile=None, allow_large: bool = False) ->
     """Build what ``scene`` calls for (module docstring); no relax.
 
     ``profile``: the scene's tension profile if already read (:func:`~.profiles.scene_profile`).
-    A scene whose estimated size (:func:`estimate_size`) exceeds :data:`MAX_TRIANGLES` is
+    A scene whose estimated memory (:func:`estimate_size`) exceeds :data:`MAX_MEMORY_GB` is
     refused (``SceneError``) before anything is built, unless ``allow_large``.
     """
     dtype = {"float64": torch.float64, "float32": torch.float32}[scene.solver.dtype]
@@ -155,12 +157,12 @@ def build(scene: Scene, device=None, profile=None, allow_large: bool = False) ->
     size = estimate_size(scene)
     log.info("size estimate: %d cells, %d triangles, %d gel tetrahedra, about %.2g GB", size["cells"],
              size["triangles"], size["tetrahedra"], size["memory_GB"])
-    if size["triangles"] + size["tetrahedra"] > MAX_TRIANGLES and not allow_large:
+    if size["memory_GB"] > MAX_MEMORY_GB and not allow_large:
         from .config import SceneError
         raise SceneError(f"{scene.source}: the scene would build about {size['triangles']:,} triangles and "
-                         f"{size['tetrahedra']:,} tetrahedra (about {size['memory_GB']:.2g} GB), more than the "
-                         f"{MAX_TRIANGLES:,} a run builds without --allow-large ([tissue] rings = {scene.tissue.rings}, "
-                         f"refinement = {scene.tissue.refinement})")
+                         f"{size['tetrahedra']:,} tetrahedra and need about {size['memory_GB']:.2g} GB, more than the "
+                         f"{MAX_MEMORY_GB:g} GB a run builds without --allow-large ([tissue] rings = "
+                         f"{scene.tissue.rings}, refinement = {scene.tissue.refinement})")
     mono = build_monolayer_from_scene(scene)
     log.info("%s", mono.summary())
     gamma = tension_pattern(mono, scene, profile=profile, dtype=dtype, device=device) * gmax
@@ -178,6 +180,13 @@ def build(scene: Scene, device=None, profile=None, allow_large: bool = False) ->
                     "cell_height_um = %.3g or lateral = %.3g, or use rim = 'elastic'", "compressed" if mt["tension"] < 0 else "stretched",
                     mt["tension"], "holds" if mt["tension"] < 0 else "pulls", mt["stress_free_height_um"],
                     (mt["apical"] + mt["basal"]) * scene.tissue.cell_width_um / (2 * scene.tissue.cell_height_um))
+    prof = profile if profile is not None else scene_profile(scene)
+    r_end = getattr(prof, "radius", None)
+    reach = float(np.hypot(*np.asarray(mono.cell_centres).T).max()) / w   # outermost cell centres, cell widths
+    if r_end is not None and float(r_end[-1]) < reach:
+        log.warning("the measured profile %s ends at r = %.3g cell widths, inside the patch (outermost cell centres "
+                    "at about %.3g): its last values are held constant beyond its end", prof.source,
+                    float(r_end[-1]), reach)
     clear = pattern_clearance(scene, mono)
     if not clear["ok"]:
         log.warning("the %s (radius %.3g cell widths) lies within %g cell rows of the rim (outermost cell centres at "

@@ -15,7 +15,6 @@ cell junctions, without which there is no equilibrium.
 """
 from __future__ import annotations
 
-import csv
 import math
 import os
 from dataclasses import dataclass
@@ -26,6 +25,7 @@ import torch
 
 from ..mesh import APICAL, BASAL, LATERAL, Monolayer
 from ..patterns import radial_pattern
+from ..textio import TableError, read_text_table
 from .config import Scene, SceneError, TensionConfig
 
 __all__ = ["ParametricProfile", "MeasuredProfile", "read_profile_csv", "scene_profile", "tension_pattern",
@@ -124,8 +124,10 @@ def read_profile_csv(path: str | os.PathLike, cell_width_um: float | None = None
                      lateral: float = 0.15) -> MeasuredProfile:
     """Read a radial F-actin (tension proxy) profile from CSV.
 
-    Format: optional ``#`` comment lines, then a header row naming the columns, then one row
-    per radius. Columns (order free, extra columns ignored):
+    Format (the package's one table rule, :mod:`cryptinfer.textio`: UTF-8 with or without a
+    byte-order mark, comma, semicolon, tab or space delimited): optional ``#`` comment lines,
+    then a header row naming the columns, then one row per radius. Columns (order free, extra
+    columns ignored):
 
     * ``radius`` -- distance from the crypt axis in cell widths, **or** ``radius_um`` in
       micrometres (then ``cell_width_um`` is needed to convert); strictly increasing, >= 0;
@@ -156,15 +158,12 @@ def read_profile_csv(path: str | os.PathLike, cell_width_um: float | None = None
     p = Path(path)
     name = str(p)
     try:
-        with open(p, newline="", encoding="utf-8") as fh:
-            lines = [(i + 1, ln) for i, ln in enumerate(fh.read().splitlines())]
-    except (OSError, UnicodeDecodeError) as e:
-        raise SceneError(f"{name}: cannot read profile file: {e}") from e
-    lines = [(n, ln) for n, ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
-    if not lines:
+        table = read_text_table(p)
+    except TableError as e:
+        raise SceneError(f"{name}: {'' if e.line is None else f'line {e.line}: '}{e}") from None
+    if table.header is None:
         raise SceneError(f"{name}: no header row (expected columns radius or radius_um, apical, basal[, lateral])")
-    rows = list(csv.reader([ln for _, ln in lines]))
-    header = [h.strip() for h in rows[0]]
+    header = table.header[1]
     col = {h: i for i, h in enumerate(header)}
     if "radius" in col and "radius_um" in col:
         raise SceneError(f"{name}: give one of the columns 'radius' (cell widths) or 'radius_um', not both")
@@ -178,8 +177,7 @@ def read_profile_csv(path: str | os.PathLike, cell_width_um: float | None = None
                          f"got {cell_width_um!r}")
     wanted = [rcol, "apical", "basal"] + (["lateral"] if "lateral" in col else [])
     data = {c: [] for c in wanted}
-    for k, row in enumerate(rows[1:], start=1):
-        lineno = lines[k][0]
+    for k, (lineno, row) in enumerate(table.rows, start=1):
         where = f"data row {k} (line {lineno})"
         if len(row) != len(header):
             missing = header[len(row):] if len(row) < len(header) else []

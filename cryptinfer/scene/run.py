@@ -20,9 +20,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import shutil
-import tempfile
 import time
 from pathlib import Path
 
@@ -32,9 +29,9 @@ import torch
 from ..archive import write_archive
 from ..io import versions, write_gel_vtu, write_vtu
 from .config import Scene
-from .pipeline import MAX_TRIANGLES, build_monolayer_from_scene, estimate_size, simulate
+from .pipeline import MAX_MEMORY_GB, build_monolayer_from_scene, estimate_size, simulate
 
-__all__ = ["build_monolayer_from_scene", "run_scene", "simulate", "estimate_size", "MAX_TRIANGLES", "OUTPUT_FILES",
+__all__ = ["build_monolayer_from_scene", "run_scene", "simulate", "estimate_size", "MAX_MEMORY_GB", "OUTPUT_FILES",
            "UNITS", "SIGNS"]   # the pipeline's names are re-exported: scripts import them from here
 
 log = logging.getLogger(__name__)
@@ -129,6 +126,7 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
                        "lam_kPa": float(sim["gel_params"]["gel_lam"]), "mu_kPa": float(sim["gel_params"]["gel_mu"])},
         }
     units = dict(UNITS)
+    units["/extra/gamma"] = "mN/m"   # (F, 2) tension of each face for each owner cell
     if sim.get("cut") is not None:
         units.update({"/cut/points": "um", "/cut/recoil": "um", "/cut/apical_nodes": "1", "/cut/cut_triangles": "1",
                       "/cut/viscosity_gamma_max": "gamma_max", "/cut/residual": "1",
@@ -145,7 +143,8 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
                            cell_volumes=res.volumes, volume_rel_error=res.volume_rel_error,
                            energy_breakdown=res.breakdown, solver_report=solver, traction=traction, profile=profile,
                            extra={"gamma": sim["gamma"], "summary": {k: v for k, v in summary.items() if k != "energy_terms"}},
-                           gel=gel_tree, cut=_cut_tree(sim.get("cut")))]
+                           gel=gel_tree, cut=_cut_tree(sim.get("cut")),
+                           outcome=(summary["success"], summary["message"]))]
     if scene.output.vtu:
         tn = np.zeros(mono.n_nodes)
         tn[np.asarray(tr["nodes"].cpu())] = np.asarray(tr["traction_filtered"].detach().cpu())
@@ -160,19 +159,20 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
     if scene.output.png:
         from ..plots import have_matplotlib, plot_crypt
         if have_matplotlib():
-            banner = "" if res.success else "FAILED (not an equilibrium): "
-            files.append(plot_crypt(out / "crypt.png", mono, x_t, profile,
-                                    title=f"{banner}normal traction (kPa), gamma_max = "
+            status = None if res.success else f"FAILED, not an equilibrium: {res.message}"
+            files.append(plot_crypt(out / "crypt.png", mono, x_t, profile, status=status,
+                                    title=f"normal traction (kPa), gamma_max = "
                                           f"{scene.tension.gamma_max_mN_per_m:g} mN/m"))
             if gel_tree is not None:
                 from ..plots import plot_gel_profiles
                 files.append(plot_gel_profiles(out / "gel_profiles.png", profile, gel_tree["profiles"]["radial_traction"],
-                                               gel_tree["profiles"]["indentation"],
-                                               title=f"{banner}crypt on a gel, E = {scene.substrate.E_kPa:g} kPa, "
+                                               gel_tree["profiles"]["indentation"], status=status,
+                                               title=f"crypt on a gel, E = {scene.substrate.E_kPa:g} kPa, "
                                                      f"nu = {scene.substrate.nu:g}"))
             if sim.get("cut") is not None:
                 from ..plots import plot_cut
-                files.append(plot_cut(out / "cut.png", sim["cut"], sim["cut"].get("profile")))
+                files.append(plot_cut(out / "cut.png", sim["cut"], sim["cut"].get("profile"),
+                                      status=None if summary["success"] else f"FAILED: {summary['message']}"))
         else:
             log.warning("matplotlib is not installed: no PNG (pip install cryptinfer[plot])")
     return files
@@ -248,21 +248,15 @@ def run_scene(scene: Scene, out_dir, device=None, profile=None, rigid_start=None
         if "relaxed" in sim["cut"]:
             summary["cut_relax_success"] = sim["cut"]["relaxed"]["success"]
             summary["cut_relax_message"] = sim["cut"]["relaxed"]["message"]
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}-", dir=out_dir.parent))
-    try:
-        files = _write(sim, tmp, summary)
-        out_dir.mkdir(exist_ok=True)
-        from ..io import umask_mode
-        mode = umask_mode()
-        for f in files:   # one mode for every result file: that of a new file under the umask
-            os.chmod(f, mode)
-            os.replace(f, out_dir / f.name)
-        for name in set(OUTPUT_FILES) - {f.name for f in files}:
-            stale = out_dir / name
-            if stale.is_file():
-                stale.unlink()
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        # a cut scene succeeds when its cut does: the first step, and the relaxation if asked for
+        if not summary["cut_step_ok"]:
+            summary.update(success=False, message=f"the cut's first step failed (after: {summary['message']})")
+        elif not summary.get("cut_relax_success", True):
+            summary.update(success=False, message=f"the relaxation after the cut failed: {summary['cut_relax_message']}")
+    elif scene.cut is not None and summary["success"] is False:
+        summary["message"] = f"{summary['message']} (no cut)"
+    from ..io import staged_output
+    with staged_output(out_dir, owned=OUTPUT_FILES) as stage:
+        files = _write(sim, stage, summary)
     summary["files"] = [str(out_dir / f.name) for f in files]
     return summary
