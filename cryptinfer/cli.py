@@ -58,14 +58,14 @@ def _run_scene(args) -> int:
     print(f"cryptinfer {__version__}: {label}: {scene.tissue.rings} rings, refinement {scene.tissue.refinement}, "
           f"gamma_max = {scene.tension.gamma_max_mN_per_m:g} mN/m, cell {scene.tissue.cell_width_um:g} x "
           f"{scene.tissue.cell_height_um:g} um, substrate {scene.substrate.kind}")
-    from .io import output_lock
+    from .io import OutputBusyError, output_lock
     try:
         if args.command == "cut" and scene.cut is None:
             raise SceneError(f"{args.scene}: cryptinfer cut needs a [cut] section in the scene")
         with output_lock(args.out):
             s = run_scene(scene, args.out, profile=profile, allow_large=args.allow_large,
                           from_archive=args.from_archive)
-    except (SceneError, ValueError) as e:   # ValueError: the output is held by another run
+    except (SceneError, OutputBusyError) as e:
         print(f"{cmd}: {e}", file=sys.stderr)
         return 2
     status = "converged" if s["success"] else "FAILED"
@@ -73,7 +73,7 @@ def _run_scene(args) -> int:
           f"{s['cells']} cells, {s['triangles']} triangles")
     if not s["success"]:
         print(f"  {s['message']}")
-    where = "" if s["success"] else " at the last iterate, NOT an equilibrium"
+    where = "" if s["equilibrium_converged"] else " at the last iterate, NOT an equilibrium"
     print(f"  normal traction (filtered{where}): max {1e3 * s['peak_push_kPa']:.1f} Pa, "
           f"min {1e3 * s['peak_pull_kPa']:.1f} Pa (positive = pushing into the substrate, negative = pulling)")
     if s.get("substrate") == "neo-hookean":

@@ -83,6 +83,8 @@ def check_output_dir(out, what: str = "--out") -> None:
     if not os.path.isdir(probe):
         raise ValueError(f"{what} {out!r}: {probe!r} is a file, not a directory")
     _probe_writable(probe, what, out)
+    if probe == out:   # the lock and the staging directory go beside it
+        _probe_writable(os.path.dirname(out), what, out)
 
 
 def check_output_file(out, what: str = "--out") -> None:
@@ -105,55 +107,44 @@ class OutputBusyError(ValueError):
 
 @contextmanager
 def output_lock(out, what: str = "--out"):
-    """Hold ``out`` (an output directory or file) for one run: a lock file
-    ``.<name>.lock`` beside it, created exclusively and removed on exit (also on an error or
-    an interrupt). Another live run holding it raises :class:`OutputBusyError` naming its process; a lock
-    left by a process that no longer runs on this host is taken over."""
-    out = os.path.abspath(str(out))
+    """Hold ``out`` (an output directory or file) for one run: an exclusive ``flock`` on a
+    lock file ``.<name>.lock`` beside it, which names the holder (pid and host) and is removed
+    on exit (also on an error or an interrupt). Another run holding it raises
+    :class:`OutputBusyError` naming it. The operating system releases the lock of a process
+    that dies, so a lock file left by a killed run is simply taken over. (POSIX file locks: a
+    network file system that does not support them gives no protection.)"""
+    import fcntl
+    out = os.path.realpath(str(out))
     os.makedirs(os.path.dirname(out), exist_ok=True)   # (check_output_dir has validated the path)
     lock = os.path.join(os.path.dirname(out), f".{os.path.basename(out)}.lock")
-    host = socket.gethostname()
-    for _ in range(2):
+    while True:
+        fd = os.open(lock, os.O_CREAT | os.O_RDWR, 0o644)
         try:
-            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
             try:
-                with open(lock, encoding="utf-8") as fh:
-                    pid_s, _, owner = fh.read().strip().partition(" ")
-                pid = int(pid_s)
-            except (OSError, ValueError):
-                pid, owner = -1, ""
-            alive = owner == host and pid > 0 and _pid_alive(pid)
-            if alive or (owner and owner != host):
-                raise OutputBusyError(f"{what} {out!r} is in use by another run (process {pid} on {owner or host}; "
-                                 f"lock file {lock}): choose another output or wait for it") from None
-            try:
-                os.unlink(lock)   # a stale lock of a run that ended without removing it
-            except FileNotFoundError:
-                pass
-            continue
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(f"{os.getpid()} {host}\n")
-        break
-    else:   # pragma: no cover - another process took the stale lock between our two tries
-        raise OutputBusyError(f"{what} {out!r} is in use by another run (lock file {lock})")
+                holder = os.pread(fd, 200, 0).decode("utf-8", "replace").strip() or "unknown"
+            finally:
+                os.close(fd)
+            raise OutputBusyError(f"{what} {out!r} is in use by another run (process {holder}; lock file "
+                                  f"{lock}): choose another output or wait for it") from None
+        try:   # the file may have been removed by the holder that just released it: lock the current one
+            same = os.fstat(fd).st_ino == os.stat(lock).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
     try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()} on {socket.gethostname()}\n".encode(), 0)
         yield
     finally:
         try:
-            os.unlink(lock)
+            os.unlink(lock)   # while holding it: a waiting run then locks a new file
         except FileNotFoundError:
             pass
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+        os.close(fd)
 
 
 def atomic_replace(pairs) -> None:

@@ -116,7 +116,8 @@ def _status(fig, status: str | None) -> None:
     """A failed run's banner across the top of the figure (red), wrapped to its width."""
     if status:
         import textwrap
-        fig.suptitle("\n".join(textwrap.wrap(status, 110)), color="C3", fontweight="bold", fontsize=10)
+        lines = [w for part in status.split("\n") for w in textwrap.wrap(part, 110)]
+        fig.suptitle("\n".join(lines), color="C3", fontweight="bold", fontsize=10)
 
 
 def plot_crypt(path, mono, x, profile: dict, y_band: float | None = None, title: str | None = None, *,

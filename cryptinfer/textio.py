@@ -3,13 +3,14 @@ scenes, traction files of ``cryptinfer msm`` and ``cryptinfer fit``) and docstri
 
 The rule, the same for every table:
 
-* UTF-8, with or without a byte-order mark (Excel's "CSV UTF-8"); LF or CRLF line ends;
+* UTF-8, with or without a byte-order mark (Excel's "CSV UTF-8"); LF, CRLF or CR line ends;
 * blank lines are skipped; lines starting with ``#`` are comments, and ``# key: value`` (or
   ``# key = value``) comments are metadata (keys lower-cased, spaces as ``_``);
 * the delimiter is decided by the first non-comment line: a comma if it has one, else a
   semicolon if it has one, else a tab, else runs of spaces; the decimal separator is always
   ``.`` (a semicolon file from a locale with decimal commas must be converted);
-* quoted fields (``"radius"``) are unquoted; fields are stripped of spaces;
+* in comma, semicolon and tab tables quoted fields (``"radius"``) are unquoted; every field
+  is stripped of spaces;
 * the first non-comment line is a header when one of its fields is not a number and
   contains a letter.
 
@@ -78,7 +79,8 @@ def read_text_table(path) -> TextTable:
     except OSError as e:
         raise TableError(f"cannot read the file: {e.strerror or e}") from None
     meta, header, rows, delim = {}, None, [], None
-    for ln, line in enumerate(text.splitlines(), 1):
+    text = text.replace("\r\n", "\n").replace("\r", "\n")   # LF, CRLF or CR line ends
+    for ln, line in enumerate(text.split("\n"), 1):   # (str.splitlines also splits on \x1c, \x85, ...)
         s = line.strip()
         if not s:
             continue
@@ -89,7 +91,10 @@ def read_text_table(path) -> TextTable:
             continue
         if delim is None and not rows and header is None:
             delim = "," if "," in s else ";" if ";" in s else "\t" if "\t" in s else None
-        fields = _split(s, delim)
+        try:
+            fields = _split(s, delim)
+        except csv.Error as e:   # a NUL byte, an unterminated quote
+            raise TableError(f"cannot split into fields: {e}", line=ln) from None
         if header is None and not rows and any(re.search(r"[A-Za-df-z_]", f) and not is_number(f) for f in fields):
             header = (ln, fields)
             continue

@@ -78,8 +78,9 @@ def test_msm_options_out_of_range(tmp_path, opts, needle):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_msm_out_is_a_directory_and_a_traction_that_overflows(tmp_path):
+def test_msm_out_is_a_directory_a_png_and_a_traction_that_overflows(tmp_path):
     clean_error(*cli("msm", MSM_FILE, "--out", tmp_path), "is a directory")
+    clean_error(*cli("msm", MSM_FILE, "--out", tmp_path / "m.png"), "name it .h5")
     f = tmp_path / "ovf.csv"
     f.write_text("# length_unit: um\n# traction_unit: MPa\nr,T\n0,0\n1,1e306\n2,1\n")
     clean_error(*cli("msm", f, "--out", tmp_path / "m.h5"), "overflows")
@@ -140,13 +141,17 @@ def test_a_failed_run_is_marked_failed(tmp_path):
 # -- stale or shared outputs ---------------------------------------------------------------------
 
 def test_an_output_held_by_a_live_run_is_refused(tmp_path):
+    import fcntl
     out = tmp_path / "o"
     lock = tmp_path / ".o.lock"
-    lock.write_text(f"{os.getpid()} {socket.gethostname()}\n")   # this test process: alive
-    rc, o, err = cli("run", scene(tmp_path, SMALL), "--out", out)
-    clean_error(rc, o, err, "in use by another run")
-    assert not out.exists() and lock.exists()
-    lock.write_text("999999999 " + socket.gethostname() + "\n")   # a process that no longer runs: taken over
+    with open(lock, "w") as fh:   # this process holds the output, as a running run would
+        fh.write(f"{os.getpid()} on {socket.gethostname()}\n")
+        fh.flush()
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        rc, o, err = cli("run", scene(tmp_path, SMALL), "--out", out)
+        clean_error(rc, o, err, "in use by another run", str(os.getpid()))
+        assert not out.exists() and lock.exists()
+    # the holder is gone (its lock released), its lock file left behind: taken over
     rc, o, err = cli("run", scene(tmp_path, SMALL), "--out", out)
     assert rc == 0, err
     assert not lock.exists() and (out / "crypt.h5").exists()

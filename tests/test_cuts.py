@@ -9,7 +9,6 @@ from cryptinfer.energy.terms import triangle_tensions
 from cryptinfer.geometry import triangle_areas
 from cryptinfer.scene import default_scene
 from cryptinfer.scene.run import simulate
-from cryptinfer.solver import relax
 
 SEG = CutRegion(shape="segment", center_um=(12.0, 0.0), angle_deg=90.0, length_um=12.0, width_um=1.5)
 
@@ -121,7 +120,7 @@ def test_a_scene_with_a_cut_section_writes_the_recoil(tmp_path):
     s.write_text("[tissue]\nrings = 4\nrefinement = 1\n[substrate]\nrim = 'rollers'\n[cut]\nshape = 'segment'\n"
                  "center_um = [12.0, 0.0]\nangle_deg = 90.0\nlength_um = 12.0\nwidth_um = 3.0\nrelax = true\n")
     out = tmp_path / "o"
-    assert main(["run", str(s), "--out", str(out)]) == 0
+    rc = main(["run", str(s), "--out", str(out)])
     with h5py.File(out / "crypt.h5") as h:
         assert h["cut/recoil"].shape == h["cut/points"].shape and h["cut/recoil"].attrs["units"] == "um"
         assert len(h["cut/cut_triangles"]) > 0 and "perpendicular_profile" in h["cut"]
@@ -129,6 +128,8 @@ def test_a_scene_with_a_cut_section_writes_the_recoil(tmp_path):
         assert rx["positions"].shape == h["mesh/final_positions"].shape and np.isfinite(rx["positions"][()]).all()
         msg = str(rx.attrs["message"])
         assert ("converged" in msg) == bool(rx.attrs["success"]) and ("converged" in msg or "collapsed" in msg)
+        # a relaxation that collapses fails the run, where a reader looks first
+        assert rc == (0 if rx.attrs["success"] else 1) and bool(h.attrs["success"]) == bool(rx.attrs["success"])
     assert (out / "cut.png").stat().st_size > 0
     bad = tmp_path / "bad.toml"
     bad.write_text("[cut]\nresidual = 0\n")

@@ -2,7 +2,6 @@
 inverse problem, the statistics of the three uncertainty estimates on the synthetic dataset,
 the observation operator, and the ``cryptinfer fit`` command's outputs and bad input."""
 import json
-import math
 from pathlib import Path
 
 import numpy as np

@@ -44,7 +44,6 @@ def test_uniform_pull_is_the_margin_tension(n):
     mono = hex_monolayer(4, width=W, height=H, n=n)
     term = ElasticRim(mono)
     X = torch.as_tensor(np.array(mono.X), dtype=D)
-    R = float(np.linalg.norm(np.asarray(mono.X)[mono.boundary][:, :2], axis=1).mean())
     for ga, gb, gl in ((0.3, 0.3, 0.1), (0.5, 0.2, 0.1), (0.3, 0.3, 0.25)):
         p = _params(ga, gb, gl, mu=0.0)
         d = 1e-6

@@ -101,7 +101,7 @@ def test_scene_errors_name_file_and_key(tmp_path, text, key):
 def test_error_message_format(tmp_path):
     with pytest.raises(SceneError) as e:
         load_scene(_write(tmp_path, "[tissue]\ncell_width_um = -2\n"))
-    assert "scene.toml: [tissue] cell_width_um must be a positive number, got -2" in str(e.value)
+    assert "scene.toml: [tissue] cell_width_um must be a number in [0.5, 100] um, got -2 (integer)" in str(e.value)
     sc = load_scene(_write(tmp_path, "[substrate]\nkind = \"neo-hookean\"\nE_kPa = 2.5\n"))
     assert sc.substrate.kind == "neo-hookean" and sc.substrate.E_kPa == 2.5 and sc.substrate.sides == "rollers"
 

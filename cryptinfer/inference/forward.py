@@ -57,6 +57,9 @@ class ForwardModel:
             raise ValueError(f"filter_width must be positive and finite (um), got {filter_width!r}")
         self.scene, self.r, self.filter_width = scene, np.asarray(r_data, dtype=np.float64), float(filter_width)
         bin_edges(self.r)
+        if scene.solver.dtype != "float64":
+            raise ValueError(f"a nonlinear fit relaxes to {FIT_TRACTION_TOL_KPA:g} kPa, far below float32's floor: "
+                             f"use [solver] dtype = 'float64'")
         if sim is None:   # the first equilibrium as tight as the others (self.options below)
             tight = scene.updated({"solver.traction_tol_kPa": min(scene.solver.traction_tol_kPa or math.inf,
                                                                   FIT_TRACTION_TOL_KPA),

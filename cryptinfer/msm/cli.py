@@ -167,6 +167,8 @@ def _validate(args):
         raise _Bad(f"--bootstrap: expected 0 (none) or an integer in [2, {MAX_BOOTSTRAP}], got {args.bootstrap}")
     if not (math.isfinite(args.level) and 0 < args.level < 1):
         raise _Bad(f"--level: expected a number in (0, 1), got {args.level}")
+    if os.path.splitext(args.out)[1].lower() == ".png":
+        raise _Bad(f"--out {args.out!r}: the archive is HDF5 (name it .h5); its figure is written beside it as .png")
     try:
         check_output_file(args.out)
     except ValueError as e:

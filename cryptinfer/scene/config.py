@@ -14,7 +14,7 @@ Validation is strict: unknown sections and keys, wrong TOML types (a TOML intege
 where a float is expected; a boolean is never accepted as a number and an integer never as a
 boolean), out-of-range values and inconsistent combinations raise :class:`SceneError`, whose
 message names the file, the ``[section] key`` and what was expected, e.g.
-``scene.toml: [tissue] cell_width_um must be a positive number, got -2 (integer)``.
+``scene.toml: [tissue] cell_width_um must be a number in [0.5, 100] um, got -2 (integer)``.
 
 Example
 -------
@@ -277,7 +277,8 @@ class SolverConfig:
     dtype : ``"float64"`` (default) or ``"float32"``.
     threads : int >= 1, torch intra-op threads (1 is usually fastest on 2-core machines).
     continuation : int >= 0, coarse-to-fine levels: relax first at refinement
-        ``n / 2**continuation`` (to a loose tolerance), prolong exactly, and so on up to
+        ``n / 2**continuation`` (to ``max(traction_tol_kPa, 1e-4 gamma_max / cell_width)``,
+        which is the fine tolerance for the default crypt), prolong exactly, and so on up to
         ``n`` (:func:`~cryptinfer.solver.relax_coarse_to_fine`). 0 = a direct relax.
         ``[tissue] refinement`` must be divisible by ``2**continuation``; not with line
         tension. From the preset unless given.
@@ -431,7 +432,8 @@ class Scene:
         """A validated copy with ``{"section.key": value}`` overrides (e.g. for ensembles).
 
         Overriding ``solver.preset`` re-resolves the keys the preset governs, except those the
-        scene gave explicitly (:attr:`explicit`) or the overrides give; overriding ``solver.gtol``
+        scene gave explicitly (:attr:`explicit`: a scene parsed from a written-out record,
+        ``to_dict()`` or an archive's ``/config``, gave every key) or the overrides give; overriding ``solver.gtol``
         (the relative rule) switches ``traction_tol_kPa`` off and the other way round.
         Raises :class:`SceneError` like :func:`parse_scene` for invalid keys or values.
         """

@@ -147,7 +147,9 @@ def build(scene: Scene, device=None, profile=None, allow_large: bool = False) ->
         from .config import SceneError
         floor = FLOAT32_TRACTION_FLOOR * scene.tissue.refinement * gmax / w
         if sol.traction_tol_kPa is not None and sol.traction_tol_kPa < floor:
-            raise SceneError(f"{scene.source}: [solver] traction_tol_kPa = {sol.traction_tol_kPa:g} is below what "
+            given = "solver.traction_tol_kPa" in scene.explicit
+            raise SceneError(f"{scene.source}: [solver] traction_tol_kPa = {sol.traction_tol_kPa:g}"
+                             f"{'' if given else ' (of the ' + repr(sol.preset) + ' preset)'} is below what "
                              f"float32 resolves at refinement {scene.tissue.refinement} (about {floor:.2g} kPa, "
                              f"docs/accuracy.md): the solve would stall; use dtype = 'float64' or a tolerance "
                              f">= {floor:.2g}")

@@ -54,6 +54,7 @@ def _summary(sim, wall):
     t = tr["traction_filtered"]
     out = {
         "success": bool(res.success), "message": res.message, "wall_time_s": wall,
+        "equilibrium_converged": bool(res.success),
         "cells": sim["mono"].n_cells, "triangles": sim["mono"].n_tri, "nodes": sim["mono"].n_nodes,
         "outer_steps": int(res.n_outer), "newton_steps": int(res.nit), "hvps": int(res.nhvp),
         "peak_push_kPa": float(t.max()), "peak_pull_kPa": float(t.min()),
