@@ -19,13 +19,17 @@ __all__ = ["main", "build_parser"]
 
 
 def apply_cli_overrides(scene, args):
-    """``scene`` with the command line's ``--threads`` and ``--preset`` (when given)."""
+    """``scene`` with the command line's ``--threads`` and ``--preset`` (when given), and
+    torch's intra-op thread count set to its ``[solver] threads``: the commands set it here,
+    the library never does (an ensemble's workers set their own)."""
     o = {}
     if getattr(args, "threads_given", False):
         o["solver.threads"] = args.threads
     if getattr(args, "preset", None) is not None:
         o["solver.preset"] = args.preset
-    return scene.updated(o) if o else scene
+    scene = scene.updated(o) if o else scene
+    torch.set_num_threads(scene.solver.threads)
+    return scene
 
 
 def add_preset_option(p) -> None:

@@ -175,10 +175,13 @@ def _scene_key(scene: Scene) -> str:
 
 def _run_member(scene_dict: dict, source: str, out_dir: str, threads: int) -> dict:
     """Run one member in whatever process the executor chose (picklable arguments only)."""
+    import torch
+
     from .scene.run import run_scene
     t0 = time.perf_counter()
     try:
         scene = parse_scene(scene_dict, source=source).updated({"solver.threads": int(threads)})
+        torch.set_num_threads(int(threads))   # this member's process: the worker owns its threads
         s = run_scene(scene, out_dir)
         rec = {"ok": bool(s["success"]), "message": s["message"], "wall_time_s": time.perf_counter() - t0,
                "peak_push_kPa": s["peak_push_kPa"], "peak_pull_kPa": s["peak_pull_kPa"]}

@@ -275,7 +275,9 @@ class SolverConfig:
         criterion that decides, docs/accuracy.md).
     max_outer : int >= 1, maximum proximal (outer) steps.
     dtype : ``"float64"`` (default) or ``"float32"``.
-    threads : int >= 1, torch intra-op threads (1 is usually fastest on 2-core machines).
+    threads : int >= 1, torch intra-op threads (1 is usually fastest on 2-core machines); set
+        by the command line and by each ensemble member's process, not by library calls
+        (``simulate``, ``run_scene``), which leave torch's setting to their caller.
     continuation : int >= 0, coarse-to-fine levels: relax first at refinement
         ``n / 2**continuation`` (to ``max(traction_tol_kPa, 1e-4 gamma_max / cell_width)``,
         which is the fine tolerance for the default crypt), prolong exactly, and so on up to

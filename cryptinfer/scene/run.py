@@ -24,7 +24,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from ..archive import write_archive
 from ..io import versions, write_gel_vtu, write_vtu
@@ -204,7 +203,6 @@ def run_scene(scene: Scene, out_dir, device=None, profile=None, rigid_start=None
         check_output_dir(out_dir)
     except ValueError as exc:
         raise SceneError(str(exc)) from None
-    torch.set_num_threads(scene.solver.threads)
     log.info("resolved scene:\n%s", json.dumps(scene.to_dict(), indent=2))
     t0 = time.perf_counter()
 
