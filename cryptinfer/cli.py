@@ -13,31 +13,10 @@ from pathlib import Path
 import torch
 
 from . import __version__
+from .clioptions import add_preset_option, apply_cli_overrides
 from .textio import help_text
 
 __all__ = ["main", "build_parser"]
-
-
-def apply_cli_overrides(scene, args):
-    """``scene`` with the command line's ``--threads`` and ``--preset`` (when given), and
-    torch's intra-op thread count set to its ``[solver] threads``: the commands set it here,
-    the library never does (an ensemble's workers set their own)."""
-    o = {}
-    if getattr(args, "threads_given", False):
-        o["solver.threads"] = args.threads
-    if getattr(args, "preset", None) is not None:
-        o["solver.preset"] = args.preset
-    scene = scene.updated(o) if o else scene
-    torch.set_num_threads(scene.solver.threads)
-    return scene
-
-
-def add_preset_option(p) -> None:
-    """``--preset`` of the commands that relax a scene."""
-    from .scene import PRESETS
-    p.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                   help="solver preset (refinement, tolerances, continuation; docs/accuracy.md); keys the scene "
-                        "gives override it (default: the scene's [solver] preset, else balanced)")
 
 
 def _run_scene(args) -> int:

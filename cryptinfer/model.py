@@ -11,7 +11,8 @@ import torch
 from .energy import Energy, LineTension, MembraneRegulariser, SurfaceTension, Topology, VolumePenalty
 from .geometry import cell_volumes, edge_lengths, triangle_areas, triangle_normals
 from .mesh import FACE_KIND_NAMES, Monolayer
-from .solver.objective import DofMap
+from .solver.dofs import DofMap
+from .solver.slaved import slaved_dofs
 
 __all__ = ["VertexModel", "mesh_quality", "RIMS"]
 
@@ -165,7 +166,6 @@ class VertexModel:
 
     def reduced_dofs(self, x: torch.Tensor, dofs: DofMap):
         """The slaved parametrisation around ``x`` under the constraints of ``dofs``."""
-        from .solver.slaved import slaved_dofs
         return slaved_dofs(self.mono, x, dofs.fixed, dofs.pinned_z, held_xy=dofs.held_xy, radial=dofs.radial)
 
     def quality(self, x, x_init, area_tol: float = 1e-3, edge_tol: float = 1e-2) -> dict:

@@ -22,7 +22,7 @@ import torch
 
 from ..energy import Energy
 from ..traction import basal_triangles
-from ..solver.objective import DofMap
+from ..solver.dofs import DofMap
 from ..solver.slaved import LinearDofs, slaved_dofs
 from .energy import NeoHookean, lame
 from .mesh import GelMesh, extrude_gel

@@ -102,7 +102,7 @@ def gel_force_balance(grad_g: torch.Tensor, gel: GelMesh, dofs, grad_t: torch.Te
     """The tissue's load on the gel against the reactions of the gel's supports (nN).
 
     ``grad_g`` (N, 3): gradient of the gel energy at equilibrium; ``dofs``: the joint
-    :class:`~cryptinfer.solver.objective.DofMap`. The gel body is loaded by the tissue at the
+    :class:`~cryptinfer.solver.dofs.DofMap`. The gel body is loaded by the tissue at the
     free interface DOFs (``f = grad_g``, see the module docstring) and by its supports at the
     held DOFs of gel nodes (reaction ``grad_g``: the force that holds the node against the
     gel). Their sum is minus the gel's own unbalanced force on its free interior DOFs.

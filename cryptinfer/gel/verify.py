@@ -17,7 +17,8 @@ import torch
 
 from ..energy import Energy
 from ..solver.newton_cg import NewtonOptions, newton_cg
-from ..solver.objective import DofMap, Objective
+from ..solver.dofs import DofMap
+from ..solver.objective import Objective
 from ..solver.precond import build_preconditioner
 from .analytic import layer_harmonic_load
 from .energy import NeoHookean, NodalForces, lame

@@ -15,6 +15,7 @@ import math
 import sys
 import time
 
+from ..clioptions import add_preset_option, apply_cli_overrides
 from ..textio import help_text
 
 log = logging.getLogger(__name__)
@@ -30,7 +31,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                                            "[, sd_<crypt>]), h5/npz/mat with arrays r, T[, T_sd], or 2D maps "
                                            "(x y tz text, or arrays x, y, tz)")
     p.add_argument("--scene", default=None, help="scene TOML (default: the built-in default crypt)")
-    from ..cli import add_preset_option
     add_preset_option(p)
     p.add_argument("--out", required=True, help="output directory (fit.json, fit.h5, fit.png)")
     p.add_argument("--fit", default="gamma_max", help="parameters to fit, comma separated: gamma_max, the [tension] "
@@ -137,7 +137,6 @@ def _run(args) -> int:
             pattern = [n for n in names if n not in ("gamma_max", "E_kPa")]
             if pattern and scene.tension.source != "parametric":
                 raise _Bad(f"{scene.source}: --fit {', '.join(pattern)} needs [tension] source = 'parametric'")
-        from ..cli import apply_cli_overrides
         scene = apply_cli_overrides(scene, args)
         for k in ("pixel_size", "bin_width", "r_max"):
             v = getattr(args, k)

@@ -10,13 +10,15 @@ Public API
 ----------
 msm_solve, MSMLayer, MSMResult      the layer (layer.py)
 radial_grid, element_moduli, insert_node   grids and per-element moduli (moduli.py)
-propagate_sd, bootstrap_band, linear_operator   uncertainty (uncertainty.py)
+propagate_sd, linear_operator   propagated uncertainty (uncertainty.py)
+bootstrap_band                      bootstrap over profiles (bootstrap.py)
 tridiag_solve, tridiag_factor       batched SPD tridiagonal solver (tridiag.py)
 """
 from .layer import MSMLayer, MSMResult, SIGN_CONVENTION, msm_solve
 from .moduli import element_moduli, insert_node, radial_grid
 from .tridiag import TridiagFactor, tridiag_factor, tridiag_solve
-from .uncertainty import bootstrap_band, linear_operator, propagate_sd
+from .bootstrap import bootstrap_band
+from .uncertainty import linear_operator, propagate_sd
 
 __all__ = ["msm_solve", "MSMLayer", "MSMResult", "SIGN_CONVENTION", "radial_grid",
            "element_moduli", "insert_node", "propagate_sd", "bootstrap_band",

@@ -33,7 +33,7 @@ from .io import LENGTH_UNITS, TRACTION_UNITS, MSMInputError, common_grid, read_p
 from .layer import SIGN_CONVENTION, msm_solve
 from .moduli import element_moduli, insert_node
 from .output import atomic_replace, versions, write_h5, write_png
-from .uncertainty import bootstrap_band
+from .bootstrap import bootstrap_band
 
 log = logging.getLogger(__name__)
 

@@ -131,3 +131,33 @@ def insert_node(r, values, r_new: float):
     w = (r_new - float(r[j - 1])) / float(r[j] - r[j - 1])
     vn = v[..., j - 1] * (1 - w) + v[..., j] * w
     return r2, torch.cat((v[..., :j], vn.unsqueeze(-1), v[..., j:]), -1)
+
+
+def prepare_moduli(lam, mu, n_el: int, dtype, device):
+    """Validate ``lam``, ``mu`` and return them node-first, shape (M-1, 1) or (M-1, B).
+
+    Accepts a float, a 0-d tensor, shape (M-1,) (shared by the batch) or (B, M-1) (one row
+    per profile). Moduli must be positive and ``lam > -mu`` (so ``2 mu + lam > 0`` and ``K``
+    is positive definite).
+    """
+    out = []
+    for name, v in (("lam", lam), ("mu", mu)):
+        t = torch.as_tensor(v, dtype=dtype, device=device)
+        if t.ndim == 0:
+            t = t.expand(n_el)
+        if t.shape[-1] != n_el or t.ndim > 2:
+            raise ValueError(f"{name}: expected a float, shape (M-1,) = ({n_el},) or "
+                             f"(B, {n_el}) (per element), got shape {tuple(t.shape)}")
+        if not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name}: contains NaN or inf")
+        out.append(t)
+    lam_t, mu_t = out
+    if not bool((mu_t > 0).all()):
+        raise ValueError("mu: the shear modulus must be > 0 on every element")
+    if not bool((lam_t + mu_t > 0).all()):
+        raise ValueError("lam: need lam + mu > 0 on every element (positive definite K)")
+    if lam_t.ndim != mu_t.ndim or (lam_t.ndim == 2 and lam_t.shape != mu_t.shape):
+        lam_t, mu_t = torch.broadcast_tensors(lam_t, mu_t)
+    if lam_t.ndim == 1:
+        return lam_t.unsqueeze(1), mu_t.unsqueeze(1)
+    return lam_t.transpose(0, 1), mu_t.transpose(0, 1)

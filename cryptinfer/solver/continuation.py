@@ -74,8 +74,7 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
     positions are kept as ``x_coarse``. Collapse reports name cells and faces, which are the
     same at every refinement.
     """
-    from ..model import VertexModel
-
+    make = type(model)   # the fine model's class builds the coarse levels (a VertexModel)
     t0 = time.perf_counter()
     if constraint not in ("rigid", "free"):
         raise ValueError(f"constraint must be 'rigid' or 'free', got {constraint!r}")
@@ -99,7 +98,7 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
               if elastic else {})
     for i, m in enumerate(chain):
         fine = i == len(chain) - 1
-        vm = model if fine else VertexModel(m, volume=model.volume_mode, elastic_rim=elastic, device=model.device,
+        vm = model if fine else make(m, volume=model.volume_mode, elastic_rim=elastic, device=model.device,
                                             dtype=model.dtype)
         pl = dict(params) if fine else vm.params(params["gamma"], kappa=float(params["kappa"]), V0=params["V0"], **rim_kw)
         if mult is not None:
@@ -128,8 +127,8 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
             xc = res.x.detach().cpu().numpy().astype(np.float64)
             xf = P @ xc
             if options.parametrisation == "slaved":   # lateral-face interiors where the fine level keeps them
-                nxt = model if i + 1 == len(chain) - 1 else VertexModel(chain[i + 1], volume=model.volume_mode,
-                                                                        elastic_rim=elastic)
+                nxt = model if i + 1 == len(chain) - 1 else make(chain[i + 1], volume=model.volume_mode,
+                                                                 elastic_rim=elastic)
                 xf = lateral_layout(chain[i + 1], xf, dofs_of(nxt))
             x = torch.as_tensor(xf, dtype=model.dtype, device=model.device)
     res.update(counts)

@@ -43,7 +43,7 @@ import torch
 
 from ..energy.base import element_dofs
 from ..energy.local_hessians import summed_hessian
-from .objective import DofMap
+from .dofs import DofMap
 from .ordering import dense_rows, nested_dissection
 
 __all__ = ["element_blocks", "project_psd", "build_preconditioner", "ElementHessian", "Block", "clear_caches",

@@ -61,7 +61,7 @@ class _SparseMV(torch.autograd.Function):
 class LinearDofs:
     """Reduced coordinates ``q`` (nq,) with ``x = x_base + (B q).reshape(N, 3)``.
 
-    Offers the same interface as :class:`~cryptinfer.solver.objective.DofMap`
+    Offers the same interface as :class:`~cryptinfer.solver.dofs.DofMap`
     (``scatter``, ``gather`` returns zeros, ``restrict``/``lift`` for vectors, ``B`` as a
     scipy matrix for preconditioner assembly).
     """
