@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from .mesh import APICAL, LATERAL, Monolayer
+from .scene.pipeline import relax_options
 from .solver import RelaxOptions, relax
 
 __all__ = ["CutRegion", "cut_triangles", "recoil", "recoil_profile", "region_of", "cut_simulation", "SHAPES", "FACES"]
@@ -199,7 +200,6 @@ def cut_simulation(sim: dict) -> dict:
     else:
         model, params = sim["model"], res.params
         dofs = model.rigid_substrate_dofs(rim=sim["scene"].substrate.rim)
-    from .scene.pipeline import relax_options
     opts = relax_options(sim["scene"])
     out = recoil(model, params, dofs, res.x, region, residual=cfg.residual, viscosity=cfg.viscosity,
                  gamma_ref=sim["scene"].tension.gamma_max_mN_per_m, options=opts)

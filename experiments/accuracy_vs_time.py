@@ -377,14 +377,12 @@ def figure(tables: dict, path: Path) -> Path | None:
 def preset_rows(tables: dict) -> list[dict]:
     """Each solver preset (:data:`cryptinfer.scene.PRESETS`) with the crypt case of the same
     settings: its time, memory and errors (None where the grid lacks it)."""
-    from cryptinfer.scene import PRESETS
+    from cryptinfer.scene import PRESETS, default_scene
     crypt = tables.get("crypt")
     out = []
-    for name, p in PRESETS.items():
-        n, tol = p["tissue.refinement"], p["solver.traction_tol_kPa"]
-        levels = p["solver.continuation"]
-        while levels and n % 2**levels:
-            levels -= 1
+    for name in PRESETS:   # each preset as it resolves on the default crypt
+        s = default_scene().updated({"solver.preset": name})
+        n, tol, levels = s.tissue.refinement, s.solver.traction_tol_kPa, s.solver.continuation
         rows = [] if crypt is None else [crypt["reference"]] + crypt["rows"]
         hit = next((r for r in rows if r["refinement"] == n and r["tol"] == tol and r["dtype"] == "float64"
                     and r["continuation"] == levels), None)

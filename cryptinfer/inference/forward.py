@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import replace
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -60,12 +59,13 @@ class ForwardModel:
         if scene.solver.dtype != "float64":
             raise ValueError(f"a nonlinear fit relaxes to {FIT_TRACTION_TOL_KPA:g} kPa, far below float32's floor: "
                              f"use [solver] dtype = 'float64'")
-        if sim is None:   # the first equilibrium as tight as the others (self.options below)
-            tight = scene.updated({"solver.traction_tol_kPa": min(scene.solver.traction_tol_kPa or math.inf,
-                                                                  FIT_TRACTION_TOL_KPA),
-                                   "solver.xtol": min(scene.solver.xtol, 1e-8)})
-            sim = simulate(tight, device=device, callback=callback)
-        self.sim = sim
+        # the optimiser's steps and the implicit gradients need equilibria far tighter than an
+        # observable does: whatever the preset, every relax of the fit (the first one included)
+        # goes to FIT_TRACTION_TOL_KPA
+        tight = scene.updated({"solver.traction_tol_kPa": min(scene.solver.traction_tol_kPa or math.inf,
+                                                              FIT_TRACTION_TOL_KPA),
+                               "solver.xtol": min(scene.solver.xtol, 1e-8)})
+        self.sim = simulate(tight, device=device, callback=callback) if sim is None else sim
         if not self.sim["result"].success:
             raise ForwardError(f"the forward relax at the scene's parameters did not converge: "
                                f"{self.sim['result'].message}")
@@ -79,11 +79,7 @@ class ForwardModel:
         self.parameters = first.parameters
         self.dofs = (self.coupled.dofs() if self.coupled is not None
                      else self.sim["model"].rigid_substrate_dofs(rim=scene.substrate.rim))
-        # the optimiser's steps and the implicit gradients need equilibria far tighter than an
-        # observable does: whatever the preset, the fit relaxes to FIT_TRACTION_TOL_KPA
-        o = relax_options(scene)
-        self.options = replace(o, traction_tol=min(o.traction_tol or math.inf, FIT_TRACTION_TOL_KPA),
-                               xtol=min(o.xtol, 1e-8))
+        self.options = relax_options(tight)
         self._cache: list[Equilibrium] = [first]
         self.n_relax = 1
 

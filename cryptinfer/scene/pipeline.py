@@ -27,7 +27,7 @@ from ..gel import TissueOnGel
 from ..gel.interface import gel_force_balance, interface_tractions
 from ..mesh import hex_monolayer, voronoi_monolayer
 from ..model import VertexModel
-from ..solver import RelaxOptions, relax, relax_coarse_to_fine
+from ..solver import RelaxOptions, dof_areas, relax, relax_coarse_to_fine
 from ..traction import force_balance, normal_traction, radial_profile
 from .config import Scene
 from .profiles import margin_tension, neumann_margin, pattern_clearance, scene_profile, tension_pattern
@@ -343,9 +343,8 @@ def from_positions(built: Built, x, source: str = "<positions>", config: dict | 
     gmax = float(gr.abs().max())
     opts = built.options
     if opts.traction_tol is not None:
-        a = torch.as_tensor(abs(dk.B).T @ model.node_areas(x).repeat_interleave(3).cpu().numpy(),
-                            dtype=gr.dtype, device=gr.device)
-        measure, tol, unit = float((gr.abs() / a).max()), 10.0 * opts.traction_tol, "kPa (residual traction)"
+        measure = float((gr.abs() / dof_areas(model, x, dk)).max())
+        tol, unit = 10.0 * opts.traction_tol, "kPa (residual traction)"
     else:
         measure, tol, unit = gmax, 10.0 * opts.gtol * float(params["gamma"].abs().max()) * scene.tissue.cell_width_um, "nN"
     if not measure <= tol:

@@ -49,7 +49,7 @@ from .newton_cg import NewtonOptions, newton_cg
 from .objective import DofMap, Objective
 from .precond import build_preconditioner
 
-__all__ = ["RelaxOptions", "relax", "METHODS"]
+__all__ = ["RelaxOptions", "relax", "dof_areas", "METHODS"]
 
 log = logging.getLogger(__name__)
 METHODS = ("newton-cg", "trust-krylov", "l-bfgs-b")
@@ -115,6 +115,15 @@ class RelaxOptions:
         t = self.traction_tol
         if t is not None and not (isinstance(t, (int, float)) and math.isfinite(t) and t > 0):
             raise ValueError(f"traction_tol must be a positive number or None, got {t!r}")
+
+
+def dof_areas(model, x: torch.Tensor, dk) -> torch.Tensor:
+    """(n_q,) ``a_j = sum_i |B_ij| A_i`` (um^2): the area each coordinate of ``dk`` (a
+    :class:`DofMap` or the slaved parametrisation) carries, from the lumped nodal areas
+    ``A_i = model.node_areas(x)``. A residual force ``g_j`` (nN) over ``a_j`` is the traction
+    (kPa) of the traction rule."""
+    a3 = model.node_areas(x).repeat_interleave(3).detach().cpu().numpy().astype(np.float64)
+    return torch.as_tensor(abs(dk.B).T @ a3, dtype=x.dtype, device=x.device).clamp_min(1e-300)
 
 
 def _scipy_inner(method: str, obj: Objective, z0: torch.Tensor, gtol: float, max_iter: int):
@@ -224,12 +233,6 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
         full = float(dofs.gather(G).abs().max()) if dofs.n_free else 0.0
         return e.item(), dk.restrict(G.reshape(-1)), full
 
-    def dof_areas(xc, dk):
-        """(n_q,) ``a_j = sum_i |B_ij| A_i``: the area each reduced coordinate carries."""
-        a3 = model.node_areas(xc).repeat_interleave(3).detach().cpu().numpy().astype(np.float64)
-        a = abs(dk.B).T @ a3
-        return torch.as_tensor(a, dtype=xc.dtype, device=xc.device).clamp_min(1e-300)
-
     def measures(gW, a):
         """(criterion measure, traction residual): max|g| or max|g|/a, and max|g|/a."""
         if not gW.numel():
@@ -239,7 +242,7 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
 
     dk = reduced(x)
     _, gW, gfull = grad_W(x, dk)
-    areas = dof_areas(x, dk)
+    areas = dof_areas(model, x, dk)
     gmax, tres = measures(gW, areas)
     step = math.inf
     quality = model.quality(x, x_init, options.collapse_area, options.collapse_edge)
@@ -289,7 +292,7 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
                 params["vol_multiplier"] = params["vol_multiplier"] + params["kappa"] * (model.volumes(x) - params["V0"])
         dk = reduced(x)
         fW, gW, gfull = grad_W(x, dk)
-        areas = dof_areas(x, dk)
+        areas = dof_areas(model, x, dk)
         gmax, tres = measures(gW, areas)
         quality = model.quality(x, x_init, options.collapse_area, options.collapse_edge)
         info = {"outer": k, "energy": fW, "grad_max": float(gW.abs().max()) if gW.numel() else 0.0,
