@@ -53,7 +53,7 @@ from typing import Any, Mapping
 import h5py
 import numpy as np
 
-from .io import atomic_path
+from .h5io import as_array as _array, atomic_h5, check_name as _check_name, write_dataset, write_tree
 
 __all__ = ["write_archive", "read_archive", "FORMAT", "FORMAT_VERSION"]
 
@@ -89,15 +89,6 @@ def _dumps(obj, what: str) -> str:
         raise TypeError(f"{what} is not JSON serialisable: {e}") from e
 
 
-def _array(a, what: str) -> np.ndarray:
-    if hasattr(a, "detach"):
-        a = a.detach().cpu().numpy()
-    arr = np.asarray(a)
-    if arr.dtype == object or arr.dtype.kind in "OUSV":
-        raise TypeError(f"{what} must be a numeric or bool array, got dtype {arr.dtype}")
-    return arr
-
-
 def _unit_table(units: Mapping[str, Any]) -> dict:
     L = str(units.get("length", "um"))
     F = str(units.get("force", "nN"))
@@ -125,33 +116,11 @@ def _unit_for(path: str, name: str, units: Mapping[str, Any], table: dict) -> st
     return "unspecified"
 
 
-def _dataset(group: h5py.Group, name: str, data, units: str, what: str) -> None:
-    arr = _array(data, what)
-    kw = {"compression": "gzip", "compression_opts": 4} if arr.size >= 4096 else {}
-    ds = group.create_dataset(name, data=arr, **kw)
-    ds.attrs["units"] = units
-
-
-def _check_name(name, what: str) -> str:
-    if not isinstance(name, str) or not name or "/" in name or name.startswith("."):
-        raise ValueError(f"{what}: names must be non-empty strings without '/', got {name!r}")
-    return name
-
-
-def _write_tree(group: h5py.Group, tree: Mapping, units, table, what: str) -> None:
-    for k, v in tree.items():
-        k = _check_name(k, what)
-        if isinstance(v, Mapping):
-            _write_tree(group.create_group(k), v, units, table, f"{what}/{k}")
-        elif isinstance(v, (str, bool, int, float, np.generic)):
-            group.attrs[k] = v
-        else:
-            path = f"{group.name}/{k}"
-            _dataset(group, k, v, _unit_for(path, k, units, table), f"{what}/{k}")
-
-
 def _write(f: h5py.File, a: dict) -> None:
     units, table = a["units"], _unit_table(a["units"])
+
+    def unit_for(path: str, name: str) -> str:
+        return _unit_for(path, name, units, table)
     f.attrs["format"] = FORMAT
     f.attrs["format_version"] = FORMAT_VERSION
     rep = a["solver_report"] if isinstance(a["solver_report"], dict) else {}
@@ -173,14 +142,14 @@ def _write(f: h5py.File, a: dict) -> None:
         raise ValueError(f"reference_positions must have shape (N, 3), got {X.shape}")
     if x.shape != X.shape:
         raise ValueError(f"final_positions must have shape {X.shape}, got {x.shape}")
-    _dataset(mesh, "reference_positions", X, units.get("/mesh/reference_positions", table["length"]), "reference_positions")
-    _dataset(mesh, "final_positions", x, units.get("/mesh/final_positions", table["length"]), "final_positions")
+    write_dataset(mesh, "reference_positions", X, units.get("/mesh/reference_positions", table["length"]), "reference_positions")
+    write_dataset(mesh, "final_positions", x, units.get("/mesh/final_positions", table["length"]), "final_positions")
     topo = mesh.create_group("topology")
     for k, v in a["topology"].items():
         arr = _array(v, f"topology/{_check_name(k, 'topology')}")
         if arr.dtype.kind not in "iub":
             raise ValueError(f"topology/{k} must be an integer (or bool) array, got dtype {arr.dtype}")
-        _dataset(topo, k, arr, "1", f"topology/{k}")
+        write_dataset(topo, k, arr, "1", f"topology/{k}")
 
     cells = f.create_group("cells")
     V = _array(a["cell_volumes"], "cell_volumes")
@@ -189,8 +158,8 @@ def _write(f: h5py.File, a: dict) -> None:
     err = _array(a["volume_rel_error"], "volume_rel_error")
     if err.shape not in (V.shape, ()):
         raise ValueError(f"volume_rel_error must have shape {V.shape} or be a scalar, got {err.shape}")
-    _dataset(cells, "volume", V, table["volume"], "cell_volumes")
-    _dataset(cells, "volume_rel_error", err, "1", "volume_rel_error")
+    write_dataset(cells, "volume", V, table["volume"], "cell_volumes")
+    write_dataset(cells, "volume_rel_error", err, "1", "volume_rel_error")
 
     energy = f.create_group("energy")
     energy.attrs["units"] = table["energy"]
@@ -205,19 +174,19 @@ def _write(f: h5py.File, a: dict) -> None:
     for k, v in a["traction"].items():
         if _check_name(k, "traction") == "profile":
             raise ValueError("traction: the name 'profile' is reserved for /traction/profile")
-        _dataset(tr, k, v, _unit_for(f"/traction/{k}", k, units, table), f"traction/{k}")
+        write_dataset(tr, k, v, _unit_for(f"/traction/{k}", k, units, table), f"traction/{k}")
     prof = tr.create_group("profile")
     for k, v in a["profile"].items():
-        _dataset(prof, _check_name(k, "profile"), v, _unit_for(f"/traction/profile/{k}", k, units, table),
+        write_dataset(prof, _check_name(k, "profile"), v, _unit_for(f"/traction/profile/{k}", k, units, table),
                  f"profile/{k}")
     if a.get("gel") is not None:
-        _write_tree(f.create_group("gel"), a["gel"], units, table, "gel")
+        write_tree(f.create_group("gel"), a["gel"], unit_for, "gel")
     if a.get("cut") is not None:
-        _write_tree(f.create_group("cut"), a["cut"], units, table, "cut")
+        write_tree(f.create_group("cut"), a["cut"], unit_for, "cut")
     if a["extra"] is not None:
         if not isinstance(a["extra"], Mapping):
             raise TypeError(f"extra must be a dict or None, got {type(a['extra']).__name__}")
-        _write_tree(f.create_group("extra"), a["extra"], units, table, "extra")
+        write_tree(f.create_group("extra"), a["extra"], unit_for, "extra")
 
 
 def write_archive(path, *, config: dict, versions: dict, units: dict, signs: dict, reference_positions,
@@ -256,7 +225,7 @@ def write_archive(path, *, config: dict, versions: dict, units: dict, signs: dic
                 cell_volumes=cell_volumes, volume_rel_error=volume_rel_error, energy_breakdown=energy_breakdown,
                 solver_report=solver_report, traction=traction, profile=profile, extra=extra, gel=gel, cut=cut,
                 outcome=outcome)
-    with atomic_path(path, ".h5") as tmp, h5py.File(tmp, "w") as f:
+    with atomic_h5(path) as f:
         _write(f, args)
     return path
 

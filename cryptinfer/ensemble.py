@@ -269,29 +269,26 @@ def _groups(recs: list[dict], spec: EnsembleSpec) -> list[dict]:
 
 
 def _write_h5(path: Path, result: dict) -> None:
-    import h5py
-
-    from .io import atomic_path
+    from .h5io import atomic_h5, write_dataset
     recs = result["members"]
-    with atomic_path(path, ".h5") as tmp, h5py.File(tmp, "w") as f:
+    with atomic_h5(path) as f:
         f.attrs["format"] = "cryptinfer-ensemble"
         f.attrs["n_members"] = result["n_members"]
         f.attrs["n_converged"] = result["n_converged"]
         f.attrs["spec"] = json.dumps(_json_safe(result["spec"]))
         f.attrs["scene"] = json.dumps(result["scene"])
-        m = f.create_group("members")
-        m["index"] = np.array([r["index"] for r in recs], np.int64)
-        m["converged"] = np.array([bool(r["ok"]) for r in recs])
+        write_dataset(f, "members/index", np.array([r["index"] for r in recs], np.int64), "1")
+        write_dataset(f, "members/converged", np.array([bool(r["ok"]) for r in recs]), "1")
         sv = [r.get("sweep_value") for r in recs]
         if result["spec"]["sweep"] is not None:
-            m["sweep_value"] = np.array([np.nan if v is None else float(v) for v in sv])
-            m["sweep_value"].attrs["key"] = result["spec"]["sweep"]["key"]
+            d = write_dataset(f, "members/sweep_value", np.array([np.nan if v is None else float(v) for v in sv]),
+                              "as the swept key")
+            d.attrs["key"] = result["spec"]["sweep"]["key"]
         for k in OBSERVABLES:
             if any(k in r for r in recs):
-                d = m.create_dataset(k, data=np.array([r.get(k, np.nan) if r.get(k) is not None else np.nan
-                                                       for r in recs], float))
-                d.attrs["units"] = k.rsplit("_", 1)[-1]
-        m["message"] = np.array([r["message"].encode() for r in recs], dtype=h5py.string_dtype())
+                write_dataset(f, f"members/{k}", np.array([r.get(k, np.nan) if r.get(k) is not None else np.nan
+                                                           for r in recs], float), k.rsplit("_", 1)[-1])
+        write_dataset(f, "members/message", np.array([r["message"] for r in recs], dtype=str), None, text=True)
         for j, g in enumerate(result["groups"]):
             gg = f.create_group(f"groups/{j:03d}")
             if g["sweep_value"] is not None:
@@ -302,9 +299,8 @@ def _write_h5(path: Path, result: dict) -> None:
             if "profile" in g:
                 p = g["profile"]
                 for name, unit in (("r_um", "um"), ("kPa", "kPa"), ("mean_kPa", "kPa"), ("sd_kPa", "kPa")):
-                    d = gg.create_dataset(f"profile/{name}", data=np.asarray(p[name], float))
-                    d.attrs["units"] = unit
-                gg["profile/members"] = np.asarray(p["members"], np.int64)
+                    write_dataset(gg, f"profile/{name}", np.asarray(p[name], float), unit)
+                write_dataset(gg, "profile/members", np.asarray(p["members"], np.int64), "1")
 
 
 def _figure(path: Path, result: dict) -> None:

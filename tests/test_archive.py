@@ -160,3 +160,26 @@ def test_plots_without_matplotlib(tmp_path, monkeypatch, result):
     with pytest.raises(RuntimeError, match=r"pip install cryptinfer\[plot\]"):
         plots.plot_traction_profile(tmp_path / "p.png", result["profile"])
     assert list(tmp_path.iterdir()) == []
+
+
+def test_h5io_helpers(tmp_path):
+    """The one HDF5 helper set: text only where allowed, compression above the threshold,
+    units attributes, a flat file staged for publication and removed on failure."""
+    from cryptinfer import h5io
+    with pytest.raises(TypeError, match="labels"):
+        h5io.as_array(np.array(["a", "b"]), "labels")
+    assert h5io.as_array(torch.ones(2, dtype=torch.float64), "x").dtype == np.float64
+    tmp = h5io.write_flat(tmp_path / "m.h5", {"a/b": np.arange(h5io.COMPRESS_ABOVE, dtype=float),
+                                              "names": np.array(["x", "yz"]), "skip": None},
+                          {"n": 3, "meta": {"k": 1}}, {"a/b": "kPa"})
+    assert not (tmp_path / "m.h5").exists() and tmp.startswith(str(tmp_path / ".m.h5."))
+    with h5py.File(tmp) as f:
+        assert f["a/b"].compression == "gzip" and f["a/b"].attrs["units"] == "kPa"
+        assert [s.decode() for s in f["names"][()]] == ["x", "yz"] and "units" not in f["names"].attrs
+        assert "skip" not in f and f.attrs["n"] == 3 and json.loads(f.attrs["meta"]) == {"k": 1}
+    with pytest.raises(TypeError):
+        h5io.write_flat(tmp_path / "bad.h5", {"o": np.array([object()])}, {}, {})
+    with pytest.raises(RuntimeError), h5io.atomic_h5(tmp_path / "c.h5") as f:
+        f["x"] = np.ones(2)
+        raise RuntimeError("interrupted")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [tmp.rsplit("/", 1)[1]]

@@ -26,7 +26,8 @@ import time
 
 import numpy as np
 
-from ..msm.output import _tmp_beside, atomic_replace, versions, write_h5
+from ..h5io import write_flat
+from ..io import atomic_replace, tmp_beside, versions
 from ..scene.run import SIGNS
 
 log = logging.getLogger(__name__)
@@ -124,7 +125,7 @@ def _png(path, data, model, label, note="") -> str | None:
     except RuntimeError as exc:
         log.warning("%s: no fit.png", exc)
         return None
-    tmp = _tmp_beside(path, ".png")
+    tmp = tmp_beside(path, ".png")
     try:
         ax = fig.add_subplot(111)
         r, T = data.r, 1e3 * data.T
@@ -200,12 +201,12 @@ def write_fit(out_dir, data, summary: dict, arrays, png: bool = True) -> list[st
     units = {"data/r": "um", "data/T": "kPa", "data/sd": "kPa", **extra_units}
     attrs = {"software": "cryptinfer.inference", "summary": json.dumps(summary, default=float)}
     note = "" if summary.get("identifiable", True) else "NOT IDENTIFIABLE: " + summary.get("identifiability", "")[:90]
-    tmp_json = _tmp_beside(paths["json"], ".json")
+    tmp_json = tmp_beside(paths["json"], ".json")
     with open(tmp_json, "w", encoding="utf-8") as fh:
         json.dump(summary, fh, indent=2, default=float)
     pairs = [(tmp_json, paths["json"])]
     try:
-        pairs.append((write_h5(paths["h5"], ds, attrs, units), paths["h5"]))
+        pairs.append((write_flat(paths["h5"], ds, attrs, units), paths["h5"]))
         if png:
             pairs.append((_png(paths["png"], data, model, label, note), paths["png"]))
     except BaseException:

@@ -26,13 +26,14 @@ import time
 import numpy as np
 import torch
 
-from ..io import OutputBusyError, check_output_file, output_lock
+from ..h5io import write_flat
+from ..io import OutputBusyError, atomic_replace, check_output_file, output_lock, versions
 from ..textio import help_text
 
 from .io import LENGTH_UNITS, TRACTION_UNITS, MSMInputError, common_grid, read_profiles
 from .layer import SIGN_CONVENTION, msm_solve
 from .moduli import element_moduli, insert_node
-from .output import atomic_replace, versions, write_h5, write_png
+from .output import write_png
 from .bootstrap import bootstrap_band
 
 log = logging.getLogger(__name__)
@@ -288,7 +289,7 @@ def run(args) -> int:
     tmp_h5 = tmp_png = None
     try:
         with output_lock(args.out):
-            tmp_h5 = write_h5(args.out, ds, attrs, units)
+            tmp_h5 = write_flat(args.out, ds, attrs, units)
             if not args.no_png:
                 sdp = None if not use_sd else (ds["sigma_rr_sd"], ds["sigma_tt_sd"])
                 bp = None if band is None else ((ds["bootstrap/sigma_rr_lo"], ds["bootstrap/sigma_rr_hi"]),

@@ -1,41 +1,15 @@
-"""Atomic HDF5 archive and PNG figure of MSM results (layout documented in docs/msm.md)."""
+"""The PNG figure of MSM results (the archive is written by :func:`cryptinfer.h5io.write_flat`;
+layout in docs/msm.md)."""
 from __future__ import annotations
 
-import json
 import logging
 import os
 
-import numpy as np
-
-from ..io import atomic_replace, check_output_dir, tmp_beside as _tmp_beside, umask_mode, versions  # noqa: F401
+from ..io import tmp_beside
 
 log = logging.getLogger(__name__)
 
-__all__ = ["write_h5", "write_png", "versions", "atomic_replace", "umask_mode", "check_output_dir"]
-
-
-def write_h5(path, datasets: dict, attrs: dict, units: dict) -> str:
-    """Write ``datasets`` (name -> array; '/'-separated groups) to a temp file beside
-    ``path``; returns the temp path (call :func:`atomic_replace` to publish it)."""
-    import h5py
-    tmp = _tmp_beside(path, ".h5.tmp")
-    try:
-        with h5py.File(tmp, "w") as f:
-            for k, v in attrs.items():
-                f.attrs[k] = v if isinstance(v, (str, int, float, np.ndarray)) else json.dumps(v)
-            for name, arr in datasets.items():
-                if arr is None:
-                    continue
-                a = np.asarray(arr)
-                if a.dtype.kind == "U":
-                    a = a.astype(h5py.string_dtype())
-                ds = f.create_dataset(name, data=a)
-                if name in units:
-                    ds.attrs["units"] = units[name]
-    except BaseException:   # also an interrupt: no hidden temporary file is left
-        os.unlink(tmp)
-        raise
-    return tmp
+__all__ = ["write_png"]
 
 
 def write_png(path, r, sigma_rr, sigma_tt, names, band=None, sd=None) -> str | None:
@@ -47,7 +21,7 @@ def write_png(path, r, sigma_rr, sigma_tt, names, band=None, sd=None) -> str | N
     except Exception as exc:  # optional dependency
         log.warning("matplotlib not importable (%s): skipping the PNG", exc)
         return None
-    tmp = _tmp_beside(path, ".png")
+    tmp = tmp_beside(path, ".png")
     try:
         fig, axes = plt.subplots(1, 2, figsize=(9, 3.6), sharex=True)
         for ax, s, lab, key in ((axes[0], sigma_rr, r"$\sigma_{rr}$", 0),
