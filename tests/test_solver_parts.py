@@ -246,8 +246,7 @@ def test_kept_assembly_pattern_and_ordering_give_the_exact_operator():
     the dense ``B^T (sum_e P_e^T H_e P_e) B`` and its inverse."""
     import scipy.sparse as sp
     from cryptinfer.solver import precond as P
-    P._ORDERING.items.clear()
-    P._ASSEMBLY.items.clear()
+    P.clear_caches()
     mono = hex_monolayer(1, n=2)
     vm = VertexModel(mono, dtype=D)
     energy, x, params = _vertex_setup()
@@ -404,3 +403,53 @@ def test_preconditioner_blocks_auto_resolution_and_the_same_equilibrium():
     assert free.options["newton"]["precond_blocks"] == "projected"
     with pytest.raises(ValueError, match="precond_blocks"):
         NewtonOptions(precond_blocks="exact")
+
+
+def test_structure_cache_confirms_hits_drops_the_least_recent_and_is_thread_safe():
+    import threading
+    from cryptinfer.caching import StructureCache
+    c = StructureCache(2)
+    c.put("a", 1, "A")
+    c.put("b", 2, "B")
+    assert c.get("a", lambda s: s == 1) == "A"      # a is now the most recent
+    c.put("c", 3, "C")
+    assert c.get("b", lambda s: True) is None and len(c) == 2
+    assert c.get("a", lambda s: s == 99) is None    # a fingerprint hit the structure does not confirm
+    builds, errors = [], []
+
+    def worker(seed):
+        rng = np.random.default_rng(seed)
+        try:
+            for _ in range(300):
+                k = int(rng.integers(5))
+                v = c.get_or_build(k, lambda s, k=k: s == k, k, lambda k=k: builds.append(k) or 10 * k)
+                assert v == 10 * k
+        except Exception as e:   # pragma: no cover - the failure is the assertion below
+            errors.append(e)
+
+    ts = [threading.Thread(target=worker, args=(i,)) for i in range(8)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    assert not errors and len(c) == 2 and builds
+
+
+def test_relaxes_in_threads_match_the_serial_ones():
+    """Two crypt-like relaxations in two threads (sharing the element-DOF, assembly, ordering
+    and slaved-template caches) end where the same relaxations end one after the other."""
+    from concurrent.futures import ThreadPoolExecutor
+    cases = []
+    for peak in (2.0, 4.0):
+        m = hex_monolayer(1, n=2)
+        vm = VertexModel(m, dtype=D)
+        g = radial_pattern(m, apical=lambda r, p=peak: 1 + p * np.exp(-r**2 / 4), basal=1.0, lateral=0.5, dtype=D)
+        cases.append((vm, vm.params(g, kappa=1e4)))
+    run = lambda c: relax(c[0], c[1], c[0].rigid_substrate_dofs())
+    serial = [run(c) for c in cases]
+    with ThreadPoolExecutor(2) as ex:
+        threaded = list(ex.map(run, cases))
+    assert all(r.success for r in serial + threaded)
+    for a, b in zip(serial, threaded):   # to the solver's tolerance (a cache hit changes the path)
+        assert float((a.x - b.x).abs().max()) < 1e-6
+    assert float((serial[0].x - serial[1].x).abs().max()) > 1e-3

@@ -22,6 +22,7 @@ from typing import Callable, Mapping, Sequence
 
 import torch
 
+from ..caching import StructureCache
 from ..geometry import TriangleGeometry
 
 __all__ = ["Elements", "LowRank", "EnergyTerm", "Energy", "element_dofs"]
@@ -52,7 +53,7 @@ class Elements:
     hessian: Callable | None = None
 
 
-_ELEMENT_DOFS = {}   # id(idx) -> (idx, its version, dof tensor); a few topology tensors per process
+_ELEMENT_DOFS = StructureCache(32)   # id(idx) -> ((idx, its version), dof tensor)
 
 
 def element_dofs(idx: torch.Tensor) -> torch.Tensor:
@@ -61,15 +62,13 @@ def element_dofs(idx: torch.Tensor) -> torch.Tensor:
     The same tensor object is returned for the same ``idx`` object (and version), so that
     preconditioners can keep assembly patterns keyed by it.
     """
-    hit = _ELEMENT_DOFS.get(id(idx))
-    if hit is not None and hit[0] is idx and hit[1] == idx._version:
-        return hit[2]
+    version = idx._version
+    hit = _ELEMENT_DOFS.get(id(idx), lambda ref: ref[0] is idx and ref[1] == version)
+    if hit is not None:
+        return hit
     E, k = idx.shape
     dof = (3 * idx[:, :, None] + torch.arange(3, device=idx.device)).reshape(E, 3 * k)
-    if len(_ELEMENT_DOFS) >= 32:
-        _ELEMENT_DOFS.pop(next(iter(_ELEMENT_DOFS)))
-    _ELEMENT_DOFS[id(idx)] = (idx, idx._version, dof)
-    return dof
+    return _ELEMENT_DOFS.put(id(idx), (idx, version), dof)   # the entry keeps idx alive: its id stays unique
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ Woodbury identity -- never assembled dense.
 * ``"lu"``: sparse LU (SuperLU, scipy) of ``A + shift I`` with the Woodbury correction.
   Host-side: on a CUDA device each application copies one vector to and from the host.
   CG iterations stay nearly flat under mesh refinement. What depends only on the sparsity
-  pattern is computed once per pattern and kept (:class:`_PatternCache`): the map from
+  pattern is computed once per pattern and kept (a :class:`~cryptinfer.caching.StructureCache`): the map from
   block entries to the CSR storage of ``A`` (assembly is then one ``bincount``), and the
   fill-reducing ordering of the reduced matrix (the factorisation then runs on the
   pre-permuted matrix without ordering: 44 -> 38 ms per build on the 37-cell monolayer at
@@ -41,6 +41,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import torch
 
+from ..caching import StructureCache
 from ..energy.base import element_dofs
 from ..energy.local_hessians import summed_hessian
 from .dofs import DofMap
@@ -118,37 +119,14 @@ def _difference_map(k: int, dtype, device) -> torch.Tensor:
     return T
 
 
-class _PatternCache:
-    """A few most recent entries keyed by exact structure, compared by content or identity.
-
-    Keys are cheap fingerprints; every hit is confirmed against the stored structure, so a
-    fingerprint collision can cost time but never give a wrong result.
-    """
-
-    def __init__(self, size: int = 8):
-        self.size, self.items = size, {}
-
-    def get(self, key, confirm):
-        hit = self.items.get(key)
-        if hit is not None and confirm(hit[0]):
-            return hit[1]
-        return None
-
-    def put(self, key, structure, value):
-        if len(self.items) >= self.size:
-            self.items.pop(next(iter(self.items)))
-        self.items[key] = (structure, value)
-        return value
-
-
-_ASSEMBLY = _PatternCache(4)      # tuple of DOF index tensors -> COO -> CSR map of A
-_ORDERING = _PatternCache(4)      # CSC pattern of the reduced A -> fill-reducing permutation
+_ASSEMBLY = StructureCache(4)      # tuple of DOF index tensors -> COO -> CSR map of A
+_ORDERING = StructureCache(4)      # CSC pattern of the reduced A -> fill-reducing permutation
 
 
 def clear_caches() -> None:
     """Forget the kept assembly maps and orderings (they hold arrays the size of the blocks)."""
-    _ASSEMBLY.items.clear()
-    _ORDERING.items.clear()
+    _ASSEMBLY.clear()
+    _ORDERING.clear()
 
 
 def element_blocks(energy, x: torch.Tensor, params, gauss_newton: bool = False):

@@ -23,6 +23,7 @@ nodes distributed like the refined reference lattice.
 """
 from __future__ import annotations
 
+import threading
 import warnings
 import weakref
 
@@ -30,6 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from ..caching import StructureCache
 from ..mesh import Monolayer
 
 __all__ = ["LinearDofs", "slaved_dofs", "lateral_layout"]
@@ -313,24 +315,25 @@ def _lateral_coons(mono: Monolayer, host: np.ndarray, interior: np.ndarray):
     return nodes, stencil, W
 
 
-_TEMPLATES: "weakref.WeakKeyDictionary[Monolayer, dict]" = weakref.WeakKeyDictionary()
+_TEMPLATES: "weakref.WeakKeyDictionary[Monolayer, StructureCache]" = weakref.WeakKeyDictionary()
+_TEMPLATES_LOCK = threading.Lock()
 
 
 def _template(mono: Monolayer, fixed: np.ndarray, pinned: np.ndarray, held_xy: np.ndarray | None = None,
               radial: np.ndarray | None = None) -> _Template:
     """The template of ``mono`` under the masks ``fixed``, ``pinned``, ``held_xy``, ``radial``
-    (N,) bool; the four most recently used constraint sets of each monolayer are kept."""
-    per = _TEMPLATES.setdefault(mono, {})
+    (N,) bool; the four most recently used constraint sets of each monolayer are kept, in a
+    :class:`~cryptinfer.caching.StructureCache` the monolayer holds weakly (it goes with the
+    monolayer)."""
+    with _TEMPLATES_LOCK:
+        per = _TEMPLATES.get(mono)
+        if per is None:
+            per = _TEMPLATES[mono] = StructureCache(4)
     held_xy = np.zeros(len(fixed), bool) if held_xy is None else held_xy
     radial = np.zeros(len(fixed), bool) if radial is None else radial
     key = (fixed.tobytes(), pinned.tobytes(), held_xy.tobytes(), radial.tobytes())
-    t = per.pop(key, None)
-    if t is None:
-        t = _Template(mono, fixed, pinned, held_xy, radial)
-        if len(per) >= 4:
-            per.pop(next(iter(per)))
-    per[key] = t   # (re)inserted last: the dict's order is the order of use
-    return t
+    return per.get_or_build(key, lambda ref: ref == key, key,
+                            lambda: _Template(mono, fixed, pinned, held_xy, radial))
 
 
 def _tunit(v):
