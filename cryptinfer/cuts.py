@@ -30,7 +30,7 @@ from .mesh import APICAL, LATERAL, Monolayer
 from .scene.pipeline import relax_options
 from .solver import RelaxOptions, relax
 
-__all__ = ["CutRegion", "cut_triangles", "recoil", "recoil_profile", "region_of", "cut_simulation", "SHAPES", "FACES"]
+__all__ = ["CutRegion", "Recoil", "CutRelaxation", "cut_triangles", "recoil", "recoil_profile", "region_of", "cut_simulation", "SHAPES", "FACES"]
 
 SHAPES = ("segment", "disc")
 FACES = ("apical", "apical+lateral")
@@ -92,6 +92,56 @@ class CutRegion:
         return (np.abs(along) <= 0.5 * self.length_um) & (np.abs(across) <= 0.5 * self.width_um)
 
 
+@dataclass(frozen=True)
+class CutRelaxation:
+    """The relaxation from a cut's first step to the opened cut's equilibrium
+    (:func:`relax_after_cut`): ``success``, ``message`` (a collapse names its cells and
+    faces), ``x`` (N, 3) um (finite: the last accepted positions), ``n_outer``,
+    ``displacement`` (Na, 3) um of the apical nodes from the equilibrium before the cut,
+    ``collapsed_cells``."""
+
+    success: bool
+    message: str
+    x: torch.Tensor
+    n_outer: int
+    displacement: torch.Tensor
+    collapsed_cells: list
+
+
+@dataclass(frozen=True)
+class Recoil:
+    """The first relaxation step after a cut (:func:`recoil`).
+
+    ``cut`` (T,) bool: the ablated triangles; ``apical`` (Na,) node indices; ``points``
+    (Na, 3) um: the apical nodes before the step; ``recoil`` (Na, 3) um: their displacement in
+    the step (the pattern is its in-plane part ``recoil[:, :2]``; its shape is the
+    recoil-velocity pattern's, its magnitude scales as 1 / ``viscosity``, see ``note``);
+    ``x_step`` (N, 3) um; ``params`` (with the ``tension_factor`` (T,) of the cut);
+    ``ok`` and ``message`` of the step; ``viscosity`` (units of ``gamma_ref``, mN/m),
+    ``gamma_ref``, ``residual``.
+    Filled by :func:`cut_simulation` and the scene's run: ``region``, ``relaxed``
+    (:class:`CutRelaxation`, with ``[cut] relax = true``) and ``profile`` (a segment's
+    :func:`recoil_profile`).
+    """
+
+    cut: np.ndarray
+    apical: np.ndarray
+    points: torch.Tensor
+    recoil: torch.Tensor
+    x_step: torch.Tensor
+    params: dict
+    ok: bool
+    message: str
+    viscosity: float
+    gamma_ref: float
+    residual: float
+    note: str = ("first-step displacement: the shape of the recoil-velocity pattern, not its physical "
+                 "magnitude (which scales as 1 / viscosity)")
+    region: CutRegion | None = None
+    relaxed: CutRelaxation | None = None
+    profile: dict | None = None
+
+
 def cut_triangles(mono: Monolayer, x: torch.Tensor, region: CutRegion) -> np.ndarray:
     """(T,) bool: the triangles the cut ablates, by their centroids at positions ``x`` (N, 3):
     apical triangles inside the region; with ``faces = "apical+lateral"`` also the internal
@@ -111,7 +161,7 @@ def cut_triangles(mono: Monolayer, x: torch.Tensor, region: CutRegion) -> np.nda
 
 
 def recoil(model, params: dict, dofs, x: torch.Tensor, region: CutRegion, residual: float = 1e-3,
-           viscosity: float = 20.0, gamma_ref: float | None = None, options: RelaxOptions | None = None) -> dict:
+           viscosity: float = 20.0, gamma_ref: float | None = None, options: RelaxOptions | None = None) -> Recoil:
     """The first relaxation step after a cut, from the equilibrium ``x`` (N, 3) um.
 
     Parameters
@@ -124,13 +174,7 @@ def recoil(model, params: dict, dofs, x: torch.Tensor, region: CutRegion, residu
     options : relax options of the step (its tolerances; ``reg_eta``, ``max_outer`` and
         the retries are set here).
 
-    Returns
-    -------
-    dict: ``cut`` (T,) bool triangles, ``apical`` (Na,) node indices, ``points`` (Na, 3) um
-    (apical nodes before the step), ``recoil`` (Na, 3) um (their displacement in the step;
-    the pattern is its in-plane part ``recoil[:, :2]``),
-    ``x_step`` (N, 3), ``params`` (with ``tension_factor``), ``message`` of the step, and
-    ``note``: the displacement is the recoil-velocity pattern's shape, not its magnitude.
+    Returns a :class:`Recoil`.
     """
     if not (0 < residual <= 1):
         raise ValueError(f"residual must lie in (0, 1], got {residual!r}")
@@ -150,22 +194,20 @@ def recoil(model, params: dict, dofs, x: torch.Tensor, region: CutRegion, residu
         and bool(torch.isfinite(res.x).all())
     apical = np.nonzero(np.asarray(mono.apical))[0]
     a = torch.as_tensor(apical, device=x.device)
-    return {"cut": mask, "apical": apical, "points": x[a].detach().clone(), "recoil": (res.x[a] - x[a]).detach(),
-            "x_step": res.x.detach(), "params": p, "ok": ok, "message": res.message,
-            "viscosity": float(viscosity), "gamma_ref": g_ref, "residual": float(residual),
-            "note": "first-step displacement: the shape of the recoil-velocity pattern, not its physical "
-                    "magnitude (which scales as 1 / viscosity)"}
+    return Recoil(cut=mask, apical=apical, points=x[a].detach().clone(), recoil=(res.x[a] - x[a]).detach(),
+                  x_step=res.x.detach(), params=p, ok=ok, message=res.message, viscosity=float(viscosity),
+                  gamma_ref=g_ref, residual=float(residual))
 
 
-def recoil_profile(out: dict, region: CutRegion, bins) -> dict:
+def recoil_profile(out: Recoil, region: CutRegion, bins) -> dict:
     """The in-plane recoil component perpendicular to a segment cut against the signed distance from it
     (what a kymograph across the cut measures), over the apical nodes within the segment's
     length: ``distance_um`` (K,) bin centres, ``perpendicular_um`` (K,) mean perpendicular
     recoil (um, positive along the segment's normal), ``count`` (K,). ``bins``: bin edges (um)."""
     if region.shape != "segment":
         raise ValueError("recoil_profile needs a segment cut")
-    P = out["points"].cpu().numpy()[:, :2] - np.asarray(region.center_um)
-    u = out["recoil"].cpu().numpy()[:, :2]
+    P = out.points.cpu().numpy()[:, :2] - np.asarray(region.center_um)
+    u = out.recoil.cpu().numpy()[:, :2]
     along, across = P @ region.direction, P @ region.normal
     up = u @ region.normal
     edges = np.asarray(bins, dtype=np.float64)
@@ -185,45 +227,44 @@ def region_of(cfg) -> CutRegion:
                      width_um=cfg.width_um, radius_um=cfg.radius_um, faces=cfg.faces, depth_um=cfg.depth_um)
 
 
-def cut_simulation(sim: dict) -> dict:
-    """The recoil of the scene's ``[cut]`` from a :func:`~cryptinfer.scene.run.simulate` result
-    (rigid substrate or gel: on a gel the step moves tissue and gel together)."""
-    cfg = sim["scene"].cut
+def cut_simulation(sim) -> Recoil:
+    """The recoil of the scene's ``[cut]`` from a :class:`~cryptinfer.scene.pipeline.Simulation`
+    (rigid substrate or gel: on a gel the step moves tissue and gel together), with its
+    ``region`` and, with ``[cut] relax = true``, ``relaxed``."""
+    cfg = sim.scene.cut
     if cfg is None:
         raise ValueError("the scene has no [cut] section")
-    res = sim["result"]
+    res = sim.result
     if not res.success:
         raise ValueError(f"the equilibrium did not converge ({res.message}): no cut from it")
     region = region_of(cfg)
-    if "coupled" in sim:   # the joint relax's parameters (with its final volume multipliers, if any)
-        model, params, dofs = sim["coupled"], res.params, sim["coupled"].dofs()
+    if sim.coupled is not None:   # the joint relax's parameters (with its final volume multipliers, if any)
+        model, params, dofs = sim.coupled, res.params, sim.coupled.dofs()
     else:
-        model, params = sim["model"], res.params
-        dofs = model.rigid_substrate_dofs(rim=sim["scene"].substrate.rim)
-    opts = relax_options(sim["scene"])
+        model, params = sim.model, res.params
+        dofs = model.rigid_substrate_dofs(rim=sim.scene.substrate.rim)
+    opts = relax_options(sim.scene)
     out = recoil(model, params, dofs, res.x, region, residual=cfg.residual, viscosity=cfg.viscosity,
-                 gamma_ref=sim["scene"].tension.gamma_max_mN_per_m, options=opts)
-    out["region"] = region
+                 gamma_ref=sim.scene.tension.gamma_max_mN_per_m, options=opts)
+    out = replace(out, region=region)
     if cfg.relax:
-        out["relaxed"] = relax_after_cut(model, out, dofs, opts)
+        out = replace(out, relaxed=relax_after_cut(model, out, dofs, opts))
     return out
 
 
-def relax_after_cut(model, cut: dict, dofs, options: RelaxOptions) -> dict:
+def relax_after_cut(model, cut: Recoil, dofs, options: RelaxOptions) -> CutRelaxation:
     """Relax from the first step after a cut (``cut`` from :func:`recoil`) to the new
-    equilibrium with the cut's tensions (the opened cut).
+    equilibrium with the cut's tensions (the opened cut); a :class:`CutRelaxation`.
 
-    Returns ``success``, ``message`` (a collapse names its cells and faces), ``x`` (N, 3) um
-    (finite: the last accepted positions), ``displacement`` (Na, 3) um of the apical nodes
-    from the equilibrium before the cut, ``collapsed_cells`` and ``n_outer``. A near-zero
-    residual tension either converges or collapses; the solver's non-finite guard keeps NaN
-    out of ``x``, and ``success`` is False for anything but convergence.
+    A near-zero residual tension either converges or collapses; the solver's non-finite guard
+    keeps NaN out of ``x``, and ``success`` is False for anything but convergence.
     """
-    res = relax(model, cut["params"], dofs, x0=cut["x_step"], options=options)
+    res = relax(model, cut.params, dofs, x0=cut.x_step, options=options)
     x = res.x.detach()
     finite = bool(torch.isfinite(x).all())
     q = res.quality or {}
-    a = torch.as_tensor(cut["apical"], device=x.device)
-    return {"success": bool(res.success) and finite, "message": res.message if finite else
-            f"non-finite positions after the cut ({res.message})", "x": x, "n_outer": int(res.n_outer),
-            "displacement": (x[a] - cut["points"]).detach(), "collapsed_cells": list(q.get("collapsed_cells", []))}
+    a = torch.as_tensor(cut.apical, device=x.device)
+    return CutRelaxation(success=bool(res.success) and finite,
+                         message=res.message if finite else f"non-finite positions after the cut ({res.message})",
+                         x=x, n_outer=int(res.n_outer), displacement=(x[a] - cut.points).detach(),
+                         collapsed_cells=list(q.get("collapsed_cells", [])))

@@ -159,21 +159,21 @@ def plot_gel_profiles(path, normal: dict, radial: dict, indentation: dict, title
     return path
 
 
-def plot_cut(path, cut: dict, profile: dict | None = None, title: str | None = None, status: str | None = None) -> Path:
+def plot_cut(path, cut, profile: dict | None = None, title: str | None = None, status: str | None = None) -> Path:
     """The in-plane recoil of the apical nodes as arrows over the tissue, the cut region drawn
     (left), and for a segment the perpendicular recoil against the distance from it (right).
 
-    ``cut``: :func:`cryptinfer.cuts.recoil`'s result with its ``region``; ``profile``:
+    ``cut``: a :class:`cryptinfer.cuts.Recoil` with its ``region``; ``profile``:
     :func:`cryptinfer.cuts.recoil_profile`'s. Lengths in um. Returns the path.
     """
     fig = _figure(figsize=(11, 4.6) if profile is not None else (6, 5.5))
     ax = fig.add_subplot(1, 2 if profile is not None else 1, 1)
-    P, u = _np(cut["points"])[:, :2], _np(cut["recoil"])[:, :2]
+    P, u = _np(cut.points)[:, :2], _np(cut.recoil)[:, :2]
     mag = np.hypot(u[:, 0], u[:, 1])
     extent = float(np.ptp(P[:, 0])) if len(P) else 1.0
     scale = max(float(mag.max()), 1e-300) / (0.08 * extent)   # the longest arrow: 8% of the tissue's width
     ax.quiver(P[:, 0], P[:, 1], u[:, 0], u[:, 1], mag, cmap="viridis", angles="xy", scale_units="xy", scale=scale)
-    reg = cut["region"]
+    reg = cut.region
     c = np.asarray(reg.center_um)
     if reg.shape == "disc":
         t = np.linspace(0, 2 * np.pi, 100)

@@ -115,7 +115,7 @@ def msm_cases(smoke: bool) -> list[dict]:
 def _profile(sim) -> list[float]:
     """Filtered normal traction (kPa) in the 4 um annuli of :data:`EDGES_UM`."""
     from cryptinfer.traction import radial_profile
-    tr = sim["traction"]
+    tr = sim.traction
     p = radial_profile(tr["points"], tr["traction_filtered"], tr["weight"], bins=list(EDGES_UM), sectors=1)
     return [float(v) for v in p["mean"]]
 
@@ -135,11 +135,11 @@ def _run_crypt(case: dict) -> dict:
     t0 = time.perf_counter()
     sim = simulate(scene)
     wall = time.perf_counter() - t0
-    res = sim["result"]
+    res = sim.result
     out = {"success": bool(res.success), "message": res.message, "time_s": wall, "outer": int(res.n_outer),
            "newton": int(res.nit), "traction_residual_kPa": float(res.traction_residual),
-           "profile_kPa": _profile(sim), "push_kPa": float(sim["traction"]["traction_filtered"].max()),
-           "pull_kPa": float(sim["traction"]["traction_filtered"].min())}
+           "profile_kPa": _profile(sim), "push_kPa": float(sim.traction["traction_filtered"].max()),
+           "pull_kPa": float(sim.traction["traction_filtered"].min())}
     if res.success and case["rings"] >= 6:   # the fit: the dataset reaches 30 um
         data = read_traction_dataset([ROOT / "data" / "tractions" / "synthetic_normal_tractions.csv"])
         m = unit_profile(sim, data.r, scene.output.traction_filter_width_um).detach().cpu().numpy()
@@ -161,10 +161,10 @@ def _run_gel(case: dict) -> dict:
     t0 = time.perf_counter()
     sim = simulate(scene)
     wall = time.perf_counter() - t0
-    res = sim["result"]
+    res = sim.result
     return {"success": bool(res.success), "message": res.message, "time_s": wall, "outer": int(res.n_outer),
-            "tetrahedra": int(sim["coupled"].gel.n_tets), "profile_kPa": _profile(sim),
-            "indentation_um": float(-sim["interface"]["indentation"].min())}
+            "tetrahedra": int(sim.coupled.gel.n_tets), "profile_kPa": _profile(sim),
+            "indentation_um": float(-sim.interface["indentation"].min())}
 
 
 #: the manufactured MSM solution: u = a r exp(-r^2 / (2 s^2)) + b r on [0, R] (um), moduli in mN/m

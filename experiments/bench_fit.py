@@ -65,7 +65,7 @@ def _rigid_fit(scene, reps):
 
 
 def _adjoint(sim, t_relax, reps):
-    mono, scene = sim["mono"], sim["scene"]
+    mono, scene = sim.mono, sim.scene
     r = np.arange(1.0, 0.6 * scene.tissue.rings * scene.tissue.cell_width_um, 2.0)
 
     def misfit(eq, x, th):
@@ -83,7 +83,7 @@ def _adjoint(sim, t_relax, reps):
 
     grad, t_adj = _best(adjoint, reps)
     eq = Equilibrium.from_simulation(sim)
-    dofs = sim["model"].rigid_substrate_dofs(rim=scene.substrate.rim)
+    dofs = sim.model.rigid_substrate_dofs(rim=scene.substrate.rim)
     opts = relax_options(scene)
 
     def fd():
@@ -93,7 +93,7 @@ def _adjoint(sim, t_relax, reps):
             vals = []
             for s in (1, -1):
                 th = eq.parameters.theta(dict(eq.theta0, **{k: eq.theta0[k] + s * h}))
-                res = relax(sim["model"], eq.parameters(th), dofs, x0=sim["result"].x, options=opts)
+                res = relax(sim.model, eq.parameters(th), dofs, x0=sim.result.x, options=opts)
                 vals.append(float(misfit(eq, res.x.clone().requires_grad_(True), th)))
             out[k] = (vals[0] - vals[1]) / (2 * h)
         return out
@@ -110,9 +110,9 @@ def _adjoint(sim, t_relax, reps):
 
 def _gel_fit(scene, reps):
     sim, _ = _best(lambda: simulate(scene), 1)
-    coupled = sim["coupled"]
+    coupled = sim.coupled
     opts = relax_options(scene)
-    _, t_relax = _best(lambda: relax(coupled, sim["gel_params"], coupled.dofs(), x0=coupled.x0(), options=opts), reps)
+    _, t_relax = _best(lambda: relax(coupled, sim.gel_params, coupled.dofs(), x0=coupled.x0(), options=opts), reps)
     r = np.arange(1.0, 0.6 * scene.tissue.rings * scene.tissue.cell_width_um, 2.0)
     fm = ForwardModel(scene, r, 6.0, sim=sim)
     truth = np.random.default_rng(0).normal(3.4, 0.3, 20)
@@ -149,7 +149,7 @@ def main(smoke: bool = False, reps: int = 2, out=None) -> dict:
     rows += r3
     print(markdown_table(rows, ["comparison", "case", "wall_s", "ratio"]))
     print(f"adjoint against FD: largest relative difference {grad['max_rel_difference']:.2e}")
-    result = {"rows": rows, "gamma_max_mN_per_m": fit["fit"].pooled, "relax_success": bool(sim["result"].success),
+    result = {"rows": rows, "gamma_max_mN_per_m": fit["fit"].pooled, "relax_success": bool(sim.result.success),
               "gradient": grad, "gel_fit": gel_out, "scene": scene.to_dict(), "gel_scene": gel.to_dict(), "reps": reps,
               "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "threads": torch.get_num_threads(),
                           "dtype": scene.solver.dtype, "torch": torch.__version__, "numpy": np.__version__,

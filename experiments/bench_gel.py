@@ -73,14 +73,14 @@ base = default_scene().updated({"tissue.rings": rings, "tissue.refinement": n,
 rigid = simulate(base)
 t0 = time.perf_counter()
 sim = simulate(base.updated({"substrate.kind": "neo-hookean", "substrate.E_kPa": 1.0, "substrate.layers": layers}),
-               rigid_start=rigid["result"])
+               rigid_start=rigid.result)
 wall = time.perf_counter() - t0
-res = sim["result"]
-print(json.dumps({"rings": rings, "n": n, "layers": layers, "gel_tets": sim["coupled"].gel.n_tets,
-                  "gel_nodes": int(len(sim["coupled"].gel.gel_nodes)), "success": bool(res.success),
+res = sim.result
+print(json.dumps({"rings": rings, "n": n, "layers": layers, "gel_tets": sim.coupled.gel.n_tets,
+                  "gel_nodes": int(len(sim.coupled.gel.gel_nodes)), "success": bool(res.success),
                   "outer": int(res.n_outer), "newton": int(res.nit), "hvp": int(res.nhvp), "wall_s": wall,
-                  "rigid_wall_s": float(rigid["result"].wall_time),
-                  "indentation_um": float(-sim["interface"]["indentation"].min()),
+                  "rigid_wall_s": float(rigid.result.wall_time),
+                  "indentation_um": float(-sim.interface["indentation"].min()),
                   "peak_rss_MB": peak_rss_mb()}))
 """
 

@@ -194,7 +194,7 @@ n = int(sys.argv[1])
 t = time.perf_counter()
 sim = simulate(default_scene().updated({"tissue.refinement": n}))
 wall = time.perf_counter() - t
-r, m = sim["result"], sim["model"]
+r, m = sim.result, sim.model
 p = dict(r.params, X_ref=r.x, reg_mu=torch.tensor(0.01, dtype=r.x.dtype), reg_lam=torch.tensor(0.01, dtype=r.x.dtype))
 WR = Energy(list(m.energy.terms) + [m.regulariser])
 dofs = m.rigid_substrate_dofs()
@@ -208,7 +208,7 @@ tg = timeit(lambda: o.f_and_grad(z))
 o.set_point(z); v = torch.randn(dofs.n_free, dtype=r.x.dtype)
 th = timeit(lambda: o.hvp(v))
 ts = timeit(lambda: o.set_point(z), 3)
-print(json.dumps({"case": f"default crypt n={n}", "cells": sim["mono"].n_cells, "triangles": sim["mono"].n_tri,
+print(json.dumps({"case": f"default crypt n={n}", "cells": sim.mono.n_cells, "triangles": sim.mono.n_tri,
                   "success": bool(r.success), "wall_s": wall, "outer": int(r.n_outer), "newton": int(r.nit),
                   "hvps": int(r.nhvp), "t_grad_ms": 1e3 * tg, "t_hvp_ms": 1e3 * th, "t_setup_ms": 1e3 * ts,
                   "hvp_over_grad": th / tg, "peak_rss_MB": peak_rss_mb()}))

@@ -29,7 +29,7 @@ from cryptinfer.scene.run import run_scene, simulate
 
 
 def _profile(sim, key="profile"):
-    p = sim[key]
+    p = getattr(sim, key)
     return {k: np.asarray(p[k].detach().cpu() if hasattr(p[k], "detach") else p[k]).tolist()
             for k in ("r_centres", "mean", "std")}
 
@@ -48,12 +48,12 @@ def main(out: str | Path = "experiments/results/soft_vs_stiff", soft_kPa: float 
     rigid = simulate(base.updated({"output.png": False}))
     rows, sims = [], {"rigid": rigid}
     rows.append({"substrate": "rigid", "E_kPa": float("inf"), "indentation_um": 0.0,
-                 "peak_push_kPa": float(rigid["profile"]["mean"].nan_to_num(-1e9).max()),
-                 "outer": int(rigid["result"].n_outer), "newton": int(rigid["result"].nit),
-                 "wall_s": float(rigid["result"].wall_time)})
+                 "peak_push_kPa": float(rigid.profile["mean"].nan_to_num(-1e9).max()),
+                 "outer": int(rigid.result.n_outer), "newton": int(rigid.result.nit),
+                 "wall_s": float(rigid.result.wall_time)})
     for name, E in (("soft", soft_kPa), ("stiff", stiff_kPa)):
         scene = base.updated({"substrate.kind": "neo-hookean", "substrate.E_kPa": E})
-        summary = run_scene(scene, out / name, rigid_start=rigid["result"])  # the rigid run is the start
+        summary = run_scene(scene, out / name, rigid_start=rigid.result)  # the rigid run is the start
         a = read_archive(out / name / "crypt.h5")
         g = a["gel"]
         sims[name] = {"normal": g["profiles"]["normal_traction"], "radial": g["profiles"]["radial_traction"],

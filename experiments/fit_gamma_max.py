@@ -98,7 +98,7 @@ def main(out: str | Path | None = None, smoke: bool = False, repeats: int = 40, 
                         "population_mean": truth["population"]["mean"], "population_sd": truth["population"]["sd"]},
               "methods": rows, "per_crypt": per, "coverage": {k: v / n_rep for k, v in cover.items()},
               "repeats": n_rep, "scene": scene.to_dict(), "filter_width_um": fw,
-              "relax_wall_time_s": float(res["sim"]["result"].wall_time),
+              "relax_wall_time_s": float(res["sim"].result.wall_time),
               "substrates": [rigid_row, gel_row], "gel_scene": gel_scene.to_dict()}
     print(f"truth: sample mean {g_true.mean():.3f}, SD {g_true.std(ddof=1):.3f} mN/m "
           f"(population {truth['population']['mean']} +- {truth['population']['sd']})")

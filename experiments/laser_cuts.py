@@ -52,9 +52,9 @@ def main(out: str | Path | None = None, smoke: bool = False) -> dict:
     torch.set_num_threads(1)
     scene = default_scene().updated({"tissue.refinement": 1} if smoke else {})
     sim = simulate(scene)
-    if not sim["result"].success:
-        raise RuntimeError(f"the equilibrium did not converge: {sim['result'].message}")
-    model, res = sim["model"], sim["result"]
+    if not sim.result.success:
+        raise RuntimeError(f"the equilibrium did not converge: {sim.result.message}")
+    model, res = sim.model, sim.result
     dofs = model.rigid_substrate_dofs(rim=scene.substrate.rim)
     r_ta = scene.tension.basal_peak_radius * scene.tissue.cell_width_um
     cuts = {"stem-cell compartment, radial": CutRegion(center_um=(0.0, 0.0), angle_deg=0.0, length_um=12.0, width_um=3.0),
@@ -68,9 +68,9 @@ def main(out: str | Path | None = None, smoke: bool = False) -> dict:
     bins = np.linspace(-24.0, 24.0, 17)
     for name, reg in cuts.items():
         o = recoil(model, res.params, dofs, res.x, reg, gamma_ref=scene.tension.gamma_max_mN_per_m)
-        peaks[name] = float(torch.linalg.vector_norm(o["recoil"][:, :2], dim=1).max())
-        rows.append({"cut": name, "triangles": int(o["cut"].sum()), "peak_recoil_um": peaks[name],
-                     "decay_length_um": _decay(recoil_profile(o, reg, bins)), "step_ok": bool(o["ok"])})
+        peaks[name] = float(torch.linalg.vector_norm(o.recoil[:, :2], dim=1).max())
+        rows.append({"cut": name, "triangles": int(o.cut.sum()), "peak_recoil_um": peaks[name],
+                     "decay_length_um": _decay(recoil_profile(o, reg, bins)), "step_ok": bool(o.ok)})
     top = max(peaks.values())
     for r in rows:
         r["peak_relative"] = r["peak_recoil_um"] / top

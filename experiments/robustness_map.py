@@ -57,7 +57,7 @@ def case_overrides(rings, refinement, lateral, basal_peak, tessellation, rim=Non
 
 
 def classify(sim) -> tuple[str, str]:
-    res, mono = sim["result"], sim["mono"]
+    res, mono = sim.result, sim.mono
     if res.success:
         return "converged", ""
     q = res.quality
@@ -92,7 +92,7 @@ def main(out=None, smoke: bool = False, grid: dict | None = None, rim: str | Non
             sim, outcome, mech = None, "refused", str(exc).split(": ", 1)[-1][:100]
         rows.append({"rings": rings, "refinement": n, "lateral": lat, "basal_peak": bp, "tessellation": tess,
                      "outcome": outcome, "mechanism": mech, "warned": warned, "neumann_margin": neumann,
-                     "outer": int(sim["result"].n_outer) if sim else 0,
+                     "outer": int(sim.result.n_outer) if sim else 0,
                      "wall_s": time.perf_counter() - t0})
         print(f"{rings:2d} rings n={n} lateral={lat:g} basal={bp:g} {tess:11s}: {outcome} {mech}"
               f"{' (warned)' if warned else ''} in {rows[-1]['wall_s']:.1f} s", flush=True)

@@ -22,14 +22,14 @@ EDGES = list(np.arange(0.0, 12.1, 2.0))
 
 
 def _profile(sim) -> np.ndarray:
-    tr = sim["traction"]
+    tr = sim.traction
     return np.asarray(radial_profile(tr["points"], tr["traction_filtered"], tr["weight"], bins=EDGES, sectors=1)["mean"])
 
 
 def _residual_traction(sim) -> float:
     """max_j |(B^T grad W)_j| / a_j at the result, recomputed from the positions."""
-    model, x, params = sim["model"], sim["result"].x, sim["result"].params
-    dofs = model.rigid_substrate_dofs(rim=sim["scene"].substrate.rim)
+    model, x, params = sim.model, sim.result.x, sim.result.params
+    dofs = model.rigid_substrate_dofs(rim=sim.scene.substrate.rim)
     xx = x.detach().clone().requires_grad_(True)
     (G,) = torch.autograd.grad(model.energy(xx, params), xx)
     dk = model.reduced_dofs(x, dofs)
@@ -62,7 +62,7 @@ def test_traction_rule_is_refinement_independent():
     profiles = []
     for n in (1, 2, 3):
         sim = simulate(default_scene().updated(dict(SMALL, **{"tissue.refinement": n, "solver.traction_tol_kPa": tol})))
-        r = sim["result"]
+        r = sim.result
         assert r.success, r.message
         assert r.traction_residual <= tol
         assert _residual_traction(sim) <= tol * (1 + 1e-6)
@@ -81,8 +81,8 @@ def test_relative_rule_is_looser_on_finer_meshes():
                                                        "solver.traction_tol_kPa": None}))
         assert relax_options(scene).traction_tol is None
         sim = simulate(scene)
-        assert sim["result"].success
-        out.append(sim["result"].gtol_abs / float(sim["model"].node_areas(sim["result"].x).min()))
+        assert sim.result.success
+        out.append(sim.result.gtol_abs / float(sim.model.node_areas(sim.result.x).min()))
     assert out[1] > 3 * out[0]
 
 
@@ -118,8 +118,8 @@ def test_preset_error_against_a_tighter_run(preset):
     tight = scene.updated({"solver.traction_tol_kPa": scene.solver.traction_tol_kPa / 100,
                            "solver.xtol": scene.solver.xtol / 100})
     b = simulate(tight)
-    assert a["result"].success and b["result"].success
-    ta, tb = (s["traction"]["traction_filtered"].numpy() for s in (a, b))
+    assert a.result.success and b.result.success
+    ta, tb = (s.traction["traction_filtered"].numpy() for s in (a, b))
     err = np.abs(ta - tb).max() / np.abs(tb).max()
     assert err < PRESET_TOLERANCE_ERROR[preset], err
 

@@ -16,16 +16,16 @@ SMALL = {"tissue.rings": 2, "tissue.refinement": 1, "substrate.rim": "rollers", 
 def _gel(rigid=None, **kw):
     o = dict(SMALL)
     o.update({k if "." in k else f"substrate.{k}": v for k, v in kw.items()})
-    return simulate(default_scene().updated(o), rigid_start=None if rigid is None else rigid["result"])
+    return simulate(default_scene().updated(o), rigid_start=None if rigid is None else rigid.result)
 
 
 def _check_stable(sim):
-    res = sim["result"]
+    res = sim.result
     assert res.success, res.message
     x = res.x
     assert torch.isfinite(x).all()
     assert res.quality["gel_min_J"] > 0 and res.quality["n_flipped"] == 0
-    assert float(sim["balance"]["relative"]) < 1e-5
+    assert float(sim.balance["relative"]) < 1e-5
 
 
 @pytest.fixture(scope="module")
@@ -39,22 +39,22 @@ def test_gel_run_converges_and_balances_forces(soft_and_rigid):
     """The tissue's load on the gel balances the reactions at the gel's fixed bottom and rollers."""
     gel, rigid = soft_and_rigid
     _check_stable(gel)
-    bal = gel["balance"]
+    bal = gel.balance
     assert float(torch.linalg.vector_norm(bal["interface"])) > 1.0  # a real load (nN), not a trivial zero
     # the crypt centre is pushed into the gel and the surface moves down there
-    itf = gel["interface"]
+    itf = gel.interface
     centre = int(torch.argmin(torch.linalg.vector_norm(itf["points"], dim=1)))
     assert float(itf["indentation"][centre]) < 0
-    assert "gel" in gel["result"].breakdown and "gel" not in rigid["result"].breakdown
+    assert "gel" in gel.result.breakdown and "gel" not in rigid.result.breakdown
 
 
 def test_stiffer_gel_indents_less_and_approaches_the_rigid_profile(soft_and_rigid):
     soft, rigid = soft_and_rigid
     sims = [soft, _gel(rigid, E_kPa=10.0), _gel(rigid, E_kPa=100.0)]
-    depth = [float(-s["interface"]["indentation"].min()) for s in sims]
+    depth = [float(-s.interface["indentation"].min()) for s in sims]
     assert depth[0] > depth[1] > depth[2] > 0
-    ref = rigid["profile"]["mean"].detach().numpy()
-    diffs = [float(np.nanmax(np.abs(s["profile"]["mean"].detach().numpy() - ref))) for s in sims]
+    ref = rigid.profile["mean"].detach().numpy()
+    diffs = [float(np.nanmax(np.abs(s.profile["mean"].detach().numpy() - ref))) for s in sims]
     assert diffs[0] > diffs[1] > diffs[2], diffs
     assert diffs[2] < 0.1 * np.nanmax(np.abs(ref)), (diffs, np.nanmax(np.abs(ref)))
 
@@ -69,19 +69,19 @@ def test_start_from_the_flat_monolayer_reaches_an_equilibrium():
     starts there (no rigid pre-relaxation)."""
     sim = _gel(E_kPa=1.0, start="flat")
     _check_stable(sim)
-    assert sim["rigid_start"] is None
+    assert sim.rigid_start is None
 
 
 def test_very_soft_gel_with_large_indentation_stays_stable():
     sim = _gel(E_kPa=0.02, thickness_um=8.0, layers=3)
     _check_stable(sim)
-    assert float(-sim["interface"]["indentation"].min()) > 0.15 * 8.0    # 18% of the gel: saturated (E / 2: +2%)
+    assert float(-sim.interface["indentation"].min()) > 0.15 * 8.0    # 18% of the gel: saturated (E / 2: +2%)
 
 
 def test_float32_gel_run():
     sim = _gel(E_kPa=1.0, **{"solver.dtype": "float32", "solver.gtol": 1e-4, "solver.xtol": 1e-4,
                             "effects.volume": "augmented", "effects.kappa": 100.0})
-    res = sim["result"]
+    res = sim.result
     assert res.success, res.message
     assert res.x.dtype == torch.float32 and res.quality["gel_min_J"] > 0
 
@@ -112,6 +112,6 @@ def test_refined_interface_balances_and_reports_the_coupling_residual():
     gel's load (the traction) balances the supports."""
     sim = _gel(E_kPa=0.5, **{"tissue.rings": 1, "tissue.refinement": 2})
     _check_stable(sim)
-    bal = sim["balance"]
+    bal = sim.balance
     assert float(bal["relative"]) < 1e-6
     assert 0 <= float(bal["coupling_residual"]) < 1e-2

@@ -1,5 +1,6 @@
 """The crypt on a rigid substrate: tractions, symmetry, balance, volumes, refinement,
 effects that are built only when asked for, bad scenes, and the archive."""
+import dataclasses
 import subprocess
 import sys
 
@@ -22,9 +23,9 @@ def crypt():
 
 def test_centre_pushes_axisymmetric_balanced(crypt):
     """(The ring's pull needs the full 6-ring patch: see the refinement test.)"""
-    r = crypt["result"]
+    r = crypt.result
     assert r.success, r.message
-    prof = crypt["profile"]
+    prof = crypt.profile
     mean = np.asarray(prof["mean"])
     rc = np.asarray(prof["r_centres"]) / 6.0  # cell widths
     ok = np.isfinite(mean)
@@ -32,7 +33,7 @@ def test_centre_pushes_axisymmetric_balanced(crypt):
     peak = np.nanmax(np.abs(mean))
     spread = np.asarray(prof["sector_spread"])
     assert np.nanmax(spread[ok & (rc < 3.0)]) < 0.1 * peak, "profile not axisymmetric"
-    assert float(crypt["balance"]["relative"]) < 1e-3
+    assert float(crypt.balance["relative"]) < 1e-3
     assert float(r.volume_rel_error.max()) < 1e-3
     assert r.quality["n_flipped"] == 0
 
@@ -46,9 +47,9 @@ def test_traction_profile_converges_under_refinement():
     profiles = []
     for n in (1, 2, 3):
         sim = simulate(default_scene().updated({"tissue.refinement": n, "output.profile_bins": 8}))
-        assert sim["result"].success, sim["result"].message
-        mean = np.asarray(sim["profile"]["mean"])
-        rc = np.asarray(sim["profile"]["r_centres"]) / 6.0
+        assert sim.result.success, sim.result.message
+        mean = np.asarray(sim.profile["mean"])
+        rc = np.asarray(sim.profile["r_centres"]) / 6.0
         assert mean[0] > 0 and mean[(rc > 3.0) & (rc < 5.0)].min() < 0, (n, mean)
         profiles.append(mean)
     d1 = np.nanmax(np.abs(profiles[1] - profiles[0]))
@@ -63,12 +64,12 @@ def test_continuation_reaches_the_direct_equilibrium():
                                     "substrate.rim": "rollers"})
     direct = simulate(base)
     c2f = simulate(base.updated({"solver.continuation": 1}))
-    assert direct["result"].success and c2f["result"].success, c2f["result"].message
-    assert [lv["n"] for lv in c2f["result"].levels] == [1, 2]
-    a, b = np.asarray(direct["profile"]["mean"]), np.asarray(c2f["profile"]["mean"])
+    assert direct.result.success and c2f.result.success, c2f.result.message
+    assert [lv["n"] for lv in c2f.result.levels] == [1, 2]
+    a, b = np.asarray(direct.profile["mean"]), np.asarray(c2f.profile["mean"])
     peak = np.nanmax(np.abs(a))
     assert np.nanmax(np.abs(a - b)) < 2e-3 * peak, (a, b)
-    ea, eb = sum(direct["result"].breakdown.values()), sum(c2f["result"].breakdown.values())
+    ea, eb = sum(direct.result.breakdown.values()), sum(c2f.result.breakdown.values())
     # the slaved layout of junction nodes depends on the path (prolonged chord midpoints against
     # nodes carried from the reference): 1.4e-5 of the energy, a discretisation-level difference
     assert abs(ea - eb) < 5e-5 * abs(ea)
@@ -82,10 +83,10 @@ def test_continuation_reports_a_collapse_at_a_coarse_level(tmp_path):
            "solver.max_outer": 40, "substrate.rim": "rollers"}
     for levels in (0, 1):
         sim = simulate(default_scene().updated(dict(bad, **{"solver.continuation": levels})))
-        r = sim["result"]
+        r = sim.result
         assert not r.success and "collapsed" in r.message and "cells [0" in r.message, r.message
-        assert tuple(r.x.shape) == (sim["mono"].n_nodes, 3)
-    assert "coarse level n=1 failed" in r.message and tuple(r.x_coarse.shape)[0] < sim["mono"].n_nodes
+        assert tuple(r.x.shape) == (sim.mono.n_nodes, 3)
+    assert "coarse level n=1 failed" in r.message and tuple(r.x_coarse.shape)[0] < sim.mono.n_nodes
     scene = tmp_path / "bad.toml"
     scene.write_text("[tissue]\nrings = 3\nrefinement = 2\n[substrate]\nrim = 'rollers'\n"
                      "[tension]\nlateral = 0.02\napical_width = 1.0\n[solver]\nmax_outer = 40\ncontinuation = 1\n[output]\nvtu = false\npng = false\n")
@@ -94,10 +95,12 @@ def test_continuation_reports_a_collapse_at_a_coarse_level(tmp_path):
 
 
 def test_only_the_effects_asked_for_are_built(crypt):
-    assert list(crypt["result"].breakdown) == ["surface_tension", "volume"]
-    assert "substrate" not in crypt and crypt["model"].energy.names == ("surface_tension", "volume")
+    assert list(crypt.result.breakdown) == ["surface_tension", "volume"]
+    with pytest.raises(dataclasses.FrozenInstanceError):   # a typed, frozen result
+        crypt.result = None
+    assert crypt.coupled is None and crypt.model.energy.names == ("surface_tension", "volume")
     on = simulate(default_scene().updated(dict(SMOKE, **{"effects.line_tension": True, "solver.max_outer": 3})))
-    assert "line_tension" in on["result"].breakdown and on["result"].breakdown["line_tension"] > 0
+    assert "line_tension" in on.result.breakdown and on.result.breakdown["line_tension"] > 0
 
 
 @pytest.mark.parametrize("text,key", [

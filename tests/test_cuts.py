@@ -18,41 +18,41 @@ def eq():
     sim = simulate(default_scene().updated({"tissue.rings": 4, "tissue.refinement": 1, "tension.lateral": 0.15,
                                             "substrate.rim": "rollers", "tissue.cell_height_um": 12.0,
                                             "solver.continuation": 0}))
-    assert sim["result"].success
-    model = sim["model"]
-    return sim, model, sim["result"].params, model.rigid_substrate_dofs(rim=sim["scene"].substrate.rim)
+    assert sim.result.success
+    model = sim.model
+    return sim, model, sim.result.params, model.rigid_substrate_dofs(rim=sim.scene.substrate.rim)
 
 
 def _cut(eq, **kw):
     sim, model, params, dofs = eq
-    return recoil(model, params, dofs, sim["result"].x, kw.pop("region", SEG), **kw)
+    return recoil(model, params, dofs, sim.result.x, kw.pop("region", SEG), **kw)
 
 
 def test_residual_one_moves_nothing(eq):
     out = _cut(eq, residual=1.0)
-    assert out["ok"] and float(out["recoil"].abs().max()) < 1e-7
+    assert out.ok and float(out.recoil.abs().max()) < 1e-7
 
 
 def test_the_cut_changes_only_the_tension_of_its_triangles(eq):
     sim, model, params, _ = eq
-    x = sim["result"].x
-    mask = cut_triangles(sim["mono"], x, SEG)
-    cen = x[torch.as_tensor(np.array(sim["mono"].tri))].mean(1).numpy()
-    kind = np.asarray(sim["mono"].face_kind)[np.asarray(sim["mono"].tri_face)]
+    x = sim.result.x
+    mask = cut_triangles(sim.mono, x, SEG)
+    cen = x[torch.as_tensor(np.array(sim.mono.tri))].mean(1).numpy()
+    kind = np.asarray(sim.mono.face_kind)[np.asarray(sim.mono.tri_face)]
     assert mask.sum() > 0 and np.array_equal(mask, SEG.contains(cen[:, :2]) & (kind == 0))
     out = _cut(eq, residual=1e-3)
     G0 = triangle_tensions(params["gamma"], model.topo)
-    G1 = triangle_tensions(params["gamma"], model.topo, out["params"]["tension_factor"])
+    G1 = triangle_tensions(params["gamma"], model.topo, out.params["tension_factor"])
     changed = (G0 != G1).numpy()
     assert np.array_equal(changed, mask & (G0.numpy() > 0))
     A = triangle_areas(x, model.topo.tri)
-    dW = float(model.energy(x, out["params"]) - model.energy(x, params))
+    dW = float(model.energy(x, out.params) - model.energy(x, params))
     assert abs(dW - float(((G1 - G0) * A).sum())) < 1e-9 * abs(dW)
 
 
 def test_recoil_points_away_from_the_cut_and_is_largest_near_it(eq):
     out = _cut(eq)
-    assert out["ok"], out["message"]
+    assert out.ok, out.message
     prof = recoil_profile(out, SEG, np.arange(-9.0, 9.01, 1.5))
     d, u = prof["distance_um"], prof["perpendicular_um"]
     ok = np.isfinite(u)
@@ -61,8 +61,8 @@ def test_recoil_points_away_from_the_cut_and_is_largest_near_it(eq):
     assert u[inner] > 0 > u[outer], (d, u)             # the normal points to the inner side
     far = ok & (np.abs(d) > 6.0)
     assert min(abs(u[inner]), abs(u[outer])) > np.abs(u[far]).max(), (d, u)
-    mag = torch.linalg.vector_norm(out["recoil"][:, :2], dim=1).numpy()
-    P = out["points"].numpy()[:, :2] - np.array(SEG.center_um)
+    mag = torch.linalg.vector_norm(out.recoil[:, :2], dim=1).numpy()
+    P = out.points.numpy()[:, :2] - np.array(SEG.center_um)
     dist = np.abs(P @ SEG.normal)
     assert dist[np.argmax(mag)] < 6.0
 
@@ -70,10 +70,10 @@ def test_recoil_points_away_from_the_cut_and_is_largest_near_it(eq):
 def test_recoil_is_linear_in_one_over_viscosity_with_a_fixed_shape(eq):
     """The in-plane pattern: magnitude 1 / viscosity, shape within 5% when it is halved or doubled."""
     outs = {v: _cut(eq, viscosity=v) for v in (10.0, 20.0, 40.0)}
-    assert all(o["ok"] for o in outs.values())
-    ref = outs[20.0]["recoil"][:, :2]
+    assert all(o.ok for o in outs.values())
+    ref = outs[20.0].recoil[:, :2]
     for v, o in outs.items():
-        r = o["recoil"][:, :2]
+        r = o.recoil[:, :2]
         scale = float(r.abs().max() / ref.abs().max())
         assert abs(scale * v / 20.0 - 1) < 0.05, (v, scale)
         shape = r / float(r.abs().max()) - ref / float(ref.abs().max())
@@ -85,9 +85,9 @@ def test_higher_tension_recoils_more_all_else_equal(eq):
     sim, model, params, dofs = eq
     p15 = dict(params, gamma=1.5 * params["gamma"], kappa=1.5 * params["kappa"])
     g_ref = float(params["gamma"].abs().max())
-    a = recoil(model, params, dofs, sim["result"].x, SEG, gamma_ref=g_ref)
-    b = recoil(model, p15, dofs, sim["result"].x, SEG, gamma_ref=g_ref)
-    ratio = float(torch.linalg.vector_norm(b["recoil"][:, :2]) / torch.linalg.vector_norm(a["recoil"][:, :2]))
+    a = recoil(model, params, dofs, sim.result.x, SEG, gamma_ref=g_ref)
+    b = recoil(model, p15, dofs, sim.result.x, SEG, gamma_ref=g_ref)
+    ratio = float(torch.linalg.vector_norm(b.recoil[:, :2]) / torch.linalg.vector_norm(a.recoil[:, :2]))
     assert 1.3 < ratio < 1.7, ratio
 
 
@@ -95,15 +95,15 @@ def test_near_zero_tension_stays_finite_then_relaxes_or_reports(eq):
     sim, model, params, dofs = eq
     disc = CutRegion(shape="disc", center_um=(0.0, 0.0), radius_um=7.0, faces="apical+lateral", depth_um=3.0)
     out = _cut(eq, region=disc, residual=1e-6)
-    assert out["ok"] and bool(torch.isfinite(out["recoil"]).all())
+    assert out.ok and bool(torch.isfinite(out.recoil).all())
     from cryptinfer.cuts import relax_after_cut
     from cryptinfer.solver import RelaxOptions
     rx = relax_after_cut(model, out, dofs, RelaxOptions(gtol=1e-8, xtol=1e-8, gamma_ref=4.6, width=6.0))
-    assert bool(torch.isfinite(rx["x"]).all()) and bool(torch.isfinite(rx["displacement"]).all())
-    if rx["success"]:   # converged: a true equilibrium of the cut tissue, its gradient at the tolerance
-        assert "converged" in rx["message"] and not rx["collapsed_cells"]
+    assert bool(torch.isfinite(rx.x).all()) and bool(torch.isfinite(rx.displacement).all())
+    if rx.success:   # converged: a true equilibrium of the cut tissue, its gradient at the tolerance
+        assert "converged" in rx.message and not rx.collapsed_cells
     else:               # or a collapse report that names the cells, never a false "converged"
-        assert "collapsed" in rx["message"] and rx["collapsed_cells"], rx["message"]
+        assert "collapsed" in rx.message and rx.collapsed_cells, rx.message
 
 
 def test_bad_cut_regions_are_refused():

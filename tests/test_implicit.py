@@ -22,24 +22,24 @@ GEL = {"substrate.kind": "neo-hookean", "substrate.E_kPa": 1.0, "substrate.layer
 @pytest.fixture(scope="module")
 def rigid():
     sim = simulate(default_scene().updated(SMALL))
-    assert sim["result"].success
+    assert sim.result.success
     return sim
 
 
 @pytest.fixture(scope="module")
 def gel():
     sim = simulate(default_scene().updated({**SMALL, **GEL}))
-    assert sim["result"].success
+    assert sim.result.success
     return sim
 
 
 def _relax_at(sim, eq, values):
     """A full relax at the perturbed parameters, from the equilibrium (same model and gel)."""
     th = eq.parameters.theta(dict(eq.theta0, **values))
-    model = sim.get("coupled") or sim["model"]
-    dofs = model.dofs() if "coupled" in sim else model.rigid_substrate_dofs(rim=sim["scene"].substrate.rim)
-    opts = RelaxOptions(gtol=1e-10, xtol=1e-10, gamma_ref=sim["scene"].tension.gamma_max_mN_per_m, width=6.0)
-    res = relax(model, eq.parameters(th), dofs, x0=sim["result"].x, options=opts)
+    model = sim.coupled or sim.model
+    dofs = model.dofs() if sim.coupled is not None else model.rigid_substrate_dofs(rim=sim.scene.substrate.rim)
+    opts = RelaxOptions(gtol=1e-10, xtol=1e-10, gamma_ref=sim.scene.tension.gamma_max_mN_per_m, width=6.0)
+    res = relax(model, eq.parameters(th), dofs, x0=sim.result.x, options=opts)
     assert res.success, res.message
     return res.x, th
 
@@ -64,8 +64,8 @@ def test_parameter_map_reproduces_the_scene(rigid, gel):
     for sim in (rigid, gel):
         eq = Equilibrium.from_simulation(sim)
         p = eq.parameters(eq.theta())
-        ref = sim["gel_params"] if "coupled" in sim else sim["result"].params
-        for k in ("gamma", "kappa", "V0") + (("gel_lam", "gel_mu") if "coupled" in sim else ()):
+        ref = sim.gel_params if sim.coupled is not None else sim.result.params
+        for k in ("gamma", "kappa", "V0") + (("gel_lam", "gel_mu") if sim.coupled is not None else ()):
             assert torch.allclose(torch.as_tensor(p[k]), torch.as_tensor(ref[k]), rtol=1e-13, atol=0), k
 
 
@@ -73,7 +73,7 @@ def test_rigid_gradients_match_finite_differences(rigid):
     """A weighted sum of the filtered normal-traction profile: gamma_max, a pattern parameter
     and the lateral tension, adjoint and forward sensitivities, both within 1e-4 of FD."""
     eq = Equilibrium.from_simulation(rigid)
-    mono, tissue = rigid["mono"], rigid["model"].energy
+    mono, tissue = rigid.mono, rigid.model.energy
     from cryptinfer.inference.observe import observe_normal_traction
 
     def obs(x, th):
@@ -93,7 +93,7 @@ def test_shape_does_not_depend_on_gamma_max(rigid):
 def test_gel_gradients_match_finite_differences(gel):
     """Indentation and the load under the centre on a 1 kPa gel: gamma_max, E and the lateral tension."""
     eq = Equilibrium.from_simulation(gel)
-    co = gel["coupled"]
+    co = gel.coupled
     top = torch.as_tensor(np.array(co.gel.top_nodes))
     X = torch.as_tensor(np.asarray(co.gel.X))
     w = torch.exp(-(torch.linalg.vector_norm(X[top, :2], dim=1) / 8.0) ** 2)
@@ -122,7 +122,7 @@ def _data(fm, values):
 
 
 def test_exact_inverse_two_parameters_rigid(rigid):
-    fm = ForwardModel(rigid["scene"], R, 6.0, sim=rigid)
+    fm = ForwardModel(rigid.scene, R, 6.0, sim=rigid)
     truth = {"gamma_max": 3.1, "lateral": 0.18}
     fit = fit_nonlinear(fm, _data(fm, truth), list(truth), start={k: 1.5 * v for k, v in truth.items()},
                         per_crypt=False)
@@ -132,7 +132,7 @@ def test_exact_inverse_two_parameters_rigid(rigid):
 
 
 def test_exact_inverse_gamma_max_on_a_gel(gel):
-    fm = ForwardModel(gel["scene"], R, 6.0, sim=gel)
+    fm = ForwardModel(gel.scene, R, 6.0, sim=gel)
     fit = fit_nonlinear(fm, _data(fm, {"gamma_max": 3.1}), ["gamma_max"], start={"gamma_max": 4.65}, per_crypt=False)
     assert fit.success and abs(fit.pooled[0] / 3.1 - 1) < 1e-6
 
@@ -154,7 +154,7 @@ def test_cli_fit_two_parameters_writes_the_documented_outputs(tmp_path, rigid, c
     import json
 
     from cryptinfer.cli import main as cli_main
-    fm = ForwardModel(rigid["scene"], R, 6.0, sim=rigid)
+    fm = ForwardModel(rigid.scene, R, 6.0, sim=rigid)
     T1 = 1e3 * fm.profile({"gamma_max": 3.1})
     T2 = 1e3 * fm.profile({"gamma_max": 3.4})
     f = tmp_path / "t.csv"
@@ -190,7 +190,7 @@ def test_gradients_of_a_subset_are_those_of_the_whole_away_from_the_scene_values
     """An equilibrium at other parameters than the scene's (as a fit makes them): the adjoint
     for a subset of names equals the same entries of the full adjoint, and the autograd path
     with a partial theta agrees."""
-    fm = ForwardModel(rigid["scene"], R, 6.0, sim=rigid)
+    fm = ForwardModel(rigid.scene, R, 6.0, sim=rigid)
     eq = fm.equilibrium({"apical_peak": 1.1, "lateral": 0.17})
     v = torch.randn(eq.x.shape, dtype=eq.x.dtype, generator=torch.Generator().manual_seed(3))
     full = eq.vjp(v)

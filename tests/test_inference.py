@@ -33,18 +33,18 @@ def test_shape_independent_of_gamma_max_and_tractions_proportional(pair):
     at any x, to round-off: the equilibria coincide and the reactions scale by 4.6. Two relaxes
     end at the same shape to the stopping tolerance (xtol 1e-8 of the cell width)."""
     a, b = pair
-    assert a["result"].success and b["result"].success
-    x = a["result"].x + 0.1 * torch.rand(a["result"].x.shape, dtype=a["result"].x.dtype,
+    assert a.result.success and b.result.success
+    x = a.result.x + 0.1 * torch.rand(a.result.x.shape, dtype=a.result.x.dtype,
                                           generator=torch.Generator().manual_seed(0))
     xx = x.detach().clone().requires_grad_(True)
-    ea, eb = (s["model"].energy(xx, s["result"].params) for s in (a, b))
+    ea, eb = (s.model.energy(xx, s.result.params) for s in (a, b))
     ea_, eb_ = float(ea.detach()), float(eb.detach())
     (ga,), (gb,) = torch.autograd.grad(ea, xx), torch.autograd.grad(eb, xx)
     assert abs(eb_ / (4.6 * ea_) - 1) < 1e-12
     assert float((gb - 4.6 * ga).abs().max()) <= 1e-12 * float(gb.abs().max())
-    xa, xb = a["result"].x, b["result"].x
+    xa, xb = a.result.x, b.result.x
     assert float((xa - xb).abs().max()) <= 1e-6 * 6.0
-    ta, tb = a["traction"]["traction"], b["traction"]["traction"]
+    ta, tb = a.traction["traction"], b.traction["traction"]
     assert float((4.6 * ta - tb).abs().max()) <= 1e-5 * float(tb.abs().max())
 
 
@@ -63,14 +63,14 @@ def test_observation_is_a_bin_mean_of_the_filtered_field(pair):
     """A spatially constant traction observes as that constant in every bin; the observation
     is differentiable in the equilibrium positions."""
     sim = pair[0]
-    mono, x = sim["mono"], sim["result"].x
-    tr = sim["traction"]
+    mono, x = sim.mono, sim.result.x
+    tr = sim.traction
     grad = torch.zeros(mono.n_nodes, 3, dtype=x.dtype)
     grad[tr["nodes"], 2] = 0.25 * tr["area"]   # dW/dz > 0: 0.25 kPa pushing into the substrate everywhere
     obs = observe_normal_traction(grad, x, mono, R_SMALL, 4.0, on_support=mono.boundary)
     assert torch.allclose(obs, torch.full_like(obs, 0.25), rtol=1e-12)
     xx = x.detach().clone().requires_grad_(True)
-    (g,) = torch.autograd.grad(sim["model"].energy(xx, sim["result"].params), xx, create_graph=True)
+    (g,) = torch.autograd.grad(sim.model.energy(xx, sim.result.params), xx, create_graph=True)
     o = observe_normal_traction(g, xx, mono, R_SMALL, 6.0, on_support=mono.boundary)
     (d,) = torch.autograd.grad(o[0], xx)
     assert torch.isfinite(d).all() and float(d.abs().max()) > 0

@@ -29,7 +29,7 @@ def test_profile_does_not_depend_on_the_patch_size():
     prof = {}
     for rings in (8, 10):
         sim = simulate(default_scene().updated({"tissue.rings": rings, "tissue.refinement": 1}))
-        assert sim["result"].success, (rings, sim["result"].message)
+        assert sim.result.success, (rings, sim.result.message)
         prof[rings] = 1e3 * unit_profile(sim, R, 6.0).numpy() * 4.6
     inside = R < 24.0
     d810 = np.abs(prof[10] - prof[8])[inside].max()
@@ -41,8 +41,8 @@ def test_profile_does_not_depend_on_the_patch_size():
 
 def test_eight_rings_at_refinement_two():
     sim = simulate(default_scene().updated({"tissue.rings": 8}))
-    assert sim["result"].success, sim["result"].message
-    assert float(sim["result"].volume_rel_error.max()) < 1e-3
+    assert sim.result.success, sim.result.message
+    assert float(sim.result.volume_rel_error.max()) < 1e-3
 
 
 def test_pattern_on_the_rim_is_warned_about_before_the_run(caplog):
@@ -54,6 +54,6 @@ def test_pattern_on_the_rim_is_warned_about_before_the_run(caplog):
     assert warn and "basal ring" in warn[0]
     rim = set(range(19, 37))                         # ring 3 of a 37-cell patch
     assert str(sorted(rim))[:20] in warn[0].replace(" ", "").replace(",", ", ") or "19" in warn[0]
-    res = sim["result"]
+    res = sim.result
     if not res.success:
         assert set(res.quality["collapsed_cells"]) <= rim, res.message

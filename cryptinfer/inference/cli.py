@@ -228,7 +228,7 @@ def _run_nonlinear(args, scene, data, names, options, progress, t0) -> int:
         print(f"cryptinfer fit: the optimiser did not converge: {fit.message} (after {fit.nfev} evaluations; "
               f"raise --max-evaluations or start closer)", file=sys.stderr)
         return 1
-    summary = nonlinear_summary(fm, fit, data, scene, options, fw, model_radius(fm.sim["mono"]))
+    summary = nonlinear_summary(fm, fit, data, scene, options, fw, model_radius(fm.sim.mono))
     files = write_fit(args.out, data, summary, nonlinear_arrays(fm, fit), png=not args.no_png)
     for k, p in summary["parameters"].items():
         sd = p["sd_across_crypts"]

@@ -66,19 +66,19 @@ class ForwardModel:
                                                               FIT_TRACTION_TOL_KPA),
                                "solver.xtol": min(scene.solver.xtol, 1e-8)})
         self.sim = simulate(tight, device=device, callback=callback) if sim is None else sim
-        if not self.sim["result"].success:
+        if not self.sim.result.success:
             raise ForwardError(f"the forward relax at the scene's parameters did not converge: "
-                               f"{self.sim['result'].message}")
-        R = model_radius(self.sim["mono"])
+                               f"{self.sim.result.message}")
+        R = model_radius(self.sim.mono)
         if bin_edges(self.r)[-1] > R:
             raise ValueError(f"the data bins reach r = {bin_edges(self.r)[-1]:.4g} um, beyond the modelled patch "
                              f"(radius {R:.4g} um)")
-        self.coupled = self.sim.get("coupled")
-        self.model = self.coupled if self.coupled is not None else self.sim["model"]
+        self.coupled = self.sim.coupled
+        self.model = self.coupled if self.coupled is not None else self.sim.model
         first = Equilibrium.from_simulation(self.sim)
         self.parameters = first.parameters
         self.dofs = (self.coupled.dofs() if self.coupled is not None
-                     else self.sim["model"].rigid_substrate_dofs(rim=scene.substrate.rim))
+                     else self.sim.model.rigid_substrate_dofs(rim=scene.substrate.rim))
         self.options = relax_options(tight)
         self._cache: list[Equilibrium] = [first]
         self.n_relax = 1
@@ -115,11 +115,11 @@ class ForwardModel:
 
     def observable(self, eq: Equilibrium):
         """``f(x, theta) -> (M,)`` normal traction (kPa) at the data radii, differentiable in both."""
-        mono, r, fw = self.sim["mono"], self.r, self.filter_width
+        mono, r, fw = self.sim.mono, self.r, self.filter_width
         if self.gel:
             term = self.coupled.gel_term
             return lambda x, th: observe_gel_normal_traction(eq.force(x, th, energy=term), x, self.coupled, r, fw)
-        tissue = self.sim["model"].energy
+        tissue = self.sim.model.energy
         return lambda x, th: observe_normal_traction(eq.force(x, th, energy=tissue), x, mono, r, fw,
                                                      on_support=mono.boundary)
 

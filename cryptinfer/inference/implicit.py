@@ -83,17 +83,17 @@ class Equilibrium:
 
         ``theta0``: the parameter values the relax used, if not the scene's own.
         """
-        res = sim["result"]
+        res = sim.result
         if not res.success:
             raise ValueError(f"the relax did not converge ({res.message}): no equilibrium to differentiate")
-        coupled = sim.get("coupled")
-        model = coupled if coupled is not None else sim["model"]
-        pm = SceneParameters(sim["scene"], sim["mono"], sim["model"], coupled)
+        coupled = sim.coupled
+        model = coupled if coupled is not None else sim.model
+        pm = SceneParameters(sim.scene, sim.mono, sim.model, coupled)
         th = {k: float(v) for k, v in pm.theta(theta0).items()}
         if coupled is not None:
             dofs = coupled.dofs()
         else:
-            dofs = sim["model"].rigid_substrate_dofs(rim=sim["scene"].substrate.rim)
+            dofs = sim.model.rigid_substrate_dofs(rim=sim.scene.substrate.rim)
         x = res.x.detach().clone()
         par = res.options.get("parametrisation", "slaved") if isinstance(res.options, dict) else "slaved"
         basis = dofs if par == "full" else model.reduced_dofs(x, dofs)

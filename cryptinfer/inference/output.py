@@ -54,8 +54,8 @@ def fit_summary(out: dict, data, scene, options: dict) -> dict:
         "filter_width_um": out["filter_width_um"],
         "patch_radius_um": out["patch_radius_um"],
         "data_files": sorted(set(data.sources)),
-        "relax": {"success": bool(out["sim"]["result"].success), "message": out["sim"]["result"].message,
-                  "outer_steps": int(out["sim"]["result"].n_outer), "wall_time_s": float(out["sim"]["result"].wall_time)},
+        "relax": {"success": bool(out["sim"].result.success), "message": out["sim"].result.message,
+                  "outer_steps": int(out["sim"].result.n_outer), "wall_time_s": float(out["sim"].result.wall_time)},
         "scene": scene.to_dict(),
         "options": options,
         "units": {"gamma_max": "mN/m (= nN/um)", "traction": "kPa (= nN/um^2)", "length": "um"},
@@ -152,11 +152,11 @@ def _png(path, data, model, label, note="") -> str | None:
 def rigid_arrays(out: dict, data) -> tuple[dict, dict, np.ndarray, str]:
     """``(datasets, units, model profile, label)`` of a rigid linear fit for :func:`write_fit`."""
     fit, sim = out["fit"], out["sim"]
-    res = sim["result"]
+    res = sim.result
     hist = res.history
     ds = {"model/profile_per_mN_per_m": fit.model_profile,
           "fit/per_crypt": fit.per_crypt, "fit/fitted": fit.fitted, "fit/residuals": fit.residuals,
-          "equilibrium/reference_positions": np.asarray(sim["mono"].X),
+          "equilibrium/reference_positions": np.asarray(sim.mono.X),
           "equilibrium/final_positions": res.x.detach().cpu().double().numpy(),
           "optimiser/energy": np.array([h["energy"] for h in hist]),
           "optimiser/grad_max": np.array([h["grad_max"] for h in hist]),
@@ -170,7 +170,7 @@ def rigid_arrays(out: dict, data) -> tuple[dict, dict, np.ndarray, str]:
 def nonlinear_arrays(fm, fit) -> tuple[dict, dict, np.ndarray, str]:
     """``(datasets, units, model profile, label)`` of a nonlinear fit for :func:`write_fit`."""
     eq = fm.equilibrium(dict(zip(fit.names, fit.pooled)))
-    x0 = fm.model.x0().detach().cpu().double().numpy() if fm.gel else np.asarray(fm.sim["mono"].X)
+    x0 = fm.model.x0().detach().cpu().double().numpy() if fm.gel else np.asarray(fm.sim.mono.X)
     ds = {"model/profile": fit.model_profile, "fit/names": np.array(fit.names), "fit/pooled": fit.pooled,
           "fit/se_gauss_newton": fit.se_gauss_newton, "fit/covariance": fit.covariance,
           "fit/correlation": fit.correlation, "fit/residuals": fit.residuals,

@@ -41,9 +41,9 @@ def check_data_against_model(data: TractionDataset, scene: Scene) -> None:
 def unit_profile(sim: dict, r_data, filter_width: float) -> torch.Tensor:
     """(M,) model normal traction per unit ``gamma_max`` (kPa per mN/m) at the data radii, from a
     :func:`~cryptinfer.scene.run.simulate` result on a rigid substrate."""
-    mono, res = sim["mono"], sim["result"]
-    g = observe_normal_traction(sim["grad"], res.x, mono, r_data, filter_width, on_support=mono.boundary)
-    return g / sim["scene"].tension.gamma_max_mN_per_m
+    mono, res = sim.mono, sim.result
+    g = observe_normal_traction(sim.grad, res.x, mono, r_data, filter_width, on_support=mono.boundary)
+    return g / sim.scene.tension.gamma_max_mN_per_m
 
 
 def fit_rigid(scene: Scene, data: TractionDataset, filter_width: float | None = None, bootstrap: int = 0,
@@ -72,8 +72,8 @@ def fit_rigid(scene: Scene, data: TractionDataset, filter_width: float | None = 
     check_data_against_model(data, scene)
     fw = float(filter_width if filter_width is not None else scene.output.traction_filter_width_um)
     sim = simulate(scene, device=device, callback=callback)
-    if not sim["result"].success:
-        raise RigidFitError(f"the forward relax did not converge: {sim['result'].message}")
+    if not sim.result.success:
+        raise RigidFitError(f"the forward relax did not converge: {sim.result.message}")
     m = unit_profile(sim, data.r, fw).detach().cpu().numpy()
     fit: LinearFit = fit_gamma_max_linear(m, data, bootstrap=bootstrap, seed=seed, level=level)
-    return {"fit": fit, "sim": sim, "filter_width_um": fw, "patch_radius_um": model_radius(sim["mono"])}
+    return {"fit": fit, "sim": sim, "filter_width_um": fw, "patch_radius_um": model_radius(sim.mono)}

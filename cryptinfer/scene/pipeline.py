@@ -10,7 +10,7 @@
   filtered field and radial profile, the force balance; on a gel the interface tractions,
   the indentation and the gel's force balance.
 
-:func:`simulate` composes the three and returns the observation as a dict (the keys that
+:func:`simulate` composes the three and returns a :class:`Simulation` (what
 :func:`cryptinfer.scene.run.run_scene`, the fits and the experiments read). The solver's
 own state (regulariser, multipliers) stays in the relax; :class:`Built` holds the physical
 parameters only.
@@ -18,7 +18,7 @@ parameters only.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -32,7 +32,7 @@ from ..traction import force_balance, normal_traction, radial_profile
 from .config import Scene
 from .profiles import margin_tension, neumann_margin, pattern_clearance, scene_profile, tension_pattern
 
-__all__ = ["Built", "Solved", "build", "solve", "observe", "simulate", "from_positions", "estimate_size", "MAX_MEMORY_GB",
+__all__ = ["Built", "Solved", "Simulation", "build", "solve", "observe", "simulate", "from_positions", "estimate_size", "MAX_MEMORY_GB",
            "build_monolayer_from_scene", "relax_options", "FLOAT32_TRACTION_FLOOR"]
 
 #: The residual traction float32 resolves, per refinement and unit of ``gamma_max / cell width``
@@ -81,9 +81,58 @@ class Built:
     margin_tension: dict
     kappa_phys: float
 
-    def as_dict(self) -> dict:
-        return {"scene": self.scene, "mono": self.mono, "model": self.model, "gamma": self.gamma,
-                "neumann": self.neumann, "kappa_phys": self.kappa_phys, "margin_tension": self.margin_tension}
+
+
+@dataclass(frozen=True)
+class Simulation:
+    """What :func:`observe` (and :func:`simulate`) return: the build's records, the
+    equilibrium, and what instruments measure at it.
+
+    From the build: ``scene``, ``mono`` (um), ``model``, ``gamma`` (F, 2) tensions (mN/m),
+    ``neumann`` and ``margin_tension`` (the pre-run checks), ``kappa_phys``.
+    The equilibrium: ``result`` (the relax's ``OptimizeResult``: ``x`` (N, 3) um, ``params``,
+    ``success``, ``message``, counters) and ``grad`` (N, 3) nN, ``dW/dx`` of the tissue's
+    energy at ``result.x``.
+    Measured: ``traction`` (:func:`~cryptinfer.traction.normal_traction`'s arrays; kPa,
+    positive where the tissue pushes into the substrate), ``profile`` (its filtered field's
+    radial profile, :func:`~cryptinfer.traction.radial_profile`) and ``balance`` (force
+    balance).
+    On a gel (``coupled`` is not None): ``coupled`` (:class:`~cryptinfer.gel.TissueOnGel`),
+    ``gel_params``, ``interface`` (:func:`~cryptinfer.gel.interface.interface_tractions`),
+    ``rigid_start`` (the rigid-substrate relax it started from, or None),
+    ``radial_profile`` and ``indentation_profile`` (radial profiles of the filtered radial
+    traction, kPa, and of the indentation, um, negative into the gel).
+    ``cut``: a laser cut's :class:`~cryptinfer.cuts.Recoil`, when the scene's run made one
+    (:meth:`with_cut`).
+    """
+
+    scene: Scene
+    mono: object
+    model: VertexModel
+    gamma: torch.Tensor
+    neumann: dict
+    margin_tension: dict
+    kappa_phys: float
+    result: object
+    grad: torch.Tensor
+    traction: dict
+    profile: dict
+    balance: dict
+    coupled: TissueOnGel | None = None
+    gel_params: dict | None = None
+    interface: dict | None = None
+    rigid_start: object = None
+    radial_profile: dict | None = None
+    indentation_profile: dict | None = None
+    cut: object = None
+
+    @property
+    def on_gel(self) -> bool:
+        return self.coupled is not None
+
+    def with_cut(self, cut) -> "Simulation":
+        """This simulation with the cut's result ``cut`` recorded."""
+        return replace(self, cut=cut)
 
 
 @dataclass
@@ -267,11 +316,12 @@ def solve(built: Built, callback=None, rigid_start=None) -> Solved:
     return Solved(built=built, result=res, coupled=coupled, gel_params=gparams, rigid_start=rigid, dofs=jdofs)
 
 
-def observe(solved: Solved) -> dict:
+def observe(solved: Solved) -> Simulation:
     """What instruments measure at the equilibrium (module docstring), with the build's and
-    the solve's records: the dict :func:`simulate` returns."""
+    the solve's records (:class:`Simulation`)."""
     built, res = solved.built, solved.result
-    base = built.as_dict()
+    base = dict(scene=built.scene, mono=built.mono, model=built.model, gamma=built.gamma, neumann=built.neumann,
+                margin_tension=built.margin_tension, kappa_phys=built.kappa_phys)
     scene, mono, model = built.scene, built.mono, built.model
     w = scene.tissue.cell_width_um
     if solved.coupled is None:
@@ -283,7 +333,7 @@ def observe(solved: Solved) -> dict:
         prof = radial_profile(tr["points"], tr["traction_filtered"], tr["weight"], centre=(0.0, 0.0),
                               bins=scene.output.profile_bins, r_max=r_max, sectors=scene.output.sectors)
         bal = force_balance(grad, mono, mono.boundary)
-        return dict(base, result=res, grad=grad, traction=tr, profile=prof, balance=bal)
+        return Simulation(**base, result=res, grad=grad, traction=tr, profile=prof, balance=bal)
     coupled, gparams, rigid, jdofs = solved.coupled, solved.gel_params, solved.rigid_start, solved.dofs
     xx = res.x.detach().clone().requires_grad_(True)
     (grad_t,) = torch.autograd.grad(model.energy(xx, res.params), xx)
@@ -302,7 +352,7 @@ def observe(solved: Solved) -> dict:
     tr = {"nodes": itf["nodes"], "points": itf["points"], "force_z": itf["force"][:, 2], "area": itf["area"],
           "weight": itf["weight"], "traction": itf["normal_traction"], "traction_filtered": itf["normal_traction_filtered"]}
     bal = gel_force_balance(grad_g, coupled.gel, jdofs, grad_t=grad_t)
-    return dict(base, result=res, grad=grad_t, traction=tr, profile=prof_of("normal_traction_filtered"),
+    return Simulation(**base, result=res, grad=grad_t, traction=tr, profile=prof_of("normal_traction_filtered"),
                 balance=bal, coupled=coupled, gel_params=gparams, interface=itf, rigid_start=rigid,
                 radial_profile=prof_of("radial_traction_filtered"), indentation_profile=prof_of("indentation"))
 
@@ -361,10 +411,10 @@ def from_positions(built: Built, x, source: str = "<positions>", config: dict | 
 
 
 def simulate(scene: Scene, device=None, callback=None, profile=None, rigid_start=None,
-             allow_large: bool = False) -> dict:
+             allow_large: bool = False) -> Simulation:
     """Build, relax and observe the scene (``observe(solve(build(...)))``); no files written.
 
-    Arguments as :func:`build` and :func:`solve`; returns the dict of :func:`observe`.
+    Arguments as :func:`build` and :func:`solve`; returns the :class:`Simulation`.
     """
     built = build(scene, device=device, profile=profile, allow_large=allow_large)
     return observe(solve(built, callback=callback, rigid_start=rigid_start))

@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -49,30 +50,30 @@ SIGNS = {
 
 
 def _summary(sim, wall):
-    res, tr, prof, bal = sim["result"], sim["traction"], sim["profile"], sim["balance"]
+    res, tr, prof, bal = sim.result, sim.traction, sim.profile, sim.balance
     t = tr["traction_filtered"]
     out = {
         "success": bool(res.success), "message": res.message, "wall_time_s": wall,
         "equilibrium_converged": bool(res.success),
-        "cells": sim["mono"].n_cells, "triangles": sim["mono"].n_tri, "nodes": sim["mono"].n_nodes,
+        "cells": sim.mono.n_cells, "triangles": sim.mono.n_tri, "nodes": sim.mono.n_nodes,
         "outer_steps": int(res.n_outer), "newton_steps": int(res.nit), "hvps": int(res.nhvp),
         "peak_push_kPa": float(t.max()), "peak_pull_kPa": float(t.min()),
         "max_volume_error": float(res.volume_rel_error.max()),
         "force_balance_relative_residual": float(bal["relative"]),
-        "neumann_margin": float(sim["neumann"]["min_margin"]),
-        "margin_tension": float(sim["margin_tension"]["tension"]),
+        "neumann_margin": float(sim.neumann["min_margin"]),
+        "margin_tension": float(sim.margin_tension["tension"]),
         "energy_terms": list(res.breakdown),
         "profile_max_sector_spread_kPa": float(np.nanmax(np.asarray(prof["sector_spread"]))),
     }
-    if "interface" in sim:
-        itf, gel = sim["interface"], sim["coupled"].gel
+    if sim.interface is not None:
+        itf, gel = sim.interface, sim.coupled.gel
         uz = itf["indentation"]
         out.update({"substrate": "neo-hookean", "gel_tetrahedra": gel.n_tets, "gel_nodes": int(len(gel.gel_nodes)),
                     "indentation_depth_um": float(-uz.min()), "max_uplift_um": float(uz.max()),
                     "peak_radial_traction_kPa": float(itf["radial_traction_filtered"].abs().max()),
                     "gel_min_J": float(res.quality["gel_min_J"]),
-                    "coupling_residual": float(sim["balance"]["coupling_residual"]),
-                    "rigid_start_outer_steps": int(sim["rigid_start"].n_outer) if sim["rigid_start"] else 0})
+                    "coupling_residual": float(sim.balance["coupling_residual"]),
+                    "rigid_start_outer_steps": int(sim.rigid_start.n_outer) if sim.rigid_start else 0})
     return out
 
 
@@ -81,23 +82,23 @@ def _cut_tree(cut: dict | None) -> dict | None:
     triangles, the region and the step's viscosity and residual."""
     if cut is None:
         return None
-    reg = cut["region"]
-    tree = {"points": cut["points"], "recoil": cut["recoil"], "apical_nodes": np.asarray(cut["apical"]),
-            "cut_triangles": np.nonzero(cut["cut"])[0], "viscosity_gamma_max": cut["viscosity"],
-            "residual": cut["residual"], "note": cut["note"], "step_message": cut["message"],
+    reg = cut.region
+    tree = {"points": cut.points, "recoil": cut.recoil, "apical_nodes": np.asarray(cut.apical),
+            "cut_triangles": np.nonzero(cut.cut)[0], "viscosity_gamma_max": cut.viscosity,
+            "residual": cut.residual, "note": cut.note, "step_message": cut.message,
             "region": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(reg).items()}}
-    if "profile" in cut:
-        tree["perpendicular_profile"] = cut["profile"]
-    if "relaxed" in cut:
-        rx = cut["relaxed"]
-        tree["relaxed"] = {"success": rx["success"], "message": rx["message"], "n_outer": rx["n_outer"],
-                           "positions": rx["x"], "displacement": rx["displacement"],
-                           "collapsed_cells": np.asarray(rx["collapsed_cells"], np.int64)}
+    if cut.profile is not None:
+        tree["perpendicular_profile"] = cut.profile
+    if cut.relaxed is not None:
+        rx = cut.relaxed
+        tree["relaxed"] = {"success": rx.success, "message": rx.message, "n_outer": rx.n_outer,
+                           "positions": rx.x, "displacement": rx.displacement,
+                           "collapsed_cells": np.asarray(rx.collapsed_cells, np.int64)}
     return tree
 
 
 def _write(sim, out: Path, summary: dict) -> list[Path]:
-    scene, mono, res, tr, prof, bal = sim["scene"], sim["mono"], sim["result"], sim["traction"], sim["profile"], sim["balance"]
+    scene, mono, res, tr, prof, bal = sim.scene, sim.mono, sim.result, sim.traction, sim.profile, sim.balance
     topo = {"tri": mono.tri, "tri_face": mono.tri_face, "face_kind": mono.face_kind, "face_cells": mono.face_cells,
             "face_sign": mono.face_sign, "basal": mono.basal, "apical": mono.apical, "boundary": mono.boundary}
     solver = {k: v for k, v in res.items() if k in ("success", "message", "n_outer", "nit", "nhvp", "ncg", "nfev",
@@ -111,23 +112,23 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
     profile = {k: prof[k] for k in pkeys}
     x_t = res.x[: mono.n_nodes]
     gel_tree = None
-    if "interface" in sim:
-        gel, itf = sim["coupled"].gel, sim["interface"]
+    if sim.interface is not None:
+        gel, itf = sim.coupled.gel, sim.interface
         gel_tree = {
             "mesh": {"reference_positions": np.asarray(gel.X), "final_positions": res.x, "tets": np.asarray(gel.tets),
                      "tet_layer": np.asarray(gel.tet_layer), "top_nodes": np.asarray(gel.top_nodes),
                      "depths": np.asarray(gel.depths)},
             "interface": {k: v for k, v in itf.items()},
             "profiles": {"normal_traction": profile,
-                         "radial_traction": {k: sim["radial_profile"][k] for k in pkeys},
-                         "indentation": {k: sim["indentation_profile"][k] for k in pkeys}},
+                         "radial_traction": {k: sim.radial_profile[k] for k in pkeys},
+                         "indentation": {k: sim.indentation_profile[k] for k in pkeys}},
             "balance": {k: v for k, v in bal.items()},
             "moduli": {"E_kPa": float(scene.substrate.E_kPa), "nu": float(scene.substrate.nu),
-                       "lam_kPa": float(sim["gel_params"]["gel_lam"]), "mu_kPa": float(sim["gel_params"]["gel_mu"])},
+                       "lam_kPa": float(sim.gel_params["gel_lam"]), "mu_kPa": float(sim.gel_params["gel_mu"])},
         }
     units = dict(UNITS)
     units["/extra/gamma"] = "mN/m"   # (F, 2) tension of each face for each owner cell
-    if sim.get("cut") is not None:
+    if sim.cut is not None:
         units.update({"/cut/points": "um", "/cut/recoil": "um", "/cut/apical_nodes": "1", "/cut/cut_triangles": "1",
                       "/cut/viscosity_gamma_max": "gamma_max", "/cut/residual": "1",
                       "/cut/perpendicular_profile/distance_um": "um", "/cut/perpendicular_profile/perpendicular_um": "um",
@@ -142,18 +143,18 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
                            reference_positions=mono.X, final_positions=x_t, topology=topo,
                            cell_volumes=res.volumes, volume_rel_error=res.volume_rel_error,
                            energy_breakdown=res.breakdown, solver_report=solver, traction=traction, profile=profile,
-                           extra={"gamma": sim["gamma"], "summary": {k: v for k, v in summary.items() if k != "energy_terms"}},
-                           gel=gel_tree, cut=_cut_tree(sim.get("cut")),
+                           extra={"gamma": sim.gamma, "summary": {k: v for k, v in summary.items() if k != "energy_terms"}},
+                           gel=gel_tree, cut=_cut_tree(sim.cut),
                            outcome=(summary["success"], summary["message"]))]
     if scene.output.vtu:
         tn = np.zeros(mono.n_nodes)
         tn[np.asarray(tr["nodes"].cpu())] = np.asarray(tr["traction_filtered"].detach().cpu())
         pdata = {"normal_traction_kPa": tn}
-        if sim.get("cut") is not None:
+        if sim.cut is not None:
             rc = np.zeros((mono.n_nodes, 3))
-            rc[sim["cut"]["apical"]] = sim["cut"]["recoil"].cpu().numpy()
+            rc[sim.cut.apical] = sim.cut.recoil.cpu().numpy()
             pdata["recoil_um"] = rc
-        files.append(write_vtu(out / "crypt.vtu", mono, x_t, sim["gamma"], point_data=pdata))
+        files.append(write_vtu(out / "crypt.vtu", mono, x_t, sim.gamma, point_data=pdata))
         if gel_tree is not None:
             files.append(write_gel_vtu(out / "gel.vtu", gel, res.x))
     if scene.output.png:
@@ -169,9 +170,9 @@ def _write(sim, out: Path, summary: dict) -> list[Path]:
                                                gel_tree["profiles"]["indentation"], status=status,
                                                title=f"crypt on a gel, E = {scene.substrate.E_kPa:g} kPa, "
                                                      f"nu = {scene.substrate.nu:g}"))
-            if sim.get("cut") is not None:
+            if sim.cut is not None:
                 from ..plots import plot_cut
-                files.append(plot_cut(out / "cut.png", sim["cut"], sim["cut"].get("profile"),
+                files.append(plot_cut(out / "cut.png", sim.cut, sim.cut.profile,
                                       status=None if summary["success"] else f"FAILED: {summary['message']}"))
         else:
             log.warning("matplotlib is not installed: no PNG (pip install cryptinfer[plot])")
@@ -228,25 +229,25 @@ def run_scene(scene: Scene, out_dir, device=None, profile=None, rigid_start=None
             raise SceneError(str(exc)) from None
     if scene.cut is not None:
         from ..cuts import cut_simulation, recoil_profile
-        if sim["result"].success:
+        if sim.result.success:
             cut = cut_simulation(sim)
-            if cut["region"].shape == "segment":
-                half = 0.5 * max(6.0 * scene.tissue.cell_width_um, cut["region"].width_um)
-                cut["profile"] = recoil_profile(cut, cut["region"], np.linspace(-half, half, 17))
-            sim["cut"] = cut
+            if cut.region.shape == "segment":
+                half = 0.5 * max(6.0 * scene.tissue.cell_width_um, cut.region.width_um)
+                cut = replace(cut, profile=recoil_profile(cut, cut.region, np.linspace(-half, half, 17)))
+            sim = sim.with_cut(cut)
             log.info("cut: %d triangles at residual %g, viscosity %g gamma_max; largest in-plane recoil %.3g um "
-                     "(the pattern's shape, not its magnitude)", int(cut["cut"].sum()), cut["residual"],
-                     cut["viscosity"], float(cut["recoil"][:, :2].abs().max()))
+                     "(the pattern's shape, not its magnitude)", int(cut.cut.sum()), cut.residual,
+                     cut.viscosity, float(cut.recoil[:, :2].abs().max()))
         else:
             log.warning("the equilibrium did not converge: no cut")
     summary = _summary(sim, time.perf_counter() - t0)
-    if sim.get("cut") is not None:
-        summary["cut_triangles"] = int(sim["cut"]["cut"].sum())
-        summary["cut_max_inplane_recoil_um"] = float(sim["cut"]["recoil"][:, :2].abs().max())
-        summary["cut_step_ok"] = bool(sim["cut"]["ok"])
-        if "relaxed" in sim["cut"]:
-            summary["cut_relax_success"] = sim["cut"]["relaxed"]["success"]
-            summary["cut_relax_message"] = sim["cut"]["relaxed"]["message"]
+    if sim.cut is not None:
+        summary["cut_triangles"] = int(sim.cut.cut.sum())
+        summary["cut_max_inplane_recoil_um"] = float(sim.cut.recoil[:, :2].abs().max())
+        summary["cut_step_ok"] = bool(sim.cut.ok)
+        if sim.cut.relaxed is not None:
+            summary["cut_relax_success"] = sim.cut.relaxed.success
+            summary["cut_relax_message"] = sim.cut.relaxed.message
         # a cut scene succeeds when its cut does: the first step, and the relaxation if asked for
         if not summary["cut_step_ok"]:
             summary.update(success=False, message=f"the cut's first step failed (after: {summary['message']})")
