@@ -86,6 +86,7 @@ def test_relative_rule_is_looser_on_finer_meshes():
     assert out[1] > 3 * out[0]
 
 
+@pytest.mark.slow
 def test_float32_below_its_floor_is_refused_and_a_stall_stops_early():
     n = 1
     floor = FLOAT32_TRACTION_FLOOR * n * 4.6 / 6.0

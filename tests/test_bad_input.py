@@ -218,6 +218,7 @@ def test_profile_ending_inside_the_tissue_is_reported(tmp_path):
 
 # -- logging ---------------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_logging_follows_verbosity(tmp_path):
     s = scene(tmp_path, SMALL.replace("png = false", "png = true"))
     rc, out, err = cli("run", s, "--out", tmp_path / "o")
@@ -228,6 +229,7 @@ def test_logging_follows_verbosity(tmp_path):
     assert rc == 0 and "newton 1" in err and "matplotlib" not in err and "findfont" not in err
 
 
+@pytest.mark.slow
 def test_threads_and_help(tmp_path):
     clean_error(*cli("--threads", "0", "run", scene(tmp_path, SMALL), "--out", tmp_path / "o"), "--threads")
     for args in (["--help"], ["msm", "--help"], ["fit", "--help"]):

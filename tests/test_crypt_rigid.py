@@ -38,6 +38,7 @@ def test_centre_pushes_axisymmetric_balanced(crypt):
     assert r.quality["n_flipped"] == 0
 
 
+@pytest.mark.slow
 def test_traction_profile_converges_under_refinement():
     """The default 127-cell crypt at refinements 1, 2, 3 (the pattern needs the full patch:
     on smaller patches the transit-amplifying ring sits against the rim). The centre
@@ -57,6 +58,7 @@ def test_traction_profile_converges_under_refinement():
     assert d2 < 0.5 * d1, (d1, d2)
 
 
+@pytest.mark.slow
 def test_continuation_reaches_the_direct_equilibrium():
     """``[solver] continuation = 1`` (relax at n = 1, prolong, finish at n = 2) ends at the same
     equilibrium as a direct relax at n = 2, to well under the profile's refinement change."""
@@ -75,6 +77,7 @@ def test_continuation_reaches_the_direct_equilibrium():
     assert abs(ea - eb) < 5e-5 * abs(ea)
 
 
+@pytest.mark.slow
 def test_continuation_reports_a_collapse_at_a_coarse_level(tmp_path):
     """A pattern without equilibrium collapses already at the coarse level: the run ends with
     the collapse named (not a crash), the positions prolonged to the scene's mesh, and the

@@ -26,6 +26,7 @@ def test_same_root_seed_same_members():
         EnsembleSpec(n=2, sd={"gamma_max": 0.1})
 
 
+@pytest.mark.slow
 def test_serial_and_pool_agree_failures_are_reported_and_runs_resume(tmp_path):
     sc = default_scene().updated(SMALL)
     serial = run_ensemble(sc, SPEC, tmp_path / "serial")
@@ -122,6 +123,7 @@ def test_sign_change_radius():
     assert np.isnan(sign_change_radius(r, np.array([1.0, 1.0, 0.5, 0.2])))
 
 
+@pytest.mark.slow
 def test_dask_local_cluster_agrees_with_serial_and_writes_the_summary(tmp_path):
     from distributed import LocalCluster
     sc = default_scene().updated(SMALL)

@@ -2,6 +2,8 @@
 import importlib.util
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -54,6 +56,7 @@ def test_benchmark_helpers():
     assert 0 < a < 400 and 190 < b - a < 260
 
 
+@pytest.mark.slow
 def test_fit_gamma_max_smoke(tmp_path):
     res = _load("fit_gamma_max").main(tmp_path, smoke=True)
     assert (tmp_path / "fit_gamma_max.json").exists()
@@ -66,6 +69,7 @@ def test_fit_gamma_max_smoke(tmp_path):
     assert gel["converged"] and gel["estimate"] > rigid["estimate"]   # a soft gel lowers the tractions
 
 
+@pytest.mark.slow
 def test_bench_fit_smoke(tmp_path):
     res = _load("bench_fit").main(smoke=True, reps=1, out=tmp_path / "f.json")
     assert (tmp_path / "f.json").exists() and res["relax_success"]
@@ -74,6 +78,7 @@ def test_bench_fit_smoke(tmp_path):
     assert res["machine"]["dtype"] == "float64"
 
 
+@pytest.mark.slow
 def test_robustness_map_smoke(tmp_path):
     res = _load("robustness_map").main(tmp_path, smoke=True)
     assert (tmp_path / "robustness_map.json").exists() and (tmp_path / "robustness_map.png").exists()
@@ -92,6 +97,7 @@ def test_laser_cuts_smoke(tmp_path):
     assert (tmp_path / "laser_cuts.json").exists()
 
 
+@pytest.mark.slow
 def test_basal_tension_sensitivity_smoke(tmp_path):
     """The directions the full run measured (docs/benchmarks.md), at smoke size (4 rings on
     rollers, lateral 0.15): raising the baseline lowers the peak on both substrates and the
@@ -109,6 +115,7 @@ def test_basal_tension_sensitivity_smoke(tmp_path):
     assert (tmp_path / "basal_tension_sensitivity.json").exists()
 
 
+@pytest.mark.slow
 def test_bench_ensemble_smoke(tmp_path):
     res = _load("bench_ensemble").main(smoke=True, out=tmp_path / "e.json")
     assert res["summary"]["same_results"] and {r["path"] for r in res["rows"]} == {"serial", "pool", "dask"}

@@ -137,6 +137,7 @@ def test_exact_inverse_gamma_max_on_a_gel(gel):
     assert fit.success and abs(fit.pooled[0] / 3.1 - 1) < 1e-6
 
 
+@pytest.mark.slow
 def test_gamma_max_and_E_on_a_stiff_gel_are_not_identifiable():
     """On a 100 kPa gel the normal traction hardly depends on E: reported, not returned as confident."""
     sc = default_scene().updated({**SMALL, **GEL, "substrate.E_kPa": 100.0})
@@ -148,6 +149,7 @@ def test_gamma_max_and_E_on_a_stiff_gel_are_not_identifiable():
     assert fit.condition > 1e3
 
 
+@pytest.mark.slow
 def test_cli_fit_two_parameters_writes_the_documented_outputs(tmp_path, rigid, capsys):
     """``cryptinfer fit --fit gamma_max,lateral`` on two crypts made by the model (lateral 0.15):
     pooled and per-crypt estimates, Gauss-Newton errors, correlation, identifiability."""

@@ -90,6 +90,7 @@ def _never_false_converged(r, mono):
         assert r.message  # says why
 
 
+@pytest.mark.slow
 def test_hard_young_angle_converges_under_refinement():
     """gamma_b / gamma = 0.9: contact angle 154.2 deg, a nearly spherical cell on a small
     contact disc. Converges, and the angle error falls with refinement."""

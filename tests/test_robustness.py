@@ -4,6 +4,7 @@ rim, the 8-ring patch at refinement 2, and the pre-run warning for a pattern tha
 import logging
 
 import numpy as np
+import pytest
 
 from cryptinfer.inference import unit_profile
 from cryptinfer.scene import default_scene
@@ -21,6 +22,7 @@ def test_default_is_the_study_regime_with_a_stress_free_margin():
     assert margin_tension(s.updated({"tension.lateral": 0.25}))["tension"] < -0.8   # the old default: compressed
 
 
+@pytest.mark.slow
 def test_profile_does_not_depend_on_the_patch_size():
     """Refinement 1, the default (elastic) rim: the profile inside r < 4 cell widths changes by
     less than 3% of its peak from 8 to 10 rings, and the transit-amplifying zone's pull has a
@@ -39,6 +41,7 @@ def test_profile_does_not_depend_on_the_patch_size():
     assert abs(pull[8] - pull[10]) < 0.1 * abs(pull[10]), pull
 
 
+@pytest.mark.slow
 def test_eight_rings_at_refinement_two():
     sim = simulate(default_scene().updated({"tissue.rings": 8}))
     assert sim.result.success, sim.result.message
