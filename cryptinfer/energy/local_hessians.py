@@ -4,11 +4,10 @@ The preconditioner and the element HVP need the exact 9 x 9 Hessian of every tri
 local energy at each build (:func:`~cryptinfer.solver.precond.element_blocks`). Autograd
 gets them with one backward pass per block row through the double-backward graph; the
 formulas below give the same blocks to round-off (``tests/test_local_hessians.py``) from a
-few batched 3 x 3 products, assembled block by block (no small batched matmuls: at
-11 328 triangles each costs 2-6 ms in torch, more than the formulas themselves). Terms on
-the same triangles are summed as blocks and mapped to node coordinates once
-(:func:`summed_hessian`). Measured on one core, 11 328 triangles (the 37-cell monolayer at
-n = 4) with tension, volume and regulariser: 22 ms against 54 ms by autograd per build.
+few batched 3 x 3 products, assembled block by block (no small batched matmuls: in torch
+each costs more than the formulas themselves). Terms on the same triangles are summed as
+blocks and mapped to node coordinates once (:func:`summed_hessian`); a build costs less than
+half of autograd's (docs/solver.md, "Design choices").
 
 Notation, for a triangle with corners ``x0, x1, x2`` (..., 3): edges ``a = x1 - x0``,
 ``b = x2 - x0``, ``c = a x b`` (twice the vector area), ``s = |c|``, ``n = c / s``;

@@ -21,7 +21,7 @@ Volumetric formulation (``volumetric=``):
   mixed displacement-pressure method with a continuous linear pressure eliminated by a
   lumped projection, one volume constraint per node. Under homogeneous deformation it is
   the same energy as ``"element"``; its small-strain limit is linear elasticity with the
-  same ``lam, mu``. The measured locking errors of both are in the README.
+  same ``lam, mu``. The measured locking errors of both are in docs/benchmarks.md.
 
 The Hessian of the nodal term is ``U''(J_a)/V_a g_a g_a^T + U'(J_a) Hess v_a`` with
 ``g_a = grad v_a``: the second part is element-local (a weighted tetrahedron volume), the

@@ -17,12 +17,10 @@ nodes lie on the coarse chords and move out by the sagitta, while the smooth sha
 already right. Unpreconditioned CG resolves such local errors in a few products, so with a
 loose fine tolerance ``fine_precond="none"`` spares the fine level its preconditioner build,
 the first on that sparsity pattern (ordering, assembly map, PSD projection, factorisation) and
-most of what a fine Newton step costs: at 24 576 triangles, with coarse levels and the fine
-level to 1e-3, the continuation takes 1.73 s with it and 0.83 s without (1.24 s and 0.76 s in
-a second run). With a tight tolerance the smooth error matters again and CG without a preconditioner slows down
-sharply (measured at 24 576 triangles with coarse levels to 1e-3 and the fine level to 1e-6:
-1270 products instead of 74), so the default keeps ``options.newton.precond``. The sphere
-table of ``experiments/bench_relax.py`` measures both against time.
+most of what a fine Newton step costs. With a tight tolerance the smooth error matters again
+and CG without a preconditioner needs many times more products, so the default keeps
+``options.newton.precond``. The sphere table of ``experiments/bench_relax.py`` measures both
+against time (docs/solver.md, "Design choices").
 """
 from __future__ import annotations
 

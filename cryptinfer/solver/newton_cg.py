@@ -47,11 +47,11 @@ class NewtonOptions:
     max_iter : Newton steps.  max_cg : HVPs per Newton step.
     precond : "lu" | "jacobi" | "none".  hvp_mode : "auto" (default) | "reverse" |
     "element" | "forward" (see :class:`~cryptinfer.solver.objective.Objective`; all exact
-    HVPs). An element HVP is the cheapest product (0.2-0.35 of a gradient against 0.8-0.9
-    for double backward), but it needs the element Hessian blocks at its Newton step (4-6
-    gradients for the vertex model's closed forms, more by autograd); "auto" uses element products at the Newton steps whose
+    HVPs). An element HVP is the cheapest product (a fraction of a gradient, where double
+    backward costs about one), but it needs the element Hessian blocks at its Newton step
+    (several gradients' worth); "auto" uses element products at the Newton steps whose
     preconditioner is rebuilt (the blocks are computed then anyway) and double backward at
-    the others (measured in ``experiments/bench_relax.py``); :func:`~cryptinfer.solver.relax`
+    the others (``experiments/bench_relax.py``; docs/solver.md); :func:`~cryptinfer.solver.relax`
     with Gauss-Newton preconditioner blocks (which do not need the exact ones) runs "auto" as
     "reverse". "forward" does not support the
     slaved parametrisation (no forward-mode AD through the sparse basis product).

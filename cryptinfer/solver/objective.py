@@ -93,7 +93,7 @@ class Objective:
         if self._graph is not None:
             zz, g = self._graph
             # the scalar form: passing ``v`` as grad_outputs makes torch 2.13 import sympy
-            # (about 0.4 s) on the first call, for the same product
+            # on the first call (a fixed cost per process), for the same product
             (hv,) = torch.autograd.grad(torch.dot(g, v), zz, retain_graph=True)
             return hv.detach()
         _, hv = torch.func.jvp(self._gradfn, (self._z,), (v,))

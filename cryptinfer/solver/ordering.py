@@ -2,12 +2,11 @@
 dissection by breadth-first level sets.
 
 SuperLU's own orderings (scipy) are minimum degree (MMD) and COLAMD. On the slaved
-free-cell sphere, MMD's ordering of the reduced preconditioner costs more than the
-numeric factorisation it orders (0.11 of 0.27 s at 24 576 facets, 2.1 of 2.6 s at
-98 304), and its factors are slower to compute than those of a nested-dissection ordering
-with the same fill (0.16 against 0.075 s at 24 576 facets: the separators give SuperLU
-larger supernodes). Scipy has no AMD or METIS, so this module orders by nested dissection
-(George's automatic nested dissection, level-synchronous):
+free-cell sphere, MMD's ordering of the reduced preconditioner costs about as much as the
+numeric factorisation it orders, or more, and its factors are slower to compute than those
+of a nested-dissection ordering with the same fill (the separators give SuperLU larger
+supernodes; docs/solver.md, "Design choices"). Scipy has no AMD or METIS, so this module
+orders by nested dissection (George's automatic nested dissection, level-synchronous):
 
 1. Dense rows (AMD's rule: more than ``max(16, 10 sqrt(n))`` entries; e.g. the vertex
    coordinates of the slaved free cell, each coupled to a third of the nodes) are left out of
@@ -24,11 +23,11 @@ larger supernodes). Scipy has no AMD or METIS, so this module orders by nested d
    of one round are handled together (one multi-source BFS per sweep over the whole
    graph), so the cost is a few graph sweeps per round and about ``log2(n / leaf)`` rounds.
 
-On the free-cell sphere's preconditioner (24 576 / 98 304 facets) this gives 9% / 8% less
-fill than MMD in 0.06-0.09 / 0.3-0.4 s. On monolayers and gels, whose many moderately
-dense rows (vertex coordinates coupled to their faces) stay in the graph, the level sets
-are thick and the fill is 1.1-4x MMD's, so the preconditioner uses it only for large
-patterns with dense rows (:func:`~cryptinfer.solver.precond._ordering`).
+On the free-cell sphere's preconditioner this gives less fill than MMD, faster. On
+monolayers and gels, whose many moderately dense rows (vertex coordinates coupled to their
+faces) stay in the graph, the level sets are thick and the fill is larger than MMD's, so
+the preconditioner uses it only for large patterns with dense rows
+(:func:`~cryptinfer.solver.precond._ordering`).
 
 Pieces of at most ``leaf`` nodes keep their natural order.
 """

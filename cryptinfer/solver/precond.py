@@ -23,8 +23,7 @@ Woodbury identity -- never assembled dense.
   pattern is computed once per pattern and kept (a :class:`~cryptinfer.caching.StructureCache`): the map from
   block entries to the CSR storage of ``A`` (assembly is then one ``bincount``), and the
   fill-reducing ordering of the reduced matrix (the factorisation then runs on the
-  pre-permuted matrix without ordering: 44 -> 38 ms per build on the 37-cell monolayer at
-  n = 4): minimum degree, or nested dissection (:mod:`.ordering`) for a large pattern with
+  pre-permuted matrix without ordering): minimum degree, or nested dissection (:mod:`.ordering`) for a large pattern with
   dense rows (:func:`_ordering`). A low-rank part that names an element-local ``substitute`` (the gel's nodal
   volumetric term, one row per node) enters through the substitute's blocks instead of
   Woodbury.
@@ -86,9 +85,9 @@ def _merged(elements, gauss_newton: bool = False):
     (:func:`~cryptinfer.energy.local_hessians.summed_hessian`), ``hessian`` sums those and
     ``psd`` is True.
 
-    Terms are summed before the PSD projection rather than projected one by one: on the free
-    sphere (n = 4, 8) projecting the volume's triangle blocks apart from the areas', or
-    leaving them out of the preconditioner, took 25-40% more CG iterations.
+    Terms are summed before the PSD projection rather than projected one by one: the sum of
+    indefinite parts can be PSD where the parts are not, and projecting them apart (or
+    leaving the volume's blocks out) costs more CG iterations (docs/solver.md).
     """
     groups = {}
     for el in elements:
@@ -143,10 +142,8 @@ def element_blocks(energy, x: torch.Tensor, params, gauss_newton: bool = False):
     (``3(k-1)`` passes): with ``R`` their columns of nodes ``1..k-1`` (the Hessian in the
     differences ``x_a - x_0``), ``H = T^T R T`` (:func:`_difference_map`). Against
     ``vmap(hessian(fn))`` (forward-over-reverse through functorch) it gives the same blocks
-    to round-off (``tests/test_solver_parts.py``) in 2.3-2.4x less time (measured on one
-    core: 21 against 51 ms for 2 832 triangles with every vertex term, 40 against 94 ms for
-    6 144), and without functorch's first-call cost (about 1.6 s of imports and tracing per
-    process). A group whose every member supplies a closed-form ``hessian``
+    to round-off (``tests/test_solver_parts.py``) in less time and without functorch's
+    first-call cost of imports and tracing (docs/solver.md). A group whose every member supplies a closed-form ``hessian``
     (:class:`~cryptinfer.energy.Elements`; the vertex model's triangle terms) skips autograd
     and sums those instead.
     """
@@ -314,9 +311,7 @@ def _assembly_map(blocks, n3):
 
     Built from the node pairs that share an element (``sum_e k_e^2`` of them) rather than
     from every DOF entry (9x as many): the unique, sorted node pairs ``(I, J)`` give each
-    DOF row ``3I + a`` the columns ``3J + b`` of all ``J`` paired with ``I``, in order. Over a
-    sphere continuation to 98 304 triangles (six patterns, the last with 8 million block
-    entries) it took 0.61 s instead of 1.74 s.
+    DOF row ``3I + a`` the columns ``3J + b`` of all ``J`` paired with ``I``, in order.
     """
     N = n3 // 3
     groups, keys = [], []
@@ -382,10 +377,9 @@ def _ordering(A):
     Minimum degree on ``A + A^T`` (SuperLU's MMD) unless the pattern is large (``n >=
     8000``) and has dense rows (:func:`~cryptinfer.solver.ordering.dense_rows`: the vertex
     coordinates of a slaved free cell, each coupled to a third of the nodes): then nested
-    dissection (:func:`~cryptinfer.solver.ordering.nested_dissection`). On the free-cell sphere
-    at 24 576 facets the ordering plus the factorisation took 0.15 s against MMD's 0.25 s
-    (98 304 facets: 0.65 against 2.4 s), with 8-9% less fill; on monolayers and gels (no
-    dense rows) MMD's factors are 1.1-4x sparser and it stays.
+    dissection (:func:`~cryptinfer.solver.ordering.nested_dissection`), which orders and
+    factorises such patterns faster and with less fill; on monolayers and gels (no dense
+    rows) minimum degree's factors are sparser (docs/solver.md, "Design choices").
     """
     if A.shape[0] >= _ND_MIN and dense_rows(A).any():
         return nested_dissection(A), None
@@ -431,9 +425,8 @@ def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift
     ``block_kind``: "projected" (exact element blocks, each projected onto the PSD cone) or
     "gauss-newton" (the closed-form Gauss-Newton blocks of the vertex model's triangle terms,
     PSD by construction, so no eigendecomposition; other groups stay projected exact blocks;
-    passed ``blocks`` are not used). Measured (``experiments/bench_relax.py``): on the
-    37-cell crypt-like monolayer at n = 4, Gauss-Newton blocks took 89 HVPs instead of 154
-    and 1.4-1.5x less time; on the free sphere they took 313 instead of 197.
+    passed ``blocks`` are not used). Gauss-Newton blocks need fewer products on a held tissue
+    and more on a free cell (docs/solver.md, "Design choices").
     """
     if kind == "none":
         return _Identity()

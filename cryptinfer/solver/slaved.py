@@ -48,7 +48,7 @@ def _csr(indptr, indices, data, shape, dtype, device):
 class _SparseMV(torch.autograd.Function):
     """``A v`` for a constant sparse CSR ``A`` (with its transpose ``At``), differentiable in
     ``v`` to any order (the backward is the same product with ``At``). ``torch.mv`` on CSR
-    is 10-30x faster than ``torch.sparse.mm`` on COO here, but its own backward is not."""
+    is much faster than ``torch.sparse.mm`` on COO here, but its own backward is not."""
 
     @staticmethod
     def forward(ctx, A, At, v):
