@@ -1,7 +1,6 @@
-"""The contract every energy term passes (gradcheck, gradgradcheck, rigid-motion invariance),
-plus exact geometry of undeformed prisms and the regulariser's vanishing at its reference."""
-import math
-
+"""The vertex model's energies beyond the generic contract (tests/test_term_contract.py):
+exact geometry of undeformed prisms, the regulariser's vanishing at its reference and its
+reference memo, the shared triangle geometry, the breakdown, and bad parameters."""
 import numpy as np
 import pytest
 import torch
@@ -33,48 +32,6 @@ def _setup(mono, seed=0):
 
 
 TERMS = [SurfaceTension, VolumePenalty, LineTension, MembraneRegulariser]
-
-
-@pytest.mark.parametrize("Term", TERMS, ids=lambda t: t.__name__)
-def test_gradcheck_and_gradgradcheck(Term):
-    mono = single_cell(n=1)
-    topo, x, params = _setup(mono)
-    term = Term(topo)
-    f = lambda y: term.energy(y, params)
-    xr = x.clone().requires_grad_(True)
-    assert torch.autograd.gradcheck(f, (xr,), eps=1e-6, atol=1e-6)
-    assert torch.autograd.gradgradcheck(f, (xr,), eps=1e-6, atol=1e-5)
-
-
-@pytest.mark.parametrize("Term", TERMS, ids=lambda t: t.__name__)
-def test_gradient_with_respect_to_parameters(Term):
-    """Parameters are call-time tensors: gradients flow to them (e.g. for inference)."""
-    mono = single_cell(n=1)
-    topo, x, params = _setup(mono)
-    key = {"SurfaceTension": "gamma", "VolumePenalty": "kappa", "LineTension": "line_tension",
-           "MembraneRegulariser": "reg_mu"}[Term.__name__]
-    p = dict(params)
-    p[key] = params[key].clone().requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda q: Term(topo).energy(x, dict(p, **{key: q})), (p[key],), eps=1e-6, atol=1e-6)
-
-
-def _rotation(seed=1):
-    q, _ = torch.linalg.qr(torch.randn(3, 3, generator=torch.Generator().manual_seed(seed), dtype=D))
-    return q * torch.sign(torch.det(q))
-
-
-@pytest.mark.parametrize("Term", TERMS, ids=lambda t: t.__name__)
-def test_invariance_under_rigid_motion(Term):
-    mono = hex_monolayer(1, n=2)
-    topo, x, params = _setup(mono)
-    term = Term(topo)
-    e = term.energy(x, params)
-    R, t = _rotation(), torch.tensor([3.0, -2.0, 5.0], dtype=D)
-    p2 = dict(params)
-    if Term is MembraneRegulariser:  # the reference moves with the body
-        p2["X_ref"] = params["X_ref"] @ R.T + t
-    e2 = term.energy(x @ R.T + t, p2)
-    assert torch.isfinite(e) and abs(float(e2 - e)) <= 1e-10 * max(1.0, abs(float(e)))
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 5])
@@ -172,16 +129,6 @@ def test_regulariser_reference_memo_follows_x_ref():
         Xi = X.detach().clone()
         e_inf = float(reg.energy(x, dict(params, X_ref=Xi)))
     assert e_inf == pytest.approx(float(MembraneRegulariser(topo).energy(x, dict(params, X_ref=X.detach()))), rel=1e-14)
-
-
-def test_regulariser_is_infinite_on_inverted_triangle():
-    mono = single_cell(n=1)
-    topo, _, params = _setup(mono)
-    X = torch.as_tensor(mono.X, dtype=D)
-    x = X.clone()
-    apex = mono.tri[mono.tri_face == 0][0]
-    x[apex[0], 0] += 2.0  # drag the apical centre across its polygon edge: fan triangles flip
-    assert math.isinf(float(MembraneRegulariser(topo).energy(x, dict(params, X_ref=X))))
 
 
 def test_breakdown_lists_exactly_the_terms_built():

@@ -67,51 +67,15 @@ def _box(n=2, nu=0.3, volumetric="nodal"):
 
 
 @pytest.mark.parametrize("volumetric", ["nodal", "element"])
-def test_energy_contract(volumetric):
+def test_energy_and_gradient_vanish_at_the_reference(volumetric):
+    """Beyond the generic contract (tests/test_term_contract.py)."""
     g, term, p = _box(volumetric=volumetric)
     X = torch.as_tensor(np.asarray(g.X))
-    x = X + 0.05 * torch.randn(X.shape, generator=torch.Generator().manual_seed(0), dtype=D)
     f = lambda y: term.energy(y, p)
-    xr = x.clone().requires_grad_(True)
-    assert torch.autograd.gradcheck(f, (xr,), eps=1e-6, atol=1e-6)
-    assert torch.autograd.gradgradcheck(f, (xr,), eps=1e-6, atol=1e-5)
-    # gradients with respect to the moduli (inference through the gel)
-    lam = p["gel_lam"].clone().requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda q: term.energy(x, dict(p, gel_lam=q)), (lam,), eps=1e-6, atol=1e-6)
-    # rigid motion of the current configuration leaves the energy unchanged
-    q, _ = torch.linalg.qr(torch.randn(3, 3, generator=torch.Generator().manual_seed(1), dtype=D))
-    R = q * torch.sign(torch.det(q))
-    e, e2 = f(x), f(x @ R.T + torch.tensor([1.0, -2.0, 0.5], dtype=D))
-    assert abs(float(e2 - e)) <= 1e-10 * abs(float(e))
-    # zero energy and zero gradient at the reference
     xr = X.clone().requires_grad_(True)
     e0 = f(xr)
     (g0,) = torch.autograd.grad(e0, xr)
     assert abs(float(e0)) < 1e-14 and float(g0.abs().max()) < 1e-14
-    # the element Hessian blocks + low-rank part are the exact Hessian (as the HVP uses them)
-    from cryptinfer.solver.objective import DofMap, Objective
-    from cryptinfer.energy import Energy
-    dofs = DofMap.from_masks(len(X))
-    v = torch.randn(3 * len(X), generator=torch.Generator().manual_seed(2), dtype=D)
-    ob_e = Objective(Energy([term]), p, dofs, x, hvp_mode="element")
-    ob_r = Objective(Energy([term]), p, dofs, x, hvp_mode="reverse")
-    z = dofs.gather(x)
-    ob_e.set_point(z)
-    ob_r.set_point(z)
-    assert torch.allclose(ob_e.hvp(v), ob_r.hvp(v), rtol=1e-10, atol=1e-12)
-
-
-@pytest.mark.parametrize("volumetric", ["nodal", "element"])
-def test_inverted_tetrahedra_give_inf_never_nan(volumetric):
-    g, term, p = _box(volumetric=volumetric)
-    X = torch.as_tensor(np.asarray(g.X)).clone()
-    x = X.clone()
-    x[g.tets[0, 0]] = X[np.asarray(g.tets[0, 1:])].mean(0) * 2 - X[g.tets[0, 0]]  # reflect a corner through its face
-    assert math.isinf(float(term.energy(x, p)))
-    xr = x.clone().requires_grad_(True)
-    e = term.energy(xr, p)
-    (gr,) = torch.autograd.grad(e, xr)
-    assert not torch.isnan(gr).any()
 
 
 def test_step_limit_is_the_first_inversion_along_the_ray():

@@ -1,6 +1,7 @@
-"""The elastic rim (cryptinfer.energy.rim): derivatives, the margin's pull against its
-analytic value, local balance of a uniform margin at every refinement, and the rim's
-vertical edges sharing one radial coordinate in the slaved parametrisation."""
+"""The elastic rim (cryptinfer.energy.rim) beyond the generic contract
+(tests/test_term_contract.py): the margin's pull against its analytic value, local balance
+of a uniform margin at every refinement, and the rim's vertical edges sharing one radial
+coordinate in the slaved parametrisation."""
 import numpy as np
 import pytest
 import torch
@@ -17,25 +18,6 @@ W, H = 6.0, 18.0
 def _params(ga=0.3, gb=0.3, gl=0.1, mu=0.32):
     return {"rim_shear_modulus": torch.tensor(mu, dtype=D), "rim_apical": torch.tensor(ga, dtype=D),
             "rim_basal": torch.tensor(gb, dtype=D), "rim_lateral": torch.tensor(gl, dtype=D)}
-
-
-def test_gradients_elements_and_hessian_blocks():
-    mono = hex_monolayer(2, width=W, height=H, n=2)
-    term = ElasticRim(mono)
-    g = torch.Generator().manual_seed(0)
-    x = torch.as_tensor(np.array(mono.X), dtype=D) + 0.3 * torch.randn(mono.n_nodes, 3, generator=g, dtype=D)
-    p = _params()
-    xr = x.clone().requires_grad_(True)
-    assert torch.autograd.gradcheck(lambda y: term.energy(y, p), (xr,), eps=1e-6, atol=1e-6)
-    q = {k: v.clone().requires_grad_(True) for k, v in p.items()}
-    assert torch.autograd.gradcheck(lambda *v: term.energy(x, dict(zip(q, v))), tuple(q.values()), eps=1e-6, atol=1e-6)
-    el = term.elements(x, p)
-    assert float(sum(e.fn(x[e.idx], *e.args).sum() for e in el)) == pytest.approx(float(term.energy(x, p)), rel=1e-14)
-    s = el[0]   # the springs' closed-form Hessian against autograd
-    xe = x[s.idx]
-    Hc = s.hessian(xe, *s.args)
-    Ha = torch.func.vmap(torch.func.hessian(lambda y, *a: s.fn(y[None], *(v[None] for v in a))[0]))(xe, *s.args)
-    assert torch.allclose(Hc, Ha.reshape(Hc.shape), atol=1e-12)
 
 
 @pytest.mark.parametrize("n", [1, 2, 3])

@@ -94,6 +94,8 @@ class Objective:
             zz, g = self._graph
             # the scalar form: passing ``v`` as grad_outputs makes torch 2.13 import sympy
             # on the first call (a fixed cost per process), for the same product
+            if not g.requires_grad:   # an energy linear in x (a dead load alone): H = 0
+                return torch.zeros_like(v)
             (hv,) = torch.autograd.grad(torch.dot(g, v), zz, retain_graph=True)
             return hv.detach()
         _, hv = torch.func.jvp(self._gradfn, (self._z,), (v,))
