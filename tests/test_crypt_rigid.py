@@ -162,6 +162,7 @@ def test_experiment_smoke(tmp_path):
     spec.loader.exec_module(mod)
     s = mod.main(tmp_path / "e", smoke=True, overrides={"tissue.rings": 4, "substrate.rim": "rollers"})
     assert s["success"] and s["peak_push_kPa"] > 0 and s["peak_push_kPa"] > s["peak_pull_kPa"]
+    assert s["cells"] == 61 and [s["peak_push_kPa"], s["peak_pull_kPa"]] == pytest.approx([0.1119, -0.01997], rel=0.02)
     assert (tmp_path / "e" / "summary.json").exists()
 
 

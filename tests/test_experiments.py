@@ -1,4 +1,6 @@
-"""Experiment and benchmark scripts run at smoke size, so they never rot."""
+"""Experiment and benchmark scripts run at smoke size, so they never rot: each asserts the
+numbers its smoke run gives (stored here with tolerances that cover the solvers' stopping
+tolerances, not a change of the physics), besides what must hold at any size."""
 import importlib.util
 from pathlib import Path
 
@@ -23,6 +25,8 @@ def test_bench_relax_smoke(tmp_path):
     assert res["machine"]["dtype"] == "torch.float64"
     assert {r["method"].split()[0] for r in res["sphere"]} == {"direct", "c2f"}
     assert all(r["success"] and 0 < r["area_rel_error"] < 0.1 for r in res["sphere"])
+    # the sphere's area error against Laplace's law, direct at n = 2 and continued to n = 4
+    assert [r["area_rel_error"] for r in res["sphere"]] == pytest.approx([0.01402, 0.003500, 0.003512], rel=0.03)
 
 
 def test_bench_gel_smoke(tmp_path):
@@ -32,6 +36,12 @@ def test_bench_gel_smoke(tmp_path):
     assert all(r["converged"] for r in res["locking"])
     assert res["scene"][0]["success"] and res["scene"][0]["gel_tets"] > 0
     assert res["accuracy"][0]["lbfgs_wall_s"] > 0
+    # the layer problem's error (standard tets lock at nu = 0.499, the nodal formulation less)
+    err = {(r["volumetric"], r["nu"]): r["err"] for r in res["locking"]}
+    assert [err["element", 0.3], err["element", 0.499], err["nodal", 0.3], err["nodal", 0.499]] == \
+        pytest.approx([0.2241, 0.9548, 0.1826, 0.5856], abs=0.005)
+    assert res["accuracy"][0]["err"] == pytest.approx(0.1981, abs=0.005)
+    assert res["scene"][0]["indentation_um"] == pytest.approx(0.3929, rel=0.02)
 
 
 def test_crypt_soft_vs_stiff_smoke(tmp_path):
@@ -39,6 +49,8 @@ def test_crypt_soft_vs_stiff_smoke(tmp_path):
     rows = {r["substrate"]: r for r in res["rows"]}
     assert rows["soft"]["success"] and rows["stiff"]["success"]
     assert rows["soft"]["indentation_um"] > rows["stiff"]["indentation_um"] > 0
+    assert [rows["soft"]["indentation_um"], rows["stiff"]["indentation_um"]] == pytest.approx([0.6619, 0.1156], rel=0.03)
+    assert [rows[k]["peak_push_kPa"] for k in ("rigid", "soft", "stiff")] == pytest.approx([0.0814, 0.0441, 0.0751], rel=0.03)
     assert (tmp_path / "svs" / "table.md").exists() and (tmp_path / "svs" / "soft" / "gel.vtu").exists()
 
 
@@ -61,12 +73,15 @@ def test_fit_gamma_max_smoke(tmp_path):
     res = _load("fit_gamma_max").main(tmp_path, smoke=True)
     assert (tmp_path / "fit_gamma_max.json").exists()
     est = res["methods"][0]["estimate"]
+    assert res["truth"]["sample_mean"] == pytest.approx(4.522, abs=5e-4)    # the seeded draw
+    assert est == pytest.approx(4.674, rel=0.01)
     assert 0.5 * res["truth"]["sample_mean"] < est < 2.0 * res["truth"]["sample_mean"]
     b = res["methods"][1]
     assert b["low"] < est < b["high"]
     assert 0.0 <= res["coverage"]["bootstrap"] <= 1.0 and res["repeats"] == 10
     rigid, gel = res["substrates"]
     assert gel["converged"] and gel["estimate"] > rigid["estimate"]   # a soft gel lowers the tractions
+    assert gel["estimate"] == pytest.approx(5.274, rel=0.02)
 
 
 @pytest.mark.slow
@@ -75,6 +90,9 @@ def test_bench_fit_smoke(tmp_path):
     assert (tmp_path / "f.json").exists() and res["relax_success"]
     assert res["rows"][0]["wall_s"] > 0 and all(r["ratio"] > 0 for r in res["rows"])
     assert res["gradient"]["max_rel_difference"] < 1e-2 and abs(res["gel_fit"]["estimate"] / 3.4 - 1) < 0.2
+    adj = res["gradient"]["adjoint"]   # d(observed traction)/d(parameter) at the smoke scene
+    assert [adj["gamma_max"], adj["apical_peak"], adj["lateral"]] == pytest.approx([0.013463, 0.010211, 0.32004], rel=0.01)
+    assert res["gel_fit"]["estimate"] == pytest.approx(3.331, rel=0.02)
     assert res["machine"]["dtype"] == "float64"
 
 
@@ -94,6 +112,9 @@ def test_laser_cuts_smoke(tmp_path):
     assert len(rows) == 4 and all(r["step_ok"] and r["triangles"] > 0 for r in rows)
     assert max(r["peak_relative"] for r in rows) == 1.0
     assert all(0 < r["decay_length_um"] < 30 for r in rows)
+    assert [r["triangles"] for r in rows] == [36, 32, 9, 9]
+    assert [r["peak_relative"] for r in rows] == pytest.approx([1.0, 0.936, 0.616, 0.622], abs=0.02)
+    assert [r["decay_length_um"] for r in rows] == pytest.approx([22.5, 22.5, 21.7, 10.2], abs=1.0)
     assert (tmp_path / "laser_cuts.json").exists()
 
 
