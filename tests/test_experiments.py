@@ -141,3 +141,19 @@ def test_bench_ensemble_smoke(tmp_path):
     res = _load("bench_ensemble").main(smoke=True, out=tmp_path / "e.json")
     assert res["summary"]["same_results"] and {r["path"] for r in res["rows"]} == {"serial", "pool", "dask"}
     assert all(r["converged"] == r["members"] for r in res["rows"]) and res["machine"]["dtype"] == "float64"
+
+
+def test_benchmark_tables_are_generated_from_the_committed_json():
+    """docs/benchmarks.md is what experiments/render_benchmarks.py makes of the committed JSON,
+    and every table on the page sits under a marker naming its JSON (none pasted by hand)."""
+    render = _load("render_benchmarks")
+    doc = ROOT / "docs" / "benchmarks.md"
+    text = doc.read_text()
+    assert render.render(text) == text, "run python experiments/render_benchmarks.py"
+    lines = text.split("\n")
+    starts = [i for i, l in enumerate(lines) if l.startswith("|") and not lines[i - 1].startswith("|")]
+    assert starts and all(render.MARKER.match(lines[i - 1].strip()) for i in starts)
+    # the renderer's column forms
+    rows = {"r": [{"a": 2.0, "b": 4.0, "s": 0.5}]}
+    assert render._table(rows, "r | a, a/b as ratio, a+-s*1000 as mean (x1000)") == \
+        ["| a | ratio | mean (x1000) |", "|---|---|---|", "| 2 | 2 (0.5x) | 2e+03 +- 500 |"]
