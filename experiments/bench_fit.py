@@ -149,7 +149,7 @@ def main(smoke: bool = False, reps: int = 2, out=None) -> dict:
     rows += r3
     print(markdown_table(rows, ["comparison", "case", "wall_s", "ratio"]))
     print(f"adjoint against FD: largest relative difference {grad['max_rel_difference']:.2e}")
-    result = {"rows": rows, "gamma_max_mN_per_m": fit["fit"].pooled, "relax_success": bool(sim.result.success),
+    result = {"rows": rows, "gamma_max_mN_per_m": fit.fit.pooled, "relax_success": bool(sim.result.success),
               "gradient": grad, "gel_fit": gel_out, "scene": scene.to_dict(), "gel_scene": gel.to_dict(), "reps": reps,
               "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "threads": torch.get_num_threads(),
                           "dtype": scene.solver.dtype, "torch": torch.__version__, "numpy": np.__version__,

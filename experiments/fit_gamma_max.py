@@ -57,7 +57,7 @@ def main(out: str | Path | None = None, smoke: bool = False, repeats: int = 40, 
     scene = default_scene().updated({**ov, **({"tissue.refinement": 1} if smoke else {})})
     fw = truth["observation"]["filter_width_um"]
     res = fit_rigid(scene, data, filter_width=fw, bootstrap=bootstrap, seed=seed)
-    f = res["fit"]
+    f = res.fit
     b = f.bootstrap
     rows = [
         {"method": "per-crypt spread (SD, SE of mean)", "estimate": f.pooled, "sd": f.sd, "se": f.se,
@@ -98,7 +98,7 @@ def main(out: str | Path | None = None, smoke: bool = False, repeats: int = 40, 
                         "population_mean": truth["population"]["mean"], "population_sd": truth["population"]["sd"]},
               "methods": rows, "per_crypt": per, "coverage": {k: v / n_rep for k, v in cover.items()},
               "repeats": n_rep, "scene": scene.to_dict(), "filter_width_um": fw,
-              "relax_wall_time_s": float(res["sim"].result.wall_time),
+              "relax_wall_time_s": float(res.sim.result.wall_time),
               "substrates": [rigid_row, gel_row], "gel_scene": gel_scene.to_dict()}
     print(f"truth: sample mean {g_true.mean():.3f}, SD {g_true.std(ddof=1):.3f} mN/m "
           f"(population {truth['population']['mean']} +- {truth['population']['sd']})")

@@ -13,13 +13,13 @@
 from .datasets import TractionDataset, read_traction_dataset
 from .linear import LinearFit, bootstrap_pooled, fit_gamma_max_linear
 from .observe import bin_edges, observe_normal_traction
-from .rigid import RigidFitError, fit_rigid, unit_profile
+from .rigid import RigidFit, RigidFitError, fit_rigid, unit_profile
 from .parameters import PARAMETERS, SceneParameters
 from .implicit import AdjointError, Equilibrium, equilibrium_positions
 from .forward import ForwardError, ForwardModel
 from .nonlinear import NonlinearFit, fit_nonlinear
 
 __all__ = ["TractionDataset", "read_traction_dataset", "LinearFit", "bootstrap_pooled", "fit_gamma_max_linear",
-           "bin_edges", "observe_normal_traction", "RigidFitError", "fit_rigid", "unit_profile",
+           "bin_edges", "observe_normal_traction", "RigidFit", "RigidFitError", "fit_rigid", "unit_profile",
            "PARAMETERS", "SceneParameters", "AdjointError", "Equilibrium", "equilibrium_positions", "ForwardError",
            "ForwardModel", "NonlinearFit", "fit_nonlinear"]

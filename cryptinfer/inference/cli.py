@@ -183,7 +183,7 @@ def _run(args) -> int:
         except RigidFitError as exc:
             print(f"cryptinfer fit: {exc}", file=sys.stderr)
             return 1
-        options["filter_width_um"] = out["filter_width_um"]
+        options["filter_width_um"] = out.filter_width_um
         summary = fit_summary(out, data, scene, options)
         if spec is not None:
             from .ensemble_fit import fit_rigid_ensemble
@@ -198,7 +198,7 @@ def _run(args) -> int:
                   f"SE {ens['se_total_mN_per_m']:.3g} (data {ens['se_data_mN_per_m']:.3g}, pattern "
                   f"{ens['sd_pattern_mN_per_m']:.3g}) mN/m")
         files = write_fit(args.out, data, summary, rigid_arrays(out, data), png=not args.no_png)
-        f = out["fit"]
+        f = out.fit
         b = f.bootstrap
         print(f"  gamma_max = {f.pooled:.4g} mN/m (pooled); across crypts: SD {f.sd:.3g}, SE {f.se:.3g} mN/m; "
               f"Gauss-Newton SE {f.se_gauss_newton:.3g} mN/m"

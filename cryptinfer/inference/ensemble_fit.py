@@ -44,7 +44,7 @@ def fit_rigid_ensemble(scene: Scene, data, spec: EnsembleSpec, filter_width: flo
     rows = []
     for m in members(scene, spec):
         try:
-            f = fit_rigid(m["scene"], data, filter_width=filter_width)["fit"]
+            f = fit_rigid(m["scene"], data, filter_width=filter_width).fit
             rows.append({"index": m["index"], "overrides": m["overrides"], "gamma_max_mN_per_m": float(f.pooled),
                          "se_mN_per_m": float(f.se)})
         except Exception as exc:   # a member that does not converge or is refused; the others go on

@@ -35,9 +35,9 @@ log = logging.getLogger(__name__)
 __all__ = ["fit_summary", "nonlinear_summary", "rigid_arrays", "nonlinear_arrays", "write_fit"]
 
 
-def fit_summary(out: dict, data, scene, options: dict) -> dict:
+def fit_summary(out, data, scene, options: dict) -> dict:
     """The JSON-able record of a rigid fit (``out`` from :func:`~cryptinfer.inference.rigid.fit_rigid`)."""
-    fit = out["fit"]
+    fit = out.fit
     return {
         "gamma_max_mN_per_m": fit.pooled,
         "gamma_max_sd_mN_per_m": fit.sd,
@@ -51,11 +51,11 @@ def fit_summary(out: dict, data, scene, options: dict) -> dict:
         "chi2_reduced": fit.chi2_reduced,
         "substrate": "rigid",
         "method": "weighted linear least squares (tractions are proportional to gamma_max on a rigid substrate)",
-        "filter_width_um": out["filter_width_um"],
-        "patch_radius_um": out["patch_radius_um"],
+        "filter_width_um": out.filter_width_um,
+        "patch_radius_um": out.patch_radius_um,
         "data_files": sorted(set(data.sources)),
-        "relax": {"success": bool(out["sim"].result.success), "message": out["sim"].result.message,
-                  "outer_steps": int(out["sim"].result.n_outer), "wall_time_s": float(out["sim"].result.wall_time)},
+        "relax": {"success": bool(out.sim.result.success), "message": out.sim.result.message,
+                  "outer_steps": int(out.sim.result.n_outer), "wall_time_s": float(out.sim.result.wall_time)},
         "scene": scene.to_dict(),
         "options": options,
         "units": {"gamma_max": "mN/m (= nN/um)", "traction": "kPa (= nN/um^2)", "length": "um"},
@@ -149,9 +149,9 @@ def _png(path, data, model, label, note="") -> str | None:
     return tmp
 
 
-def rigid_arrays(out: dict, data) -> tuple[dict, dict, np.ndarray, str]:
+def rigid_arrays(out, data) -> tuple[dict, dict, np.ndarray, str]:
     """``(datasets, units, model profile, label)`` of a rigid linear fit for :func:`write_fit`."""
-    fit, sim = out["fit"], out["sim"]
+    fit, sim = out.fit, out.sim
     res = sim.result
     hist = res.history
     ds = {"model/profile_per_mN_per_m": fit.model_profile,

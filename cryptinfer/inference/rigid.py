@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import torch
 
@@ -11,13 +12,26 @@ from .datasets import TractionDataset
 from .linear import LinearFit, fit_gamma_max_linear
 from .observe import model_radius, observe_normal_traction
 
-__all__ = ["RigidFitError", "check_data_against_model", "unit_profile", "fit_rigid"]
+__all__ = ["RigidFitError", "RigidFit", "check_data_against_model", "unit_profile", "fit_rigid"]
 
 log = logging.getLogger(__name__)
 
 
 class RigidFitError(RuntimeError):
     """The forward model could not be evaluated (the relax did not converge)."""
+
+
+@dataclass(frozen=True)
+class RigidFit:
+    """What :func:`fit_rigid` returns: ``fit`` (:class:`~.linear.LinearFit`: pooled and
+    per-crypt ``gamma_max`` in mN/m and their uncertainties), ``sim`` (the
+    :class:`~cryptinfer.scene.pipeline.Simulation` of the one relax), ``filter_width_um`` (the
+    observation's Gaussian filter, um) and ``patch_radius_um`` (the modelled patch, um)."""
+
+    fit: LinearFit
+    sim: object
+    filter_width_um: float
+    patch_radius_um: float
 
 
 def check_data_against_model(data: TractionDataset, scene: Scene) -> None:
@@ -38,7 +52,7 @@ def check_data_against_model(data: TractionDataset, scene: Scene) -> None:
                                              f"the data", column="r")
 
 
-def unit_profile(sim: dict, r_data, filter_width: float) -> torch.Tensor:
+def unit_profile(sim, r_data, filter_width: float) -> torch.Tensor:
     """(M,) model normal traction per unit ``gamma_max`` (kPa per mN/m) at the data radii, from a
     :func:`~cryptinfer.scene.run.simulate` result on a rigid substrate."""
     mono, res = sim.mono, sim.result
@@ -47,7 +61,7 @@ def unit_profile(sim: dict, r_data, filter_width: float) -> torch.Tensor:
 
 
 def fit_rigid(scene: Scene, data: TractionDataset, filter_width: float | None = None, bootstrap: int = 0,
-              seed: int = 0, level: float = 0.95, callback=None, device=None) -> dict:
+              seed: int = 0, level: float = 0.95, callback=None, device=None) -> RigidFit:
     """Fit ``gamma_max`` to ``data`` with the scene's model on a rigid substrate.
 
     One relax (the shape does not depend on ``gamma_max``), then the closed-form fit of
@@ -62,10 +76,7 @@ def fit_rigid(scene: Scene, data: TractionDataset, filter_width: float | None = 
     bootstrap, seed, level : see :func:`~cryptinfer.inference.linear.bootstrap_pooled`.
     callback : per-outer-step progress of the relax.
 
-    Returns
-    -------
-    dict with ``fit`` (:class:`LinearFit`), ``sim`` (the relax), ``filter_width_um``,
-    ``patch_radius_um``. Raises :class:`RigidFitError` if the relax did not converge.
+    Returns a :class:`RigidFit`. Raises :class:`RigidFitError` if the relax did not converge.
     """
     if scene.substrate.kind != "rigid":
         raise ValueError("fit_rigid needs [substrate] kind = 'rigid'")
@@ -76,4 +87,4 @@ def fit_rigid(scene: Scene, data: TractionDataset, filter_width: float | None = 
         raise RigidFitError(f"the forward relax did not converge: {sim.result.message}")
     m = unit_profile(sim, data.r, fw).detach().cpu().numpy()
     fit: LinearFit = fit_gamma_max_linear(m, data, bootstrap=bootstrap, seed=seed, level=level)
-    return {"fit": fit, "sim": sim, "filter_width_um": fw, "patch_radius_um": model_radius(sim.mono)}
+    return RigidFit(fit=fit, sim=sim, filter_width_um=fw, patch_radius_um=model_radius(sim.mono))
