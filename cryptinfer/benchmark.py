@@ -37,7 +37,7 @@ def peak_rss_mb() -> float:
 
     On Linux ``VmHWM`` of ``/proc/self/status``: ``getrusage``'s ``ru_maxrss`` survives
     ``exec``, so a benchmark child started from a large parent would report the parent's
-    peak (measured: 1.3 GB for a 0.7 GB run). Elsewhere ``ru_maxrss`` (kB on Linux/BSD,
+    peak, not its own. Elsewhere ``ru_maxrss`` (kB on Linux/BSD,
     bytes on macOS).
     """
     try:

@@ -1,7 +1,8 @@
 """Structure caches: what depends only on a mesh's topology or a matrix's sparsity pattern
 is computed once and reused by later solves on the same structure.
 
-Every cache in the package is a :class:`StructureCache`: explicitly keyed (a cheap
+Every structure cache of the package is a :class:`StructureCache` (the few small
+``functools.lru_cache`` tables keyed by plain arguments are not structure caches): explicitly keyed (a cheap
 fingerprint of the structure), confirmed on every hit against the structure it was built
 from (a fingerprint collision costs time, never a wrong result), bounded (least recently
 used entries go first), and guarded by a lock, so solves in several threads may share it.
@@ -25,6 +26,8 @@ from typing import Any, Callable, Hashable
 
 __all__ = ["StructureCache"]
 
+_MISS = object()
+
 
 class StructureCache:
     """A bounded, thread-safe map ``key -> (structure, value)`` whose hits are confirmed.
@@ -39,16 +42,16 @@ class StructureCache:
         self._items: OrderedDict = OrderedDict()
         self._lock = threading.Lock()
 
-    def get(self, key: Hashable, confirm: Callable[[Any], bool]):
+    def get(self, key: Hashable, confirm: Callable[[Any], bool], default=None):
         """The value stored under ``key`` if ``confirm(structure)`` holds for its structure,
-        else None."""
+        else ``default``."""
         with self._lock:
             hit = self._items.get(key)
             if hit is not None:
                 self._items.move_to_end(key)
         if hit is not None and confirm(hit[0]):
             return hit[1]
-        return None
+        return default
 
     def put(self, key: Hashable, structure, value):
         """Store ``(structure, value)`` under ``key`` and return ``value``."""
@@ -62,8 +65,8 @@ class StructureCache:
     def get_or_build(self, key: Hashable, confirm: Callable[[Any], bool], structure,
                      build: Callable[[], Any]):
         """The confirmed value under ``key``, else ``build()`` stored with ``structure``."""
-        v = self.get(key, confirm)
-        return v if v is not None else self.put(key, structure, build())
+        v = self.get(key, confirm, _MISS)
+        return v if v is not _MISS else self.put(key, structure, build())
 
     def clear(self) -> None:
         with self._lock:

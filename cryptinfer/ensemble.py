@@ -282,7 +282,7 @@ def _write_h5(path: Path, result: dict) -> None:
         sv = [r.get("sweep_value") for r in recs]
         if result["spec"]["sweep"] is not None:
             d = write_dataset(f, "members/sweep_value", np.array([np.nan if v is None else float(v) for v in sv]),
-                              "as the swept key")
+                              None)   # the swept key's own unit (attribute key)
             d.attrs["key"] = result["spec"]["sweep"]["key"]
         for k in OBSERVABLES:
             if any(k in r for r in recs):

@@ -3,8 +3,8 @@
 
 - :func:`as_array` converts a tensor (detached, moved to the CPU) or array-like to numpy and
   refuses object arrays (and text, unless asked for);
-- :func:`write_dataset` writes one dataset with a ``units`` attribute (gzip above 4096
-  values; text arrays as variable-length UTF-8 strings);
+- :func:`write_dataset` writes one dataset with a ``units`` attribute (gzip from 4096
+  values on, unless asked not to; text arrays as variable-length UTF-8 strings);
 - :func:`write_tree` writes a nested mapping: mappings become groups, arrays datasets,
   ``str``/``bool``/``int``/``float`` attributes;
 - :func:`write_flat` writes a flat name -> array mapping with root attributes to a temporary
@@ -49,14 +49,15 @@ def as_array(a, what: str, *, text: bool = False) -> np.ndarray:
 
 
 def write_dataset(group: h5py.Group, name: str, data, units: str | None, what: str | None = None,
-                  *, text: bool = False) -> h5py.Dataset:
+                  *, text: bool = False, compress: bool = True) -> h5py.Dataset:
     """Create ``group[name]`` from ``data`` (see :func:`as_array`) with attribute ``units``
-    (none if ``units`` is None). ``name`` may contain '/' (intermediate groups are created)."""
+    (none if ``units`` is None). ``name`` may contain '/' (intermediate groups are created).
+    ``compress``: gzip (level 4) when the dataset has :data:`COMPRESS_ABOVE` values or more."""
     arr = as_array(data, what or name, text=text)
     if arr.dtype.kind in "US":
         arr = np.char.decode(arr, "utf-8") if arr.dtype.kind == "S" else arr
         arr = arr.astype(h5py.string_dtype())
-    kw = {"compression": "gzip", "compression_opts": 4} if arr.size >= COMPRESS_ABOVE else {}
+    kw = {"compression": "gzip", "compression_opts": 4} if compress and arr.size >= COMPRESS_ABOVE else {}
     ds = group.create_dataset(name, data=arr, **kw)
     if units is not None:
         ds.attrs["units"] = units
@@ -85,17 +86,19 @@ def write_tree(group: h5py.Group, tree: Mapping, unit_for: Callable[[str, str], 
             write_dataset(group, k, v, unit_for(f"{group.name}/{k}", k), f"{what}/{k}")
 
 
-def write_flat(path, datasets: Mapping, attrs: Mapping, units: Mapping) -> str:
+def write_flat(path, datasets: Mapping, attrs: Mapping, units: Mapping, compress: bool = False) -> str:
     """Write root attributes ``attrs`` (non-scalar values as JSON) and ``datasets`` (name ->
     array, or None to skip; '/'-separated names make groups; text allowed), each with
     ``units[name]`` where given, into a temporary file beside ``path``; returns its path, for
-    :func:`cryptinfer.io.atomic_replace` to publish with the files written beside it."""
+    :func:`cryptinfer.io.atomic_replace` to publish with the files written beside it.
+    ``compress``: gzip datasets of :data:`COMPRESS_ABOVE` values or more (off: the MSM and
+    fit archives are small and read by other tools)."""
     with staged_h5(path) as (f, tmp):
         for k, v in attrs.items():
             f.attrs[k] = v if isinstance(v, (str, int, float, np.ndarray)) else json.dumps(v)
         for name, arr in datasets.items():
             if arr is not None:
-                write_dataset(f, name, arr, units.get(name), name, text=True)
+                write_dataset(f, name, arr, units.get(name), name, text=True, compress=compress)
     return tmp
 
 

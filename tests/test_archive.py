@@ -1,5 +1,6 @@
 """HDF5 archive round trip and atomicity (cryptinfer.archive); figures (cryptinfer.plots)."""
 import json
+import os
 import sys
 
 import h5py
@@ -171,12 +172,16 @@ def test_h5io_helpers(tmp_path):
     assert h5io.as_array(torch.ones(2, dtype=torch.float64), "x").dtype == np.float64
     tmp = h5io.write_flat(tmp_path / "m.h5", {"a/b": np.arange(h5io.COMPRESS_ABOVE, dtype=float),
                                               "names": np.array(["x", "yz"]), "skip": None},
-                          {"n": 3, "meta": {"k": 1}}, {"a/b": "kPa"})
+                          {"n": 3, "meta": {"k": 1}}, {"a/b": "kPa"}, compress=True)
     assert not (tmp_path / "m.h5").exists() and tmp.startswith(str(tmp_path / ".m.h5."))
     with h5py.File(tmp) as f:
         assert f["a/b"].compression == "gzip" and f["a/b"].attrs["units"] == "kPa"
         assert [s.decode() for s in f["names"][()]] == ["x", "yz"] and "units" not in f["names"].attrs
         assert "skip" not in f and f.attrs["n"] == 3 and json.loads(f.attrs["meta"]) == {"k": 1}
+    plain = h5io.write_flat(tmp_path / "p.h5", {"a": np.zeros(h5io.COMPRESS_ABOVE)}, {}, {})
+    with h5py.File(plain) as f:
+        assert f["a"].compression is None   # flat archives are not compressed unless asked
+    os.unlink(plain)
     with pytest.raises(TypeError):
         h5io.write_flat(tmp_path / "bad.h5", {"o": np.array([object()])}, {}, {})
     with pytest.raises(RuntimeError), h5io.atomic_h5(tmp_path / "c.h5") as f:

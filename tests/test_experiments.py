@@ -157,3 +157,14 @@ def test_benchmark_tables_are_generated_from_the_committed_json():
     rows = {"r": [{"a": 2.0, "b": 4.0, "s": 0.5}]}
     assert render._table(rows, "r | a, a/b as ratio, a+-s*1000 as mean (x1000)") == \
         ["| a | ratio | mean (x1000) |", "|---|---|---|", "| 2 | 2 (0.5x) | 2e+03 +- 500 |"]
+
+
+@pytest.mark.slow
+def test_bench_punch_smoke(tmp_path):
+    res = _load("bench_punch").main(smoke=True, out=tmp_path / "p.json")
+    assert (tmp_path / "p.json").exists() and res["machine"]["dtype"] == "float64"
+    for n in (3, 4):
+        rows = [r for r in res["rows"] if r["n"] == n]
+        assert len(rows) == 3 and all(r["success"] for r in rows)
+        f = [r["force"] for r in rows]
+        assert max(f) - min(f) < 1e-6 * max(f) and rows[-1]["time_over_lbfgs"] == pytest.approx(1.0)

@@ -137,3 +137,19 @@ def test_a_tolerance_below_round_off_ends_as_a_reported_stall():
     res = r["res"]
     assert not res.success and res.status == 4 and "stalled" in res.message
     assert res.nit < 20
+
+
+def test_punch_benchmark_solvers_agree():
+    """The frictionless punch (docs/benchmarks.md): Newton-CG with the LU and the Jacobi
+    preconditioner and the L-BFGS-B peer end at the same equilibrium (the same punch force and
+    energy), the gel pushes back, and stiffening the gel raises the force."""
+    from cryptinfer.gel.verify import solve_punch
+    rs = [solve_punch(4, method="newton-cg", precond="lu"), solve_punch(4, method="newton-cg", precond="jacobi"),
+          solve_punch(4, method="l-bfgs-b")]
+    assert all(r["success"] for r in rs) and rs[0]["tets"] == 6 * 4**3
+    f = [r["force"] for r in rs]
+    assert f[0] > 0 and max(abs(v - f[0]) for v in f) < 1e-6 * f[0]
+    assert abs(rs[1]["energy"] - rs[0]["energy"]) < 1e-9 * rs[0]["energy"]
+    assert solve_punch(4, E=2.0)["force"] == pytest.approx(2.0 * f[0], rel=1e-6)   # W scales with E
+    with pytest.raises(ValueError, match="depth"):
+        solve_punch(4, depth=1.5)

@@ -45,11 +45,6 @@ def _rotation(seed=1):
     return q * torch.sign(torch.det(q))
 
 
-def _z_rotation(angle=0.7):
-    c, s = math.cos(angle), math.sin(angle)
-    return torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=D)
-
-
 RIGID = [(_rotation(), torch.tensor([3.0, -2.0, 5.0], dtype=D))]
 
 

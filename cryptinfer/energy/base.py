@@ -60,7 +60,8 @@ def element_dofs(idx: torch.Tensor) -> torch.Tensor:
     """(E, 3k) int64 flat DOF indices ``3 node + d`` of element node indices ``idx`` (E, k).
 
     The same tensor object is returned for the same ``idx`` object (and version), so that
-    preconditioners can keep assembly patterns keyed by it.
+    preconditioners can keep assembly patterns keyed by it (two threads that miss together
+    may each get their own: an assembly map is then built once more, never wrong).
     """
     version = idx._version
     hit = _ELEMENT_DOFS.get(id(idx), lambda ref: ref[0] is idx and ref[1] == version)

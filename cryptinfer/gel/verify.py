@@ -24,7 +24,7 @@ from .analytic import layer_harmonic_load
 from .energy import NeoHookean, NodalForces, lame
 from .mesh import extrude_gel, rectangle_triangulation
 
-__all__ = ["solve_layer"]
+__all__ = ["solve_layer", "solve_punch"]
 
 
 def _lbfgs(obj, z0, gtol, u_scale, f_scale):
@@ -113,3 +113,72 @@ def solve_layer(n: int, nu: float, volumetric: str = "nodal", E: float = 1.0, L:
     return {"n": n, "nu": nu, "volumetric": volumetric, "tets": gel.n_tets, "nodes": len(X), "err": err,
             "err_l2": err_l2, "W0": float(W[0]), "res": res, "newton": int(res.nit), "nhvp": int(res.nhvp),
             "ncg": int(res.ncg), "wall_time": time.perf_counter() - t0, "dtype": str(dtype).replace("torch.", "")}
+
+
+def solve_punch(n: int, nu: float = 0.49, E: float = 1.0, depth: float = 0.2, patch: float = 0.4,
+                volumetric: str = "nodal", method: str = "newton-cg", precond: str = "lu",
+                gtol_rel: float = 1e-8, dtype=torch.float64, device=None) -> dict:
+    """The frictionless punch on a unit cube: a standard gel benchmark for comparing with
+    other finite-element codes.
+
+    The cube ``[0, 1]^2 x [-1, 0]`` is meshed with ``n^3`` hexahedra of 6 linear tetrahedra
+    each (``6 n^3`` tetrahedra: :func:`~cryptinfer.gel.mesh.extrude_gel` of a structured
+    triangulation, ``n`` uniform layers); the bottom ``z = -1`` is clamped; the top nodes in
+    the central ``patch x patch`` square are pushed down by ``depth`` (their ``z`` held at
+    ``-depth``, ``x`` and ``y`` free: frictionless); everything else is free. Compressible
+    neo-Hookean, Young's modulus ``E`` (the unit of stress), Poisson ratio ``nu``.
+
+    One solve from the start ``u_z = -depth (1 + z)`` under the patch (zero elsewhere; no
+    tetrahedron is inverted), to ``max|grad| <= gtol_rel * max|grad(start)|``. ``method``:
+    "newton-cg" (the package's Newton-CG with the ``precond`` preconditioner, element HVPs)
+    or "l-bfgs-b" (scipy on the same torch energy and gradient: the peer).
+
+    Returns a dict: ``n``, ``tets``, ``nodes``, ``free_dofs``, ``success``, ``force`` (the
+    punch's total force, ``-sum dW/dz`` over the patch nodes, in units of ``E``; positive:
+    the gel pushes back), ``energy``, ``newton`` (Newton steps or L-BFGS iterations),
+    ``ncg``, ``nhvp``, ``wall_time`` (s, mesh to answer), ``res``.
+    """
+    if method not in ("newton-cg", "l-bfgs-b"):
+        raise ValueError(f"method must be 'newton-cg' or 'l-bfgs-b', got {method!r}")
+    if not (0 < depth < 1 and 0 < patch < 1):
+        raise ValueError(f"depth and patch must lie in (0, 1), got {depth!r}, {patch!r}")
+    t0 = time.perf_counter()
+    Xt, tri = rectangle_triangulation(n, n, 1.0, 1.0)
+    gel = extrude_gel(Xt, tri, thickness=1.0, layers=n, grading=1.0)
+    X = np.array(gel.X)
+    top = np.asarray(gel.top_nodes)
+    half = 0.5 * patch + 1e-9
+    under = (np.abs(X[:, 0] - 0.5) <= half) & (np.abs(X[:, 1] - 0.5) <= half)
+    punch = np.zeros(len(X), bool)
+    punch[top[under[top]]] = True
+    held = np.zeros((len(X), 3), bool)
+    held[np.asarray(gel.bottom)] = True
+    held[punch, 2] = True
+    x0 = X.copy()
+    x0[under, 2] -= depth * (1.0 + X[under, 2])
+    dofs = DofMap.from_masks(len(X), held=held, device=device)
+    lam, mu = lame(E, nu)
+    energy = Energy([NeoHookean(gel.tets, X, volumetric=volumetric, device=device, dtype=dtype)])
+    params = {"gel_lam": torch.tensor(lam, dtype=dtype, device=device),
+              "gel_mu": torch.tensor(mu, dtype=dtype, device=device)}
+    xs = torch.as_tensor(x0, dtype=dtype, device=device)
+    obj = Objective(energy, params, dofs, xs, hvp_mode="element")
+    z0 = dofs.gather(xs)
+    _, g0 = obj.f_and_grad(z0)
+    gtol = gtol_rel * float(g0.abs().max())
+    if method == "newton-cg":
+        opts = NewtonOptions(max_iter=200, precond=precond, max_cg=2000)
+        res = newton_cg(obj, z0, gtol, opts,
+                        precond_builder=lambda z, o: build_preconditioner(precond, energy, dofs.scatter(z, xs), params,
+                                                                          dofs, blocks=o.blocks, lowrank=o.lowrank))
+    else:
+        res = _lbfgs(obj, z0, gtol, u_scale=depth / n, f_scale=E * depth * depth / n)
+    x = dofs.scatter(res.x, xs).detach().requires_grad_(True)
+    W = energy(x, params)
+    (g,) = torch.autograd.grad(W, x)
+    force = float(g[torch.as_tensor(punch, device=g.device), 2].sum())
+    return {"n": n, "nu": nu, "method": method, "precond": precond if method == "newton-cg" else "-",
+            "tets": gel.n_tets, "nodes": len(X), "free_dofs": int(z0.numel()), "success": bool(res.success),
+            "force": -force, "energy": float(W.detach()), "newton": int(res.nit), "ncg": int(res.get("ncg", 0)),
+            "nhvp": int(res.get("nhvp", 0)), "wall_time": time.perf_counter() - t0, "res": res,
+            "dtype": str(dtype).replace("torch.", "")}

@@ -78,7 +78,7 @@ class Equilibrium:
     stats: dict = field(default_factory=lambda: {"solves": 0, "iterations": 0})
 
     @classmethod
-    def from_simulation(cls, sim: dict, theta0: Mapping[str, float] | None = None, **kw) -> "Equilibrium":
+    def from_simulation(cls, sim, theta0: Mapping[str, float] | None = None, **kw) -> "Equilibrium":
         """The equilibrium of a :func:`cryptinfer.scene.run.simulate` result (converged).
 
         ``theta0``: the parameter values the relax used, if not the scene's own.

@@ -77,7 +77,7 @@ def _summary(sim, wall):
     return out
 
 
-def _cut_tree(cut: dict | None) -> dict | None:
+def _cut_tree(cut) -> dict | None:
     """The ``/cut`` group: the apical nodes before the step and their recoil (um), the cut
     triangles, the region and the step's viscosity and residual."""
     if cut is None:

@@ -332,6 +332,7 @@ def _template(mono: Monolayer, fixed: np.ndarray, pinned: np.ndarray, held_xy: n
     held_xy = np.zeros(len(fixed), bool) if held_xy is None else held_xy
     radial = np.zeros(len(fixed), bool) if radial is None else radial
     key = (fixed.tobytes(), pinned.tobytes(), held_xy.tobytes(), radial.tobytes())
+    # the key is the masks' full bytes, so it is the structure itself: a hit is exact
     return per.get_or_build(key, lambda ref: ref == key, key,
                             lambda: _Template(mono, fixed, pinned, held_xy, radial))
 

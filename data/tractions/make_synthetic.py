@@ -50,8 +50,8 @@ def main() -> None:
     for i in range(N_CRYPTS):
         ov = jittered_overrides(i, rng_pattern)
         sim = simulate(default_scene().updated(ov))
-        if not sim["result"].success:
-            raise SystemExit(f"crypt {i}: relax failed: {sim['result'].message}")
+        if not sim.result.success:
+            raise SystemExit(f"crypt {i}: relax failed: {sim.result.message}")
         units.append(unit_profile(sim, R_UM, FILTER_UM).detach().numpy())
         overrides.append(ov)
         print(f"crypt {i + 1:2d}/{N_CRYPTS}: peak {1e3 * units[-1].max():.1f} Pa per mN/m", flush=True)

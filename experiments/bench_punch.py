@@ -1,0 +1,89 @@
+"""The frictionless punch on a unit cube: a standard gel benchmark through the package's own
+gel energy and solver, to compare with other finite-element codes.
+
+Reproduce (writes experiments/results/bench_punch.json and prints a markdown table)::
+
+    OMP_NUM_THREADS=1 python experiments/bench_punch.py            # 48 000 and 162 000 tets
+    OMP_NUM_THREADS=1 python experiments/bench_punch.py --smoke    # tiny sizes (the tests run this)
+
+The problem (:func:`cryptinfer.gel.verify.solve_punch`): ``n^3`` hexahedra of 6 linear
+tetrahedra (n = 20: 48 000, n = 30: 162 000), bottom clamped, the central 0.4 x 0.4 patch
+of the top pushed down by 20% of the height (frictionless), compressible neo-Hookean with
+``E = 1``, ``nu = 0.49`` (nodal-pressure formulation), gradient tolerance 1e-8 relative to
+the start. Each solver runs in a fresh process: the package's Newton-CG with its sparse-LU
+preconditioner and with a Jacobi one, and its L-BFGS-B peer (scipy on the same torch energy
+and gradient, to the same tolerance). Columns: wall time (mesh to answer), Newton steps (or
+L-BFGS iterations), CG iterations per Newton step, the punch force (units of ``E`` times the
+unit area; every solver must give the same), peak memory, and each run's time over the
+L-BFGS-B peer's at the same size.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from cryptinfer.benchmark import machine, markdown_table, write_json
+
+COLUMNS = ["n", "tets", "free_dofs", "method", "precond", "success", "wall_s", "newton", "cg_per_newton", "force",
+           "peak_rss_MB", "time_over_lbfgs"]
+
+_CHILD = """
+import json, sys, torch
+torch.set_num_threads(1)
+from cryptinfer.benchmark import peak_rss_mb
+from cryptinfer.gel.verify import solve_punch
+r = solve_punch({n}, method={method!r}, precond={precond!r})
+r.pop("res")
+r["peak_rss_MB"] = peak_rss_mb()
+print("RESULT " + json.dumps(r))
+"""
+
+
+def run_case(n: int, method: str, precond: str = "lu", timeout: float = 1800.0) -> dict:
+    """One solve in a fresh Python process (its own peak memory, no warm caches)."""
+    code = _CHILD.format(n=n, method=method, precond=precond)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout)
+    line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
+    if p.returncode != 0 or not line:
+        return {"n": n, "method": method, "precond": precond, "success": False,
+                "error": (p.stderr.strip().splitlines() or ["no output"])[-1]}
+    r = json.loads(line[-1][len("RESULT "):])
+    r["wall_s"] = r.pop("wall_time")
+    r["cg_per_newton"] = r["ncg"] / r["newton"] if method == "newton-cg" and r["newton"] else None
+    if method != "newton-cg":
+        r["precond"] = "-"
+    return r
+
+
+def main(smoke: bool = False, out: str | Path | None = "experiments/results/bench_punch.json",
+         sizes=None) -> dict:
+    sizes = sizes or ((3, 4) if smoke else (20, 30))
+    rows = []
+    for n in sizes:
+        group = [run_case(n, "newton-cg", "lu"), run_case(n, "newton-cg", "jacobi"), run_case(n, "l-bfgs-b")]
+        peer = group[-1].get("wall_s") if group[-1].get("success") else None
+        for r in group:
+            r["time_over_lbfgs"] = r["wall_s"] / peer if peer and r.get("success") else None
+            print(json.dumps({k: r.get(k) for k in COLUMNS}), flush=True)
+        rows += group
+    result = {"machine": machine("float64"), "rows": rows, "smoke": smoke,
+              "problem": "unit cube, 6 n^3 tets, bottom clamped, central 0.4 x 0.4 punch to 20%, E = 1, nu = 0.49, "
+                         "nodal volumetric, gtol 1e-8 relative to the start",
+              "peers_reported_elsewhere": {"newton_cg_jacobi_s": {"48000": 41, "162000": 194},
+                                           "lbfgsb_s": {"48000": 61}}}
+    print(markdown_table(rows, COLUMNS))
+    if out is not None:
+        write_json(result, Path(out))
+    return result
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--smoke", action="store_true")
+    ap.add_argument("--sizes", default=None, help="comma-separated n (default 20,30)")
+    ap.add_argument("--out", default="experiments/results/bench_punch.json")
+    a = ap.parse_args()
+    main(a.smoke, a.out, tuple(int(s) for s in a.sizes.split(",")) if a.sizes else None)
