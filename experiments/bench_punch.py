@@ -15,7 +15,8 @@ preconditioner and with a Jacobi one, and its L-BFGS-B peer (scipy on the same t
 and gradient, to the same tolerance). Columns: wall time (mesh to answer), Newton steps (or
 L-BFGS iterations), CG iterations per Newton step, the punch force (units of ``E`` times the
 unit area; every solver must give the same), peak memory, and each run's time over the
-L-BFGS-B peer's at the same size.
+L-BFGS-B peer's at the same size (``success`` says whether a run reached the tolerance; the
+peer's ratio is given where it stopped short of it too).
 """
 from __future__ import annotations
 
@@ -64,9 +65,9 @@ def main(smoke: bool = False, out: str | Path | None = "experiments/results/benc
     rows = []
     for n in sizes:
         group = [run_case(n, "newton-cg", "lu"), run_case(n, "newton-cg", "jacobi"), run_case(n, "l-bfgs-b")]
-        peer = group[-1].get("wall_s") if group[-1].get("success") else None
+        peer = group[-1].get("wall_s")   # the peer's time, whether or not it reached the tolerance
         for r in group:
-            r["time_over_lbfgs"] = r["wall_s"] / peer if peer and r.get("success") else None
+            r["time_over_lbfgs"] = r["wall_s"] / peer if peer and "wall_s" in r else None
             print(json.dumps({k: r.get(k) for k in COLUMNS}), flush=True)
         rows += group
     result = {"machine": machine("float64"), "rows": rows, "smoke": smoke,

@@ -30,7 +30,8 @@ __all__ = ["solve_layer", "solve_punch"]
 def _lbfgs(obj, z0, gtol, u_scale, f_scale):
     """scipy L-BFGS-B on ``(f(z0 + u_scale y) - f0) / f_scale`` (a well-scaled problem: its
     first trial step has the size of the expected displacement, not of the gradient's
-    inverse, which would invert the mesh; scipy then stops at the first +inf)."""
+    inverse, which would invert the mesh); a trial point with an inverted element gets a huge
+    finite value, from which scipy's line search backs off (at ``+inf`` it stops)."""
     import scipy.optimize as so
     from scipy.optimize import OptimizeResult
     T = lambda a: torch.as_tensor(a, dtype=z0.dtype, device=z0.device)
@@ -39,8 +40,8 @@ def _lbfgs(obj, z0, gtol, u_scale, f_scale):
 
     def fun(y):
         f, g = obj.f_and_grad(T(zb + u_scale * y))
-        if not math.isfinite(f):
-            return math.inf, np.zeros_like(y)
+        if not math.isfinite(f):   # an inverted element: a huge finite value makes the line search back off
+            return 1e10, np.zeros_like(y)
         return (f - f0) / f_scale, g.cpu().numpy().astype(np.float64) * (u_scale / f_scale)
 
     r = so.minimize(fun, np.zeros_like(zb), jac=True, method="L-BFGS-B",
