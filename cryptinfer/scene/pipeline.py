@@ -82,7 +82,6 @@ class Built:
     kappa_phys: float
 
 
-
 @dataclass(frozen=True)
 class Simulation:
     """What :func:`observe` (and :func:`simulate`) return: the build's records, the
