@@ -55,6 +55,7 @@ def test_node_areas_sum_to_the_surface_area():
     assert bool((A > 0).all())
 
 
+@pytest.mark.slow
 def test_traction_rule_is_refinement_independent():
     """The same traction_tol_kPa at refinements 1, 2, 3: the residual traction (recomputed
     from the positions) is below it in each, and the profile's change between refinements shrinks."""

@@ -44,6 +44,7 @@ def test_bench_gel_smoke(tmp_path):
     assert res["scene"][0]["indentation_um"] == pytest.approx(0.3929, rel=0.02)
 
 
+@pytest.mark.slow
 def test_crypt_soft_vs_stiff_smoke(tmp_path):
     res = _load("crypt_soft_vs_stiff").main(tmp_path / "svs", smoke=True)
     rows = {r["substrate"]: r for r in res["rows"]}
@@ -106,6 +107,7 @@ def test_robustness_map_smoke(tmp_path):
     assert rows[4]["warned"] and rows[4]["outcome"] == "collapse" and "rim cells" in rows[4]["mechanism"]
 
 
+@pytest.mark.slow
 def test_laser_cuts_smoke(tmp_path):
     res = _load("laser_cuts").main(tmp_path, smoke=True)
     rows = res["rows"]

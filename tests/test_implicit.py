@@ -131,6 +131,7 @@ def test_exact_inverse_two_parameters_rigid(rigid):
     assert fit.identifiable and fit.condition < 1e3
 
 
+@pytest.mark.slow
 def test_exact_inverse_gamma_max_on_a_gel(gel):
     fm = ForwardModel(gel.scene, R, 6.0, sim=gel)
     fit = fit_nonlinear(fm, _data(fm, {"gamma_max": 3.1}), ["gamma_max"], start={"gamma_max": 4.65}, per_crypt=False)
