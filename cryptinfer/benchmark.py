@@ -1,12 +1,13 @@
 """Small helpers shared by the benchmark scripts in ``experiments/``: a markdown table, the
-peak resident memory of the current process, and the JSON record."""
+peak resident memory of the current process, a case run in a fresh process, and the JSON
+record."""
 from __future__ import annotations
 
 import json
 import resource
 from pathlib import Path
 
-__all__ = ["markdown_table", "machine", "peak_rss_mb", "write_json"]
+__all__ = ["markdown_table", "machine", "peak_rss_mb", "write_json", "run_fresh"]
 
 
 def markdown_table(rows, cols) -> str:
@@ -65,3 +66,26 @@ def write_json(result: dict, path, script: str | None = None, name: str | None =
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(result, indent=2))
     return path
+
+
+def run_fresh(code: str, *args, timeout: float | None = None) -> dict:
+    """Run ``code`` with ``python -c code args...`` in a fresh process (one thread:
+    ``OMP_NUM_THREADS=1``) and return the JSON object its last line of stdout prints: a
+    benchmark case measured with its own peak memory and no warm caches.
+
+    Raises ``RuntimeError`` with the last line of its stderr if it fails or prints no JSON
+    (``subprocess.TimeoutExpired`` after ``timeout`` seconds).
+    """
+    import os
+    import subprocess
+    import sys
+    p = subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True, text=True,
+                       timeout=timeout, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    lines = p.stdout.strip().splitlines()
+    try:
+        if p.returncode != 0:
+            raise ValueError
+        return json.loads(lines[-1])
+    except (ValueError, IndexError):
+        raise RuntimeError((p.stderr.strip().splitlines() or ["no output"])[-1]) from None
+

@@ -22,15 +22,11 @@ Tables:
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import subprocess
-import sys
 import warnings
 
 import torch
 
-from cryptinfer.benchmark import machine, markdown_table, write_json
+from cryptinfer.benchmark import machine, markdown_table, run_fresh, write_json
 from cryptinfer.gel.verify import solve_layer
 
 warnings.filterwarnings("ignore")
@@ -86,12 +82,7 @@ print(json.dumps({"rings": rings, "n": n, "layers": layers, "gel_tets": sim.coup
 
 
 def scene_table(cases):
-    rows = []
-    for rings, n, layers in cases:
-        out = subprocess.run([sys.executable, "-c", _SCENE_CHILD, str(rings), str(n), str(layers)],
-                             capture_output=True, text=True, env=dict(os.environ, OMP_NUM_THREADS="1"), check=True)
-        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    return rows
+    return [run_fresh(_SCENE_CHILD, rings, n, layers) for rings, n, layers in cases]
 
 
 def main(smoke: bool = False, out: str | None = None) -> dict:

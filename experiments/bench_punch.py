@@ -22,11 +22,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
-import sys
 from pathlib import Path
 
-from cryptinfer.benchmark import machine, markdown_table, write_json
+from cryptinfer.benchmark import machine, markdown_table, run_fresh, write_json
 
 COLUMNS = ["n", "tets", "free_dofs", "method", "precond", "success", "wall_s", "newton", "cg_per_newton", "force",
            "peak_rss_MB", "time_over_lbfgs"]
@@ -36,22 +34,20 @@ import json, sys, torch
 torch.set_num_threads(1)
 from cryptinfer.benchmark import peak_rss_mb
 from cryptinfer.gel.verify import solve_punch
-r = solve_punch({n}, method={method!r}, precond={precond!r})
+n, method, precond = int(sys.argv[1]), sys.argv[2], sys.argv[3]
+r = solve_punch(n, method=method, precond=precond)
 r.pop("res")
 r["peak_rss_MB"] = peak_rss_mb()
-print("RESULT " + json.dumps(r))
+print(json.dumps(r))
 """
 
 
 def run_case(n: int, method: str, precond: str = "lu", timeout: float = 1800.0) -> dict:
     """One solve in a fresh Python process (its own peak memory, no warm caches)."""
-    code = _CHILD.format(n=n, method=method, precond=precond)
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout)
-    line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
-    if p.returncode != 0 or not line:
-        return {"n": n, "method": method, "precond": precond, "success": False,
-                "error": (p.stderr.strip().splitlines() or ["no output"])[-1]}
-    r = json.loads(line[-1][len("RESULT "):])
+    try:
+        r = run_fresh(_CHILD, n, method, precond, timeout=timeout)
+    except RuntimeError as exc:
+        return {"n": n, "method": method, "precond": precond, "success": False, "error": str(exc)}
     r["wall_s"] = r.pop("wall_time")
     r["cg_per_newton"] = r["ncg"] / r["newton"] if method == "newton-cg" and r["newton"] else None
     if method != "newton-cg":

@@ -34,7 +34,6 @@ Tables:
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import time
 import warnings
@@ -42,7 +41,7 @@ import warnings
 import numpy as np
 import torch
 
-from cryptinfer.benchmark import machine as _machine, markdown_table, write_json
+from cryptinfer.benchmark import machine as _machine, markdown_table, run_fresh, write_json
 from cryptinfer.energy import Energy
 from cryptinfer.mesh import hex_monolayer, single_cell
 from cryptinfer.model import VertexModel
@@ -217,13 +216,7 @@ print(json.dumps({"case": f"default crypt n={n}", "cells": sim.mono.n_cells, "tr
 
 def crypt_table(ns):
     """The default crypt scene at refinements ``ns``, each in a fresh process (peak RSS)."""
-    import subprocess
-    import sys
-    rows = []
-    for n in ns:
-        out = subprocess.run([sys.executable, "-c", _CRYPT_CASE, str(n)], capture_output=True, text=True, check=True)
-        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    return rows
+    return [run_fresh(_CRYPT_CASE, n) for n in ns]
 
 
 def main(smoke: bool = False, out: str | None = None, threads: int = 1, dtype=torch.float64, reps: int = 2) -> dict:

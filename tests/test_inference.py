@@ -240,3 +240,13 @@ def test_cli_fit_with_an_ensemble_combines_the_data_and_the_pattern_spread(tmp_p
     plain.write_text("[tissue]\nrings = 4\nrefinement = 1\n[substrate]\nrim = 'rollers'\n")
     assert cli_main(["fit", str(f), "--scene", str(plain), "--out", str(tmp_path / "x"), "--ensemble", "3"]) == 2
     assert "declares no perturbation" in capsys.readouterr().err
+
+
+def test_a_nonlinear_fit_refuses_float32_before_any_relax():
+    from cryptinfer.inference.forward import ForwardModel, require_float64
+    sc = default_scene().updated({"solver.dtype": "float32", "solver.traction_tol_kPa": 0.5})
+    with pytest.raises(ValueError, match=r"\[solver\] dtype = 'float32'.*'float64'"):
+        require_float64(sc)
+    with pytest.raises(ValueError, match="float64"):
+        ForwardModel(sc, [2.0, 6.0], 6.0)
+    require_float64(default_scene())   # float64: no complaint

@@ -54,6 +54,19 @@ def _lbfgs(obj, z0, gtol, u_scale, f_scale):
                           nfev=obj.nfev, ngev=obj.ngev)
 
 
+def _minimise(method, obj, energy, params, dofs, x0, gtol, precond, options, u_scale, f_scale):
+    """Minimise ``obj`` (an element-HVP :class:`Objective` of ``energy`` around ``x0``) from
+    ``x0`` to ``max|grad| <= gtol``: the package's Newton-CG with the ``precond``
+    preconditioner (``options``), or the L-BFGS-B peer (:func:`_lbfgs`, scaled by ``u_scale``
+    and ``f_scale``)."""
+    z0 = dofs.gather(x0)
+    if method == "l-bfgs-b":
+        return _lbfgs(obj, z0, gtol, u_scale=u_scale, f_scale=f_scale)
+    return newton_cg(obj, z0, gtol, options,
+                     precond_builder=lambda z, o: build_preconditioner(precond, energy, dofs.scatter(z, x0), params,
+                                                                       dofs, blocks=o.blocks, lowrank=o.lowrank))
+
+
 def solve_layer(n: int, nu: float, volumetric: str = "nodal", E: float = 1.0, L: float = 1.0, h: float = 0.5,
                 p0_rel: float = 1e-4, dtype=torch.float64, device=None, gtol_rel: float = 1e-7,
                 precond: str = "lu", method: str = "newton-cg") -> dict:
@@ -98,12 +111,8 @@ def solve_layer(n: int, nu: float, volumetric: str = "nodal", E: float = 1.0, L:
     opts = NewtonOptions(max_iter=50, precond=precond, precond_refresh=0.0, max_cg=2000)
     force_scale = p0 * L * L / n  # nodal force scale
     gtol = gtol_rel * force_scale
-    if method == "newton-cg":
-        res = newton_cg(obj, dofs.gather(x0), gtol, opts,
-                        precond_builder=lambda z, o: build_preconditioner(precond, energy, dofs.scatter(z, x0), params,
-                                                                          dofs, blocks=o.blocks, lowrank=o.lowrank))
-    else:
-        res = _lbfgs(obj, dofs.gather(x0), gtol, u_scale=p0_rel * L, f_scale=p0 * p0_rel * L ** 3)
+    res = _minimise(method, obj, energy, params, dofs, x0, gtol, precond, opts, u_scale=p0_rel * L,
+                    f_scale=p0 * p0_rel * L ** 3)
     x = dofs.scatter(res.x, x0).detach().cpu().numpy()
     top = np.asarray(gel.top)
     _, W = layer_harmonic_load(k, h, lam, mu, p0, [0.0])
@@ -167,19 +176,15 @@ def solve_punch(n: int, nu: float = 0.49, E: float = 1.0, depth: float = 0.2, pa
     z0 = dofs.gather(xs)
     _, g0 = obj.f_and_grad(z0)
     gtol = gtol_rel * float(g0.abs().max())
-    if method == "newton-cg":
-        opts = NewtonOptions(max_iter=200, precond=precond, max_cg=2000)
-        res = newton_cg(obj, z0, gtol, opts,
-                        precond_builder=lambda z, o: build_preconditioner(precond, energy, dofs.scatter(z, xs), params,
-                                                                          dofs, blocks=o.blocks, lowrank=o.lowrank))
-    else:
-        res = _lbfgs(obj, z0, gtol, u_scale=depth / n, f_scale=E * depth * depth / n)
+    res = _minimise(method, obj, energy, params, dofs, xs, gtol, precond,
+                    NewtonOptions(max_iter=200, precond=precond, max_cg=2000), u_scale=depth / n,
+                    f_scale=E * depth * depth / n)
     x = dofs.scatter(res.x, xs).detach().requires_grad_(True)
     W = energy(x, params)
     (g,) = torch.autograd.grad(W, x)
-    force = float(g[torch.as_tensor(punch, device=g.device), 2].sum())
+    force = -float(g[torch.as_tensor(punch, device=g.device), 2].sum())   # the gel pushes back: > 0
     return {"n": n, "nu": nu, "method": method, "precond": precond if method == "newton-cg" else "-",
             "tets": gel.n_tets, "nodes": len(X), "free_dofs": int(z0.numel()), "success": bool(res.success),
-            "force": -force, "energy": float(W.detach()), "newton": int(res.nit), "ncg": int(res.get("ncg", 0)),
+            "force": force, "energy": float(W.detach()), "newton": int(res.nit), "ncg": int(res.get("ncg", 0)),
             "nhvp": int(res.get("nhvp", 0)), "wall_time": time.perf_counter() - t0, "res": res,
             "dtype": str(dtype).replace("torch.", "")}

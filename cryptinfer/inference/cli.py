@@ -128,9 +128,8 @@ def _run(args) -> int:
             raise _Bad(f"{scene.source}: --fit E_kPa needs a gel scene ([substrate] kind = 'neo-hookean')")
         linear = names == ["gamma_max"] and not gel
         if not linear:
-            if scene.solver.dtype != "float64":
-                raise _Bad(f"{scene.source}: [solver] dtype = {scene.solver.dtype!r}: a nonlinear fit relaxes to 1e-8 kPa, "
-                           f"far below float32's floor; use 'float64'")
+            from .forward import require_float64
+            require_float64(scene)
             if scene.effects.volume != "penalty":
                 raise _Bad(f"{scene.source}: [effects] volume = {scene.effects.volume!r}: a nonlinear fit needs "
                            f"'penalty' (the gradients of the equilibrium are those of an unconstrained minimum)")

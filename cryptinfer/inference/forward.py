@@ -20,7 +20,7 @@ from ..solver import relax
 from .implicit import AdjointError, Equilibrium
 from .observe import bin_edges, model_radius, observe_gel_normal_traction, observe_normal_traction
 
-__all__ = ["ForwardModel", "ForwardError"]
+__all__ = ["ForwardModel", "ForwardError", "require_float64", "FIT_TRACTION_TOL_KPA"]
 
 log = logging.getLogger(__name__)
 
@@ -30,6 +30,14 @@ FIT_TRACTION_TOL_KPA = 1e-8
 
 class ForwardError(RuntimeError):
     """A relax of the forward model did not converge."""
+
+
+def require_float64(scene) -> None:
+    """``ValueError`` naming the scene's file unless its ``[solver] dtype`` is float64: a
+    nonlinear fit relaxes to :data:`FIT_TRACTION_TOL_KPA`, far below float32's floor."""
+    if scene.solver.dtype != "float64":
+        raise ValueError(f"{scene.source}: [solver] dtype = {scene.solver.dtype!r}: a nonlinear fit relaxes to "
+                         f"{FIT_TRACTION_TOL_KPA:g} kPa, far below float32's floor; use 'float64'")
 
 
 class ForwardModel:
@@ -56,9 +64,7 @@ class ForwardModel:
             raise ValueError(f"filter_width must be positive and finite (um), got {filter_width!r}")
         self.scene, self.r, self.filter_width = scene, np.asarray(r_data, dtype=np.float64), float(filter_width)
         bin_edges(self.r)
-        if scene.solver.dtype != "float64":
-            raise ValueError(f"a nonlinear fit relaxes to {FIT_TRACTION_TOL_KPA:g} kPa, far below float32's floor: "
-                             f"use [solver] dtype = 'float64'")
+        require_float64(scene)
         # the optimiser's steps and the implicit gradients need equilibria far tighter than an
         # observable does: whatever the preset, every relax of the fit (the first one included)
         # goes to FIT_TRACTION_TOL_KPA
