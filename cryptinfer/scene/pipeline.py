@@ -125,10 +125,6 @@ class Simulation:
     indentation_profile: dict | None = None
     cut: object = None
 
-    @property
-    def on_gel(self) -> bool:
-        return self.coupled is not None
-
     def with_cut(self, cut) -> "Simulation":
         """This simulation with the cut's result ``cut`` recorded."""
         return replace(self, cut=cut)
