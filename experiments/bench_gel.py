@@ -15,9 +15,12 @@ Tables:
 2. Accuracy against time on the same problem (nodal, nu = 0.45) under refinement, with our
    Newton-CG (element HVP, sparse-LU preconditioner) and scipy L-BFGS-B on the same torch
    energy, both to the same gradient tolerance; the ratio of wall times.
-3. The soft-gel crypt scene (default crypt, E = 1 kPa) with the gel refined through its
-   thickness (layers) and with the interface (tissue refinement), each in a fresh process:
-   gel tetrahedra, outer and Newton steps, HVPs, wall time, peak memory (RSS).
+3. The soft-gel crypt scene (default crypt, E = 1 kPa) at 2, 4 and 8 gel layers and
+   interface (tissue) refinements 1 and 2, each with the multigrid preconditioner (``amg``,
+   the default on a gel) and the sparse-LU one (``lu``, the peer) in a fresh process: gel
+   tetrahedra, outer and Newton steps, CG per Newton step, wall time, time per Newton step
+   (and per tetrahedron: flat is linear in the size), the ratio to the LU run, the
+   indentation (the same for both) and peak memory (RSS).
 """
 from __future__ import annotations
 
@@ -63,8 +66,8 @@ torch.set_num_threads(1)
 from cryptinfer.benchmark import peak_rss_mb
 from cryptinfer.scene import default_scene
 from cryptinfer.scene.run import simulate
-rings, n, layers = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
-base = default_scene().updated({"tissue.rings": rings, "tissue.refinement": n,
+rings, n, layers, precond = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+base = default_scene().updated({"tissue.rings": rings, "tissue.refinement": n, "solver.precond": precond,
                                 **({"substrate.rim": "rollers"} if rings < 5 else {})})   # too small to embed
 rigid = simulate(base)
 t0 = time.perf_counter()
@@ -72,17 +75,33 @@ sim = simulate(base.updated({"substrate.kind": "neo-hookean", "substrate.E_kPa":
                rigid_start=rigid.result)
 wall = time.perf_counter() - t0
 res = sim.result
-print(json.dumps({"rings": rings, "n": n, "layers": layers, "gel_tets": sim.coupled.gel.n_tets,
+print(json.dumps({"rings": rings, "n": n, "layers": layers, "precond": precond, "gel_tets": sim.coupled.gel.n_tets,
                   "gel_nodes": int(len(sim.coupled.gel.gel_nodes)), "success": bool(res.success),
-                  "outer": int(res.n_outer), "newton": int(res.nit), "hvp": int(res.nhvp), "wall_s": wall,
+                  "outer": int(res.n_outer), "newton": int(res.nit), "hvp": int(res.nhvp),
+                  "cg_per_newton": res.ncg / max(res.nit, 1), "wall_s": wall, "s_per_newton": wall / max(res.nit, 1),
                   "rigid_wall_s": float(rigid.result.wall_time),
                   "indentation_um": float(-sim.interface["indentation"].min()),
                   "peak_rss_MB": peak_rss_mb()}))
 """
 
 
-def scene_table(cases):
-    return [run_fresh(_SCENE_CHILD, rings, n, layers) for rings, n, layers in cases]
+SCENE_COLUMNS = ["rings", "n", "layers", "precond", "gel_tets", "success", "outer", "newton", "cg_per_newton", "wall_s",
+                 "s_per_newton", "us_per_newton_per_tet", "time_over_lu", "indentation_um", "peak_rss_MB"]
+
+
+def scene_table(cases, preconds=("amg", "lu")):
+    """Each case with each preconditioner in a fresh process; ``time_over_lu``: the wall time
+    over the sparse-LU run's of the same case; ``us_per_newton_per_tet``: the time per Newton
+    step per gel tetrahedron (flat = linear in the size)."""
+    rows = []
+    for rings, n, layers in cases:
+        group = [run_fresh(_SCENE_CHILD, rings, n, layers, p, timeout=3600.0) for p in preconds]
+        lu = next((r["wall_s"] for r in group if r["precond"] == "lu"), None)
+        for r in group:
+            r["time_over_lu"] = r["wall_s"] / lu if lu else None
+            r["us_per_newton_per_tet"] = 1e6 * r["s_per_newton"] / r["gel_tets"]
+        rows += group
+    return rows
 
 
 def main(smoke: bool = False, out: str | None = None) -> dict:
@@ -94,7 +113,7 @@ def main(smoke: bool = False, out: str | None = None) -> dict:
     else:
         lock = locking_table([8, 16, 32], [0.3, 0.45, 0.49, 0.499])
         acc = accuracy_table([8, 16, 32, 48, 64])
-        scenes = scene_table([(6, 1, 2), (6, 1, 4), (6, 1, 8), (6, 2, 4)])
+        scenes = scene_table([(6, 1, 2), (6, 1, 4), (6, 1, 8), (6, 2, 2), (6, 2, 4), (6, 2, 8)])
     result = {"machine": machine(), "locking": lock, "accuracy": acc, "scene": scenes}
     print("## Locking (layer problem, relative max error of the top displacement)\n")
     print(markdown_table(lock, ["volumetric", "nu", "n", "tets", "err", "newton", "ncg", "converged"]))
@@ -102,8 +121,7 @@ def main(smoke: bool = False, out: str | None = None) -> dict:
     print(markdown_table(acc, ["n", "tets", "err", "newton_wall_s", "newton", "hvp", "lbfgs_wall_s", "lbfgs_it",
                    "lbfgs_reached_tol", "speedup_vs_lbfgs"]))
     print("\n## Soft-gel crypt scene (E = 1 kPa), fresh process per row\n")
-    print(markdown_table(scenes, ["rings", "n", "layers", "gel_tets", "gel_nodes", "success", "outer", "newton", "hvp", "wall_s",
-                      "rigid_wall_s", "indentation_um", "peak_rss_MB"]))
+    print(markdown_table(scenes, SCENE_COLUMNS))
     write_json(result, out, __file__, "bench_gel", smoke)
     return result
 

@@ -10,8 +10,9 @@ The problem (:func:`cryptinfer.gel.verify.solve_punch`): ``n^3`` hexahedra of 6 
 tetrahedra (n = 20: 48 000, n = 30: 162 000), bottom clamped, the central 0.4 x 0.4 patch
 of the top pushed down by 20% of the height (frictionless), compressible neo-Hookean with
 ``E = 1``, ``nu = 0.49`` (nodal-pressure formulation), gradient tolerance 1e-8 relative to
-the start. Each solver runs in a fresh process: the package's Newton-CG with its sparse-LU
-preconditioner and with a Jacobi one, and its L-BFGS-B peer (scipy on the same torch energy
+the start. Each solver runs in a fresh process: the package's Newton-CG with its multigrid
+preconditioner (``amg``: one smoothed-aggregation V-cycle, the projected-Newton step where CG
+meets negative curvature), its sparse-LU one and a Jacobi one, and its L-BFGS-B peer (scipy on the same torch energy
 and gradient, to the same tolerance). Columns: wall time (mesh to answer), Newton steps (or
 L-BFGS iterations), CG iterations per Newton step, the punch force (units of ``E`` times the
 unit area; every solver must give the same), peak memory, and each run's time over the
@@ -60,7 +61,8 @@ def main(smoke: bool = False, out: str | Path | None = "experiments/results/benc
     sizes = sizes or ((3, 4) if smoke else (20, 30))
     rows = []
     for n in sizes:
-        group = [run_case(n, "newton-cg", "lu"), run_case(n, "newton-cg", "jacobi"), run_case(n, "l-bfgs-b")]
+        group = [run_case(n, "newton-cg", "amg"), run_case(n, "newton-cg", "lu"), run_case(n, "newton-cg", "jacobi"),
+                 run_case(n, "l-bfgs-b")]
         peer = group[-1].get("wall_s")   # the peer's time, whether or not it reached the tolerance
         for r in group:
             r["time_over_lbfgs"] = r["wall_s"] / peer if peer and "wall_s" in r else None

@@ -34,7 +34,10 @@ def test_bench_gel_smoke(tmp_path):
     assert (tmp_path / "g.json").exists()
     assert {r["volumetric"] for r in res["locking"]} == {"element", "nodal"}
     assert all(r["converged"] for r in res["locking"])
-    assert res["scene"][0]["success"] and res["scene"][0]["gel_tets"] > 0
+    assert [r["precond"] for r in res["scene"]] == ["amg", "lu"]
+    assert all(r["success"] and r["gel_tets"] > 0 for r in res["scene"])
+    amg, lu = res["scene"]
+    assert amg["indentation_um"] == pytest.approx(lu["indentation_um"], rel=1e-5) and lu["time_over_lu"] == 1.0
     assert res["accuracy"][0]["lbfgs_wall_s"] > 0
     # the layer problem's error (standard tets lock at nu = 0.499, the nodal formulation less)
     err = {(r["volumetric"], r["nu"]): r["err"] for r in res["locking"]}
@@ -167,6 +170,7 @@ def test_bench_punch_smoke(tmp_path):
     assert (tmp_path / "p.json").exists() and res["machine"]["dtype"] == "float64"
     for n in (3, 4):
         rows = [r for r in res["rows"] if r["n"] == n]
-        assert len(rows) == 3 and rows[0]["success"] and rows[1]["success"]   # the peer may stop short
+        assert len(rows) == 4 and all(r["success"] for r in rows[:3])   # the peer may stop short
+        assert [r["precond"] for r in rows] == ["amg", "lu", "jacobi", "-"]
         f = [r["force"] for r in rows]
         assert max(f) - min(f) < 1e-6 * max(f) and rows[-1]["time_over_lbfgs"] == pytest.approx(1.0)

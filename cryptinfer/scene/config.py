@@ -284,6 +284,11 @@ class SolverConfig:
         ``n`` (:func:`~cryptinfer.solver.relax_coarse_to_fine`). 0 = a direct relax.
         ``[tissue] refinement`` must be divisible by ``2**continuation``; not with line
         tension. From the preset unless given.
+    precond : ``"auto"`` (default), ``"lu"`` or ``"amg"``: the Newton-CG preconditioner.
+        ``"lu"``: sparse LU of the assembled element blocks; ``"amg"``: smoothed-aggregation
+        multigrid for the gel's interior combined with the tissue's sparse LU
+        (:mod:`cryptinfer.solver.amg`); ``"auto"``: ``"amg"`` on a gel, ``"lu"`` on the
+        rigid substrate (docs/solver.md, measured in docs/benchmarks.md).
     """
 
     preset: str = _choice("balanced", tuple(PRESETS))
@@ -294,6 +299,7 @@ class SolverConfig:
     dtype: str = _choice("float64", ("float64", "float32"))
     threads: int = _int(1, 1)
     continuation: int = _int(1, 0)
+    precond: str = _choice("auto", ("auto", "lu", "amg"))
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ from ..gel.interface import gel_force_balance, interface_tractions
 from ..mesh import hex_monolayer, voronoi_monolayer
 from ..model import VertexModel
 from ..solver import RelaxOptions, dof_areas, relax, relax_coarse_to_fine
+from ..solver.newton_cg import NewtonOptions
 from ..traction import force_balance, normal_traction, radial_profile
 from .config import Scene
 from .profiles import margin_tension, neumann_margin, pattern_clearance, scene_profile, tension_pattern
@@ -48,11 +49,13 @@ log = logging.getLogger("cryptinfer.scene.run")   # the run's log: one logger fo
 def relax_options(scene: Scene) -> RelaxOptions:
     """The :class:`~cryptinfer.solver.RelaxOptions` of ``scene``'s ``[solver]`` section: the
     traction rule (``traction_tol_kPa``, kPa = nN/um^2) or, with ``gtol``, the relative one;
-    ``gamma_ref = gamma_max`` and ``width = cell_width_um``."""
+    ``gamma_ref = gamma_max``, ``width = cell_width_um`` and the preconditioner (``"auto"``:
+    ``"amg"`` on a gel, ``"lu"`` on the rigid substrate)."""
     s = scene.solver
+    precond = s.precond if s.precond != "auto" else ("lu" if scene.substrate.kind == "rigid" else "amg")
     return RelaxOptions(gtol=1e-8 if s.gtol is None else s.gtol, traction_tol=s.traction_tol_kPa, xtol=s.xtol,
                         max_outer=s.max_outer, gamma_ref=scene.tension.gamma_max_mN_per_m,
-                        width=scene.tissue.cell_width_um)
+                        width=scene.tissue.cell_width_um, newton=NewtonOptions(precond=precond))
 
 
 def build_monolayer_from_scene(scene: Scene):

@@ -9,7 +9,11 @@ preconditioner):
    ``eta_k = min(cg_rtol, ||g_k|| / ||g_0||)`` (superlinear forcing), at most
    ``max_cg`` products. If a direction of non-positive curvature ``d^T H d <= 0`` appears,
    CG stops: on its first iteration the step is the preconditioned steepest-descent
-   direction ``-M g``, afterwards the last iterate.
+   direction ``-M g``, afterwards the last iterate. A preconditioner that holds the
+   assembled PSD-projected Hessian ``A`` and offers ``projected_solve`` (the multigrid one,
+   :mod:`.amg`) gives the projected-Newton step ``-A^-1 g`` instead (CG on ``A`` to the
+   same ``eta_k``): one V-cycle is a poor step where the sparse LU's ``-M g`` is that step
+   already.
 3. The step is capped so no node moves more than ``max_step`` (a length), then an
    Armijo backtracking line search; non-finite energies (inverted mesh, ``+inf`` from a
    barrier) are rejected like any failed trial. Close to round-off, where the energy can
@@ -45,7 +49,7 @@ class NewtonOptions:
     """Options of :func:`newton_cg`.
 
     max_iter : Newton steps.  max_cg : HVPs per Newton step.
-    precond : "lu" | "jacobi" | "none".  hvp_mode : "auto" (default) | "reverse" |
+    precond : "lu" | "amg" | "jacobi" | "none" (:mod:`.precond`).  hvp_mode : "auto" (default) | "reverse" |
     "element" | "forward" (see :class:`~cryptinfer.solver.objective.Objective`; all exact
     HVPs). An element HVP is the cheapest product (a fraction of a gradient, where double
     backward costs about one), but it needs the element Hessian blocks at its Newton step
@@ -182,6 +186,8 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
         # negative curvature is a property of H, not of M (M is PSD by construction), so it
         # does not call for a new preconditioner; a CG solve that slows down does
         rebuild = options.precond_refresh <= 0 or it > max(8, options.precond_refresh * cg_ref)
+        if cg_status == "negative_curvature" and hasattr(M, "projected_solve"):
+            p = -M.projected_solve(g, eta)
         if p is None or float(torch.dot(g, p)) >= 0:
             p = -M(g)
         if options.max_step is not None:

@@ -27,6 +27,11 @@ Woodbury identity -- never assembled dense.
   dense rows (:func:`_ordering`). A low-rank part that names an element-local ``substitute`` (the gel's nodal
   volumetric term, one row per node) enters through the substitute's blocks instead of
   Woodbury.
+* ``"amg"``: one smoothed-aggregation multigrid V-cycle (``pyamg``) for the DOFs of an
+  elastic solid's interior, combined with the sparse LU above for the rest (the tissue) by
+  a symmetric block Gauss-Seidel sweep (:mod:`.amg`); without a solid it is ``"lu"``.
+  Host-side like ``"lu"``; its cost is linear in the number of tetrahedra, where the LU of
+  a 3D block fills in.
 * ``"jacobi"``: the diagonal of ``A + G^T W G`` (pure torch, stays on the device); cheap
   to build, but CG iterations grow with refinement.
 * ``"none"``: identity.
@@ -297,11 +302,15 @@ class _SparseLU:
         y[self.perm] = self.lu.solve(r[self.perm])
         return y
 
-    def __call__(self, r):
-        rn = r.detach().cpu().numpy().astype(np.float64)
-        y = self._solve(rn)
+    def solve(self, r: np.ndarray) -> np.ndarray:
+        """``M r`` of a float64 numpy vector (n,)."""
+        y = self._solve(r)
         if self.G is not None:
             y = y - self.Z @ (self.S_inv @ (self.G @ y))
+        return y
+
+    def __call__(self, r):
+        y = self.solve(r.detach().cpu().numpy().astype(np.float64))
         return torch.as_tensor(y, dtype=self.dtype, device=self.device)
 
 
@@ -411,7 +420,7 @@ def _factorise(A):
 
 
 BLOCK_KINDS = ("projected", "gauss-newton")
-PRECOND_KINDS = ("lu", "jacobi", "none")
+PRECOND_KINDS = ("lu", "amg", "jacobi", "none")
 
 
 def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift_rel: float = 1e-8,
@@ -441,7 +450,7 @@ def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift
     lowrank = energy.low_rank(x, params) if lowrank is None else lowrank
     blocks = [(b[0], b[1] if getattr(b, "psd", False) else
                project_psd(b[1], translation_invariant=getattr(b, "translation_invariant", False))) for b in blocks]
-    if kind == "lu":  # low-rank parts with an element-local (PSD) substitute: too many rows for Woodbury
+    if kind in ("lu", "amg"):  # low-rank parts with an element-local (PSD) substitute: too many rows for Woodbury
         blocks += [b for lr in lowrank if lr.substitute is not None for b in lr.substitute]
         lowrank = [lr for lr in lowrank if lr.substitute is None]
     n = dofs.n_free
@@ -469,18 +478,39 @@ def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift
         return _Jacobi(1.0 / d)
     A, B = _assemble(blocks, dofs)
     A = (A + sp.identity(n, format="csc") * (shift_rel * max(float(A.diagonal().mean()), 1e-300))).tocsc()
+    G = _lowrank_matrix(lowrank, B, dofs.n_nodes)
+    w = np.concatenate([lr.weights.detach().cpu().numpy() for lr in lowrank]) if lowrank else None
+    solid, rows = (None, None)
+    if kind == "amg":
+        from .amg import solid_dofs
+        solid, rows = solid_dofs(blocks, B, dofs.n_nodes)
+    if solid is None or not solid.any():   # "lu", or no elastic solid: the sparse LU of everything
+        return _direct(A, G, w, x)
+    from .amg import BlockGaussSeidel, ElasticAMG
+    S, Gi = np.nonzero(~solid)[0], np.nonzero(solid)[0]
+    amg = ElasticAMG(A[Gi][:, Gi], rows[Gi], x)
+    direct = None
+    if len(S):
+        direct = _direct(A[S][:, S].tocsc(), None if G is None else G[:, S], w, x).solve
+    return BlockGaussSeidel(A, solid, direct, amg, x.dtype, x.device, lowrank=None if G is None else (G, w))
+
+
+def _lowrank_matrix(lowrank, B, n_nodes):
+    """``G`` (C, n_free) CSR: the rows ``g_c`` of the low-rank parts in the reduced DOFs (None: none)."""
+    if not lowrank:
+        return None
+    Gs = [sp.coo_matrix((lr.vals.cpu().numpy(), (lr.rows.cpu().numpy(), lr.dofs.cpu().numpy())),
+                        shape=(lr.n_rows, 3 * n_nodes)).tocsr() @ B for lr in lowrank]
+    return sp.vstack(Gs).tocsr()
+
+
+def _direct(A, G, w, x):
+    """:class:`_SparseLU` of ``A + G^T diag(w) G`` (``A`` SPD, CSC; ``G`` (C, n) or None):
+    sparse LU of ``A`` and the rank-``C`` part through Woodbury."""
     lu, perm = _factorise(A)
+    if G is None or G.shape[0] == 0:
+        return _SparseLU(lu, None, None, None, x.device, x.dtype, perm)
     solve = _SparseLU(lu, None, None, None, x.device, x.dtype, perm)._solve
-    G = Z = S_inv = None
-    if lowrank:
-        Gs, ws = [], []
-        for lr in lowrank:
-            Gs.append(sp.coo_matrix((lr.vals.cpu().numpy(), (lr.rows.cpu().numpy(), lr.dofs.cpu().numpy())),
-                                    shape=(lr.n_rows, 3 * dofs.n_nodes)).tocsr() @ B)
-            ws.append(lr.weights.detach().cpu().numpy())
-        G = sp.vstack(Gs).tocsr()
-        w = np.concatenate(ws)
-        Z = solve(np.asarray(G.T.todense()))  # (n, C)
-        S = np.diag(1.0 / w) + G @ Z
-        S_inv = np.linalg.inv(S)
-    return _SparseLU(lu, Z, S_inv, G, x.device, x.dtype, perm)
+    Z = solve(np.asarray(G.T.todense()))  # (n, C)
+    S = np.diag(1.0 / w) + G @ Z
+    return _SparseLU(lu, Z, np.linalg.inv(S), G, x.device, x.dtype, perm)
