@@ -194,8 +194,43 @@ def mesh_quality(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor, area_to
     faces = np.unique(mono.tri_face[bad])
     cells = np.unique(mono.face_cells[faces].ravel())
     cells = cells[cells >= 0]
+    pairs, kinds, jr = junction_ratios(mono, x, x_init)
+    short = np.argsort(jr)[:6]
+    short = short[jr[short] < SHRUNK_JUNCTION]
     return {
         "min_area_ratio": float(ar.min()), "min_edge_ratio": float(er.min()), "n_flipped": int(flip.sum()),
         "collapsed": bool(bad.any()), "collapsed_faces": faces.tolist(), "collapsed_cells": cells.tolist(),
         "collapsed_face_kinds": sorted({FACE_KIND_NAMES[k] for k in mono.face_kind[faces]}),
+        "min_junction_ratio": float(jr.min()) if len(jr) else 1.0,
+        "shrunk_junctions": pairs[short].tolist(),
+        "shrunk_junction_kinds": [FACE_KIND_NAMES[k] for k in kinds[short]],
+        "shrunk_junction_ratios": jr[short].tolist(),
     }
+
+
+#: a cell junction shorter than this fraction of its initial length is reported as shrunk
+SHRUNK_JUNCTION = 0.1
+
+
+def junction_ratios(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor):
+    """Cell-level junctions and their length relative to ``x_init``.
+
+    A junction is the apical or basal polygon edge between two cells (or a cell and the
+    outside, ``-1``): the chain of its ``n`` sub-edges, whose summed length is measured, so
+    that a junction heading for a T1 (cell intercalation, which the fixed topology cannot
+    make) shows as a whole, whatever its nodes inside do. Returns ``(pairs (J, 2) int64``
+    (the two cells, ascending), ``kinds (J,)`` (APICAL or BASAL), ``ratio (J,))`` float64
+    (current / initial summed length)."""
+    e = torch.tensor(np.array(mono.edges), device=x.device)
+    with torch.no_grad():
+        l1 = edge_lengths(x, e).cpu().numpy()
+        l0 = edge_lengths(x_init, e).cpu().numpy()
+    cells = np.sort(np.asarray(mono.edge_cells), axis=1)
+    key = np.column_stack([np.asarray(mono.edge_kind), cells])
+    uk, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    s1 = np.bincount(inv, weights=l1, minlength=len(uk))
+    s0 = np.bincount(inv, weights=l0, minlength=len(uk))
+    ratio = np.where(s0 > 0, s1 / np.where(s0 > 0, s0, 1.0), 1.0)
+    ratio = np.where(np.isfinite(ratio), ratio, 0.0)
+    return uk[:, 1:].astype(np.int64), uk[:, 0].astype(np.int64), ratio

@@ -2,11 +2,14 @@
 the stress-free default margin, patch-size convergence of the profile with the default (elastic)
 rim, the 8-ring patch at refinement 2, and the pre-run warning for a pattern that reaches the rim."""
 import logging
+import re
 
 import numpy as np
 import pytest
 
 from cryptinfer.inference import unit_profile
+from cryptinfer.mesh import APICAL, hex_monolayer
+from cryptinfer.model import junction_ratios, mesh_quality
 from cryptinfer.scene import default_scene
 from cryptinfer.scene.profiles import margin_tension
 from cryptinfer.scene.run import simulate
@@ -56,7 +59,32 @@ def test_pattern_on_the_rim_is_warned_about_before_the_run(caplog):
     warn = [r.getMessage() for r in caplog.records if "cell rows of the rim" in r.getMessage()]
     assert warn and "basal ring" in warn[0]
     rim = set(range(19, 37))                         # ring 3 of a 37-cell patch
-    assert str(sorted(rim))[:20] in warn[0].replace(" ", "").replace(",", ", ") or "19" in warn[0]
+    named = re.search(r"outermost cells \[([\d, ]+)\]", warn[0])
+    assert named and {int(c) for c in named.group(1).split(",")} == rim, warn[0]
     res = sim.result
     if not res.success:
         assert set(res.quality["collapsed_cells"]) <= rim, res.message
+
+
+def test_a_junction_heading_for_a_t1_is_named():
+    """Shrinking one apical junction (its two end vertices moved to 2% of their distance
+    apart) is reported by the mesh-quality report as that cell pair, apical, at about 2% of
+    its length; nothing else has shrunk."""
+    import torch
+    mono = hex_monolayer(2, width=6.0, height=18.0, n=1)
+    X = torch.tensor(mono.X)
+    inner = np.nonzero((mono.edge_kind == APICAL) & (mono.edge_cells.min(1) >= 0))[0]
+    j = inner[0]
+    a, b = mono.edges[j]
+    x = X.clone()
+    mid = 0.5 * (X[a] + X[b])
+    x[a], x[b] = mid + 0.01 * (X[a] - X[b]), mid - 0.01 * (X[a] - X[b])
+    pairs, kinds, ratio = junction_ratios(mono, x, X)
+    k = int(np.nonzero((pairs == np.sort(mono.edge_cells[j])).all(1) & (kinds == APICAL))[0][0])
+    assert ratio[k] == pytest.approx(0.02, rel=1e-9)
+    q = mesh_quality(mono, x, X)
+    assert q["shrunk_junctions"][0] == sorted(mono.edge_cells[j].tolist()) and q["shrunk_junction_kinds"][0] == "apical"
+    assert q["shrunk_junction_ratios"][0] == pytest.approx(0.02, rel=1e-9)
+    # the junctions that share a moved vertex change too, but none shrinks below 10%; at 2%
+    # of its length no edge is below the collapse threshold (1%) yet
+    assert len(q["shrunk_junctions"]) == 1 and not q["collapsed"]

@@ -157,6 +157,17 @@ def _scipy_inner(method: str, obj: Objective, z0: torch.Tensor, gtol: float, max
                           nfev=obj.nfev, ngev=obj.ngev)
 
 
+def _shrunk(quality: dict) -> str:
+    """The collapse message's account of cell junctions shrunk below 10% of their length
+    (heading for a T1, which the fixed topology cannot make), if the model reports them."""
+    pairs = quality.get("shrunk_junctions") or []
+    if not pairs:
+        return ""
+    items = ", ".join(f"{k} {tuple(p)} at {100 * r:.2g}%" for p, k, r in
+                      zip(pairs, quality["shrunk_junction_kinds"], quality["shrunk_junction_ratios"]))
+    return f"; junctions shrunk towards a T1 (cells, length left): {items}"
+
+
 def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
           options: RelaxOptions = RelaxOptions(), callback=None) -> OptimizeResult:
     """Relax ``model`` (a :class:`~cryptinfer.model.VertexModel`) to an equilibrium of ``W``.
@@ -307,7 +318,8 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
         if quality["collapsed"]:
             message = (f"mesh collapsed at outer step {k}: cells {quality['collapsed_cells']}, faces "
                        f"{quality['collapsed_faces']} ({', '.join(quality['collapsed_face_kinds'])}); "
-                       f"min area ratio {quality['min_area_ratio']:.2e}, min edge ratio {quality['min_edge_ratio']:.2e}")
+                       f"min area ratio {quality['min_area_ratio']:.2e}, min edge ratio {quality['min_edge_ratio']:.2e}"
+                       + _shrunk(quality))
             break
         if not math.isfinite(fW) or not math.isfinite(gmax):
             message = f"non-finite energy or gradient at outer step {k}"
