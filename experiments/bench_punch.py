@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 from pathlib import Path
 
 from cryptinfer.benchmark import machine, markdown_table, run_fresh, write_json
@@ -47,8 +48,9 @@ def run_case(n: int, method: str, precond: str = "lu", timeout: float = 1800.0) 
     """One solve in a fresh Python process (its own peak memory, no warm caches)."""
     try:
         r = run_fresh(_CHILD, n, method, precond, timeout=timeout)
-    except RuntimeError as exc:
-        return {"n": n, "method": method, "precond": precond, "success": False, "error": str(exc)}
+    except (RuntimeError, subprocess.TimeoutExpired) as exc:   # a failed or too long run is a row, not a crash
+        return {"n": n, "method": method, "precond": precond if method == "newton-cg" else "-", "success": False,
+                "error": str(exc)[:200]}
     r["wall_s"] = r.pop("wall_time")
     r["cg_per_newton"] = r["ncg"] / r["newton"] if method == "newton-cg" and r["newton"] else None
     if method != "newton-cg":

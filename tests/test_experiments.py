@@ -174,3 +174,15 @@ def test_bench_punch_smoke(tmp_path):
         assert [r["precond"] for r in rows] == ["amg", "lu", "jacobi", "-"]
         f = [r["force"] for r in rows]
         assert max(f) - min(f) < 1e-6 * max(f) and rows[-1]["time_over_lbfgs"] == pytest.approx(1.0)
+
+
+def test_bench_ordering_smoke(tmp_path):
+    res = _load("bench_ordering").main(smoke=True, out=tmp_path / "o.json")
+    assert (tmp_path / "o.json").exists()
+    by = {(r["pattern"], r["ordering"]): r for r in res["rows"]}
+    for pattern in ("free sphere n=8", "crypt n=1"):
+        assert {o for p, o in by if p == pattern} == {"mmd", "bfs-nd", "metis-nd"}
+        assert by[pattern, "mmd"]["fill_over_mmd"] == 1.0
+        # every ordering factorises the same matrix; none is pathological on a small pattern
+        assert all(by[pattern, o]["fill_over_mmd"] < 3.0 for o in ("bfs-nd", "metis-nd"))
+    assert by["free sphere n=8", "mmd"]["dense_rows"] > 0 and by["crypt n=1", "mmd"]["dense_rows"] == 0

@@ -13,7 +13,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.sparse import csgraph
 
-from cryptinfer.solver.ordering import _bfs, dense_rows, nested_dissection
+from cryptinfer.solver.ordering import _bfs, dense_rows, metis_nested_dissection, nested_dissection
 
 OPTS = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})
 
@@ -110,7 +110,7 @@ def test_dense_rows_follow_their_neighbours():
 
 def test_preconditioner_uses_dissection_for_large_dense_row_patterns(monkeypatch):
     """Above its size threshold and with dense rows, the preconditioner's factorisation runs
-    on the nested-dissection ordering, solves exactly, and reuses the kept ordering."""
+    on METIS's nested-dissection ordering, solves exactly, and reuses the kept ordering."""
     from cryptinfer.solver import precond as P
     P.clear_caches()
     A = _laplacian(30, 2).tolil()
@@ -123,8 +123,8 @@ def test_preconditioner_uses_dissection_for_large_dense_row_patterns(monkeypatch
     B = B.tocsc()
     monkeypatch.setattr(P, "_ND_MIN", 100)
     calls = []
-    real = P.nested_dissection
-    monkeypatch.setattr(P, "nested_dissection", lambda M: calls.append(M.shape) or real(M))
+    real = P.metis_nested_dissection
+    monkeypatch.setattr(P, "metis_nested_dissection", lambda M: calls.append(M.shape) or real(M))
     r = np.random.default_rng(1).standard_normal(n + 1)
     for trial in range(2):
         M = (B + trial * sp.identity(n + 1)).tocsc()
@@ -134,3 +134,16 @@ def test_preconditioner_uses_dissection_for_large_dense_row_patterns(monkeypatch
         assert np.allclose(M @ y, r, rtol=0, atol=1e-10 * np.abs(r).max())
     assert calls == [(n + 1, n + 1)]              # ordered once, kept for the second matrix
     P.clear_caches()
+
+
+def test_metis_ordering_is_a_permutation_with_less_fill_than_natural():
+    """METIS's ordering (the preconditioner's for large dense-row patterns) is a permutation,
+    cuts a 3D grid's fill far below the natural order and near minimum degree, and handles
+    the trivial and malformed inputs."""
+    A = _laplacian(12, 3)
+    p = metis_nested_dissection(A)
+    assert _is_perm(p, A.shape[0])
+    assert _fill(A, p) < _fill(A) / 2.5 and _fill(A, p) < 1.3 * _fill(A, spec="MMD_AT_PLUS_A")
+    assert metis_nested_dissection(sp.identity(1, format="csc")).tolist() == [0]
+    with pytest.raises(ValueError, match="square"):
+        metis_nested_dissection(sp.csc_matrix((3, 4)))

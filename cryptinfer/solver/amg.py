@@ -150,9 +150,10 @@ class BlockGaussSeidel:
 
     def projected_solve(self, r: torch.Tensor, rtol: float, maxiter: int = 200) -> torch.Tensor:
         """``A^-1 r`` to relative residual ``rtol`` (at most ``maxiter`` iterations) by CG on
-        the assembled PSD-projected matrix (with its low-rank part), preconditioned by this sweep: the projected-Newton direction, which
-        :func:`~cryptinfer.solver.newton_cg.newton_cg` takes where CG on the true Hessian meets
-        negative curvature (one V-cycle alone is a poor step there)."""
+        the assembled PSD-projected matrix (with its low-rank part), preconditioned by this
+        sweep: the projected-Newton direction, which
+        :func:`~cryptinfer.solver.newton_cg.newton_cg` takes where CG on the true Hessian
+        meets negative curvature (one V-cycle alone is a poor step there)."""
         import scipy.sparse.linalg as spla
         from scipy.sparse.linalg import LinearOperator
         rn = r.detach().cpu().numpy().astype(np.float64)

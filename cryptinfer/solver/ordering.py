@@ -37,7 +37,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse import csgraph
 
-__all__ = ["nested_dissection", "dense_rows"]
+__all__ = ["nested_dissection", "metis_nested_dissection", "dense_rows"]
 
 
 def _bfs(G: sp.csr_matrix, sources: np.ndarray):
@@ -219,3 +219,20 @@ def _with_hubs(G: sp.csr_matrix, order: np.ndarray, hubs: np.ndarray) -> np.ndar
     np.maximum.at(last, rows, key[Gh.indices])           # hubs' own entries are -1 here
     key[hubs] = np.where(last >= 0, last, len(order)) + 0.5
     return np.argsort(key, kind="stable")
+
+
+def metis_nested_dissection(A: sp.spmatrix) -> np.ndarray:
+    """METIS's nested-dissection ordering (``pymetis``) of the symmetric sparsity pattern of
+    ``A`` (n, n): ``perm`` (n,) int64, new -> old, as :func:`nested_dissection`. METIS
+    separates by multilevel graph partitioning rather than by level sets, and handles dense
+    rows itself; on the slaved free cell's pattern its factors are several times sparser
+    than the breadth-first ones (docs/benchmarks.md, "Orderings")."""
+    import pymetis
+    n = A.shape[0]
+    if A.shape != (n, n):
+        raise ValueError(f"metis_nested_dissection needs a square matrix, got shape {A.shape}")
+    if n <= 1:
+        return np.arange(n, dtype=np.int64)
+    G = _pattern(A)
+    perm, _ = pymetis.nested_dissection(xadj=G.indptr, adjncy=G.indices)
+    return np.asarray(perm, dtype=np.int64)

@@ -23,8 +23,8 @@ Woodbury identity -- never assembled dense.
   pattern is computed once per pattern and kept (a :class:`~cryptinfer.caching.StructureCache`): the map from
   block entries to the CSR storage of ``A`` (assembly is then one ``bincount``), and the
   fill-reducing ordering of the reduced matrix (the factorisation then runs on the
-  pre-permuted matrix without ordering): minimum degree, or nested dissection (:mod:`.ordering`) for a large pattern with
-  dense rows (:func:`_ordering`). A low-rank part that names an element-local ``substitute`` (the gel's nodal
+  pre-permuted matrix without ordering): minimum degree, or METIS's nested dissection (:mod:`.ordering`) for a large
+  pattern with dense rows (:func:`_ordering`). A low-rank part that names an element-local ``substitute`` (the gel's nodal
   volumetric term, one row per node) enters through the substitute's blocks instead of
   Woodbury.
 * ``"amg"``: one smoothed-aggregation multigrid V-cycle (``pyamg``) for the DOFs of an
@@ -49,7 +49,7 @@ from ..caching import StructureCache
 from ..energy.base import element_dofs
 from ..energy.local_hessians import summed_hessian
 from .dofs import DofMap
-from .ordering import dense_rows, nested_dissection
+from .ordering import dense_rows, metis_nested_dissection
 
 __all__ = ["element_blocks", "project_psd", "build_preconditioner", "ElementHessian", "Block", "clear_caches",
            "BLOCK_KINDS", "PRECOND_KINDS"]
@@ -385,13 +385,13 @@ def _ordering(A):
 
     Minimum degree on ``A + A^T`` (SuperLU's MMD) unless the pattern is large (``n >=
     8000``) and has dense rows (:func:`~cryptinfer.solver.ordering.dense_rows`: the vertex
-    coordinates of a slaved free cell, each coupled to a third of the nodes): then nested
-    dissection (:func:`~cryptinfer.solver.ordering.nested_dissection`), which orders and
-    factorises such patterns faster and with less fill; on monolayers and gels (no dense
-    rows) minimum degree's factors are sparser (docs/solver.md, "Design choices").
+    coordinates of a slaved free cell, each coupled to a third of the nodes): then METIS's
+    nested dissection (:func:`~cryptinfer.solver.ordering.metis_nested_dissection`), which
+    orders and factorises such patterns faster and with less fill; on monolayers (no dense
+    rows) minimum degree is as good (docs/benchmarks.md, "Orderings").
     """
     if A.shape[0] >= _ND_MIN and dense_rows(A).any():
-        return nested_dissection(A), None
+        return metis_nested_dissection(A), None
     lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", **_SPLU_OPTS)
     # SuperLU factorises Pr A Pc; column j of A Pc is column perm_c^-1[j] of A
     return np.argsort(lu.perm_c), lu
