@@ -1,16 +1,18 @@
-"""Fill-reducing ordering for the sparse factorisation of the preconditioner: nested
-dissection by breadth-first level sets.
+"""Fill-reducing orderings for the sparse factorisation of the preconditioner.
 
-SuperLU's own orderings (scipy) are minimum degree (MMD) and COLAMD. On the slaved
-free-cell sphere, MMD's ordering of the reduced preconditioner costs about as much as the
-numeric factorisation it orders, or more, and its factors are slower to compute than those
-of a nested-dissection ordering with the same fill (the separators give SuperLU larger
-supernodes; docs/solver.md, "Design choices"). Scipy has no AMD or METIS, so this module
-orders by nested dissection (George's automatic nested dissection, level-synchronous):
+SuperLU's own orderings (scipy) are minimum degree (MMD) and COLAMD. For large patterns with
+dense rows (the vertex coordinates of the slaved free cell, each coupled to a third of the
+nodes) MMD's ordering costs more than the factorisation it orders, and grows faster: the
+preconditioner orders those by METIS's nested dissection (:func:`metis_nested_dissection`,
+``pymetis``), with the fill of MMD and a fraction of its ordering time
+(docs/benchmarks.md, "Orderings").
 
-1. Dense rows (AMD's rule: more than ``max(16, 10 sqrt(n))`` entries; e.g. the vertex
-   coordinates of the slaved free cell, each coupled to a third of the nodes) are left out of
-   the dissection, as AMD leaves them out of its elimination; with them every node is two
+:func:`nested_dissection` is George's automatic nested dissection by breadth-first level
+sets, level-synchronous, kept as the peer of that benchmark and for patterns without a
+graph partitioner:
+
+1. Dense rows (AMD's rule: more than ``max(16, 10 sqrt(n))`` entries) are left out of the
+   dissection, as AMD leaves them out of its elimination; with them every node is two
    steps from every other and no level set separates anything. Each is then placed right
    after the last of its neighbours (:func:`_with_hubs`): a row coupled to everything goes
    last, one coupled to a patch goes with the smallest separator enclosing the patch.
@@ -23,13 +25,9 @@ orders by nested dissection (George's automatic nested dissection, level-synchro
    of one round are handled together (one multi-source BFS per sweep over the whole
    graph), so the cost is a few graph sweeps per round and about ``log2(n / leaf)`` rounds.
 
-On the free-cell sphere's preconditioner this gives less fill than MMD, faster. On
-monolayers and gels, whose many moderately dense rows (vertex coordinates coupled to their
-faces) stay in the graph, the level sets are thick and the fill is larger than MMD's, so
-the preconditioner uses it only for large patterns with dense rows
-(:func:`~cryptinfer.solver.precond._ordering`).
-
-Pieces of at most ``leaf`` nodes keep their natural order.
+Its level sets are thick on the surface meshes of the model (a slaved face couples each
+node to its whole face): on the free sphere at 24 576 facets its factors hold 4x the fill of
+MMD's or METIS's. Pieces of at most ``leaf`` nodes keep their natural order.
 """
 from __future__ import annotations
 
