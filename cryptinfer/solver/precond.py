@@ -30,7 +30,7 @@ Woodbury identity -- never assembled dense.
 * ``"amg"``: one smoothed-aggregation multigrid V-cycle (``pyamg``) for the DOFs of an
   elastic solid's interior, combined with the sparse LU above for the rest (the tissue) by
   a symmetric block Gauss-Seidel sweep (:mod:`.amg`); without a solid it is ``"lu"``.
-  Host-side like ``"lu"``; its cost is linear in the number of tetrahedra, where the LU of
+  Host-side like ``"lu"``; its cost grows about linearly with the number of tetrahedra, where the LU of
   a 3D block fills in.
 * ``"jacobi"``: the diagonal of ``A + G^T W G`` (pure torch, stays on the device); cheap
   to build, but CG iterations grow with refinement.
