@@ -215,8 +215,9 @@ SHRUNK_JUNCTION = 0.1
 def junction_ratios(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor):
     """Cell-level junctions and their length relative to ``x_init``.
 
-    A junction is the apical or basal polygon edge between two cells (or a cell and the
-    outside, ``-1``): the chain of its ``n`` sub-edges, whose summed length is measured, so
+    A junction is the apical or basal polygon edge between two cells: the chain of its ``n``
+    sub-edges, whose summed length is measured (a rim cell's edges to the outside, cell
+    ``-1``, are grouped into one junction per cell and kind), so
     that a junction heading for a T1 (cell intercalation, which the fixed topology cannot
     make) shows as a whole, whatever its nodes inside do. Returns ``(pairs (J, 2) int64``
     (the two cells, ascending), ``kinds (J,)`` (APICAL or BASAL), ``ratio (J,))`` float64

@@ -127,6 +127,7 @@ def main(smoke: bool = False, out: str | Path | None = "experiments/results/benc
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--smoke", action="store_true")
-    ap.add_argument("--out", default="experiments/results/bench_ordering.json")
+    ap.add_argument("--out", default=None, help="JSON path (default experiments/results/bench_ordering.json, "
+                                                "bench_ordering_smoke.json with --smoke)")
     a = ap.parse_args()
-    main(a.smoke, a.out)
+    main(a.smoke, a.out or f"experiments/results/bench_ordering{'_smoke' if a.smoke else ''}.json")

@@ -28,8 +28,8 @@ from pathlib import Path
 
 from cryptinfer.benchmark import machine, markdown_table, run_fresh, write_json
 
-COLUMNS = ["n", "tets", "free_dofs", "method", "precond", "success", "wall_s", "newton", "cg_per_newton", "force",
-           "peak_rss_MB", "time_over_lbfgs"]
+COLUMNS = ["n", "tets", "free_dofs", "method", "precond", "success", "wall_s", "newton", "cg_per_newton", "nproj_cg",
+           "force", "peak_rss_MB", "time_over_lbfgs", "conditions"]
 
 _CHILD = """
 import json, sys, torch
@@ -59,7 +59,9 @@ def run_case(n: int, method: str, precond: str = "lu", timeout: float = 1800.0) 
 
 
 def main(smoke: bool = False, out: str | Path | None = "experiments/results/bench_punch.json",
-         sizes=None) -> dict:
+         sizes=None, conditions: str = "alone") -> dict:
+    """Each size's group of four solves; ``conditions`` is stamped on every row (what else ran
+    on the machine meanwhile, e.g. "beside another benchmark")."""
     sizes = sizes or ((3, 4) if smoke else (20, 30))
     rows = []
     for n in sizes:
@@ -68,6 +70,7 @@ def main(smoke: bool = False, out: str | Path | None = "experiments/results/benc
         peer = group[-1].get("wall_s")   # the peer's time, whether or not it reached the tolerance
         for r in group:
             r["time_over_lbfgs"] = r["wall_s"] / peer if peer and "wall_s" in r else None
+            r["conditions"] = conditions
             print(json.dumps({k: r.get(k) for k in COLUMNS}), flush=True)
         rows += group
     result = {"machine": machine("float64"), "rows": rows, "smoke": smoke,
@@ -85,6 +88,9 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--smoke", action="store_true")
     ap.add_argument("--sizes", default=None, help="comma-separated n (default 20,30)")
-    ap.add_argument("--out", default="experiments/results/bench_punch.json")
+    ap.add_argument("--out", default=None, help="JSON path (default experiments/results/bench_punch.json, "
+                                                "bench_punch_smoke.json with --smoke)")
+    ap.add_argument("--conditions", default="alone", help="what else ran meanwhile, stamped on every row")
     a = ap.parse_args()
-    main(a.smoke, a.out, tuple(int(s) for s in a.sizes.split(",")) if a.sizes else None)
+    out = a.out or f"experiments/results/bench_punch{'_smoke' if a.smoke else ''}.json"
+    main(a.smoke, out, tuple(int(s) for s in a.sizes.split(",")) if a.sizes else None, a.conditions)

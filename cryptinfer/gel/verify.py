@@ -146,7 +146,9 @@ def solve_punch(n: int, nu: float = 0.49, E: float = 1.0, depth: float = 0.2, pa
     Returns a dict: ``n``, ``tets``, ``nodes``, ``free_dofs``, ``success``, ``force`` (the
     punch's total force, ``-sum dW/dz`` over the patch nodes, in units of ``E``; positive:
     the gel pushes back), ``energy``, ``newton`` (Newton steps or L-BFGS iterations),
-    ``ncg``, ``nhvp``, ``wall_time`` (s, mesh to answer), ``res``.
+    ``ncg`` (CG iterations on the Hessian), ``nproj_cg`` (the multigrid preconditioner's own CG
+    iterations on negative curvature, :func:`~cryptinfer.solver.newton_cg.newton_cg`), ``nhvp``,
+    ``wall_time`` (s, mesh to answer), ``res``.
     """
     if method not in ("newton-cg", "l-bfgs-b"):
         raise ValueError(f"method must be 'newton-cg' or 'l-bfgs-b', got {method!r}")
@@ -186,5 +188,6 @@ def solve_punch(n: int, nu: float = 0.49, E: float = 1.0, depth: float = 0.2, pa
     return {"n": n, "nu": nu, "method": method, "precond": precond if method == "newton-cg" else "-",
             "tets": gel.n_tets, "nodes": len(X), "free_dofs": int(z0.numel()), "success": bool(res.success),
             "force": force, "energy": float(W.detach()), "newton": int(res.nit), "ncg": int(res.get("ncg", 0)),
+            "nproj_cg": int(res.get("nproj_cg", 0)),
             "nhvp": int(res.get("nhvp", 0)), "wall_time": time.perf_counter() - t0, "res": res,
             "dtype": str(dtype).replace("torch.", "")}

@@ -72,8 +72,7 @@ class ElasticAMG:
     the node-blocked space of its nodes (3 DOFs each, BSR blocks of 3 x 3, which pyamg
     aggregates node by node); held coordinates of those nodes get identity rows of the
     block's mean diagonal, and their entries of the rigid-body modes are zero.
-    Applying it: ``(m,)`` torch vector in, ``(m,)`` out, same dtype and device (the cycle
-    runs on the host in float64).
+    :meth:`solve` applies it to a float64 numpy vector (m,) on the host.
     """
 
     kind = "amg"
@@ -148,12 +147,14 @@ class BlockGaussSeidel:
             y[self.G] = yG
         return y
 
-    def projected_solve(self, r: torch.Tensor, rtol: float, maxiter: int = 200) -> torch.Tensor:
-        """``A^-1 r`` to relative residual ``rtol`` (at most ``maxiter`` iterations) by CG on
-        the assembled PSD-projected matrix (with its low-rank part), preconditioned by this
-        sweep: the projected-Newton direction, which
-        :func:`~cryptinfer.solver.newton_cg.newton_cg` takes where CG on the true Hessian
-        meets negative curvature (one V-cycle alone is a poor step there)."""
+    def projected_solve(self, r: torch.Tensor, rtol: float, maxiter: int = 200) -> tuple[torch.Tensor, int]:
+        """``(A^-1 r, iterations)``: CG to relative residual ``rtol`` (at most ``maxiter``
+        iterations) on this preconditioner's assembled PSD matrix (the PSD-projected or
+        Gauss-Newton element blocks, the gel's volumetric substitute, the shift and the
+        low-rank part, at the point where it was built), preconditioned by this sweep. A
+        descent direction that :func:`~cryptinfer.solver.newton_cg.newton_cg` takes where CG
+        on the true Hessian meets negative curvature (one V-cycle alone is a poor step there;
+        with the sparse LU, ``-M g`` is this step already)."""
         import scipy.sparse.linalg as spla
         from scipy.sparse.linalg import LinearOperator
         rn = r.detach().cpu().numpy().astype(np.float64)
@@ -161,8 +162,9 @@ class BlockGaussSeidel:
         op = A if lr is None else LinearOperator(A.shape, matvec=lambda v: A @ v + lr[0].T @ (lr[1] * (lr[0] @ v)),
                                                  dtype=np.float64)
         M = LinearOperator(A.shape, matvec=self._apply, dtype=np.float64)
-        y, _ = spla.cg(op, rn, rtol=rtol, maxiter=maxiter, M=M)
-        return torch.as_tensor(y, dtype=self.dtype, device=self.device)
+        count = [0]
+        y, _ = spla.cg(op, rn, rtol=rtol, maxiter=maxiter, M=M, callback=lambda _: count.__setitem__(0, count[0] + 1))
+        return torch.as_tensor(y, dtype=self.dtype, device=self.device), count[0]
 
     def __call__(self, r: torch.Tensor) -> torch.Tensor:
         y = self._apply(r.detach().cpu().numpy().astype(np.float64))

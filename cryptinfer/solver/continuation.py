@@ -88,7 +88,7 @@ def relax_coarse_to_fine(model, params: dict, constraint: str = "rigid", options
         chain.append(build_monolayer(m.tessellation, m.height, m.n // 2, m.width))
     chain = chain[::-1]  # coarse to fine
     dofs_of = (lambda vm: vm.rigid_substrate_dofs(rim=rim)) if constraint == "rigid" else (lambda vm: vm.free_dofs())
-    x, summary, counts = None, [], dict(nit=0, nhvp=0, ncg=0, nfev=0, ngev=0, nprecond=0)
+    x, summary, counts = None, [], dict(nit=0, nhvp=0, ncg=0, nproj_cg=0, nfev=0, ngev=0, nprecond=0)
     mult = params.get("vol_multiplier")  # per cell: the same at every level
     elastic = "rim" in model.energy.names
     rim_kw = ({"rim_shear_modulus": float(params["rim_shear_modulus"]),

@@ -9,11 +9,11 @@ preconditioner):
    ``eta_k = min(cg_rtol, ||g_k|| / ||g_0||)`` (superlinear forcing), at most
    ``max_cg`` products. If a direction of non-positive curvature ``d^T H d <= 0`` appears,
    CG stops: on its first iteration the step is the preconditioned steepest-descent
-   direction ``-M g``, afterwards the last iterate. A preconditioner that holds the
-   assembled PSD-projected Hessian ``A`` and offers ``projected_solve`` (the multigrid one,
-   :mod:`.amg`) gives the projected-Newton step ``-A^-1 g`` instead (CG on ``A`` to the
-   same ``eta_k``): one V-cycle is a poor step where the sparse LU's ``-M g`` is that step
-   already.
+   direction ``-M g``, afterwards the last iterate. A preconditioner that offers
+   ``projected_solve`` (the multigrid one, :mod:`.amg`) gives ``-A^-1 g`` instead, with
+   ``A`` the PSD matrix it was assembled from (CG on ``A`` to the same ``eta_k``, counted
+   in ``nproj_cg``): one V-cycle is a poor step where the sparse LU's ``-M g`` is that
+   step already.
 3. The step is capped so no node moves more than ``max_step`` (a length), then an
    Armijo backtracking line search; non-finite energies (inverted mesh, ``+inf`` from a
    barrier) are rejected like any failed trial. Close to round-off, where the energy can
@@ -138,7 +138,9 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
     every accepted step.
     Returns an ``OptimizeResult`` with ``x`` (n_free,), ``fun``, ``jac``, ``success``,
     ``status`` (0 ok, 1 iteration limit, 2 line search failed, 3 non-finite, 4 stalled), ``message``,
-    ``nit`` (Newton steps), ``nhvp``, ``ncg`` (CG iterations), ``nfev``, ``ngev``, ``nprecond``
+    ``nit`` (Newton steps), ``nhvp``, ``ncg`` (CG iterations on the Hessian, one HVP each),
+    ``nproj_cg`` (CG iterations of the preconditioner's own solves on negative curvature, one
+    sparse product and one preconditioner application each, no HVP), ``nfev``, ``ngev``, ``nprecond``
     (preconditioner builds) and ``precond`` (the last preconditioner and its reference CG
     count, for a warm start; None if none was built or used).
     """
@@ -157,7 +159,7 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
         return OptimizeResult(x=z, fun=f, jac=g, success=False, status=3, nit=0, nhvp=obj.nhvp, ncg=0,
                               nfev=obj.nfev, ngev=obj.ngev, message="energy or gradient not finite at the start point")
     g0 = float(torch.linalg.vector_norm(g))
-    ncg = 0
+    ncg = nproj = 0
     M, cg_ref, rebuild, stall, nbuild = None, None, True, 0, 0
     if precond is not None:
         M, cg_ref = precond
@@ -187,7 +189,9 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
         # does not call for a new preconditioner; a CG solve that slows down does
         rebuild = options.precond_refresh <= 0 or it > max(8, options.precond_refresh * cg_ref)
         if cg_status == "negative_curvature" and hasattr(M, "projected_solve"):
-            p = -M.projected_solve(g, eta)
+            p, it_proj = M.projected_solve(g, eta, options.max_cg)
+            p = -p
+            nproj += it_proj
         if p is None or float(torch.dot(g, p)) >= 0:
             p = -M(g)
         if options.max_step is not None:
@@ -232,4 +236,4 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
         log.debug("newton %d: f=%.10e max|g|=%.3e t=%.3g cg=%d (%s)", k + 1, f, gnew, t, it, cg_status)
     return OptimizeResult(x=z, fun=f, jac=g, success=status == 0, status=status, message=message,
                           nprecond=nbuild, precond=None if M is None or cg_ref is None else (M, cg_ref),
-                          nit=k, nhvp=obj.nhvp, ncg=ncg, nfev=obj.nfev, ngev=obj.ngev)
+                          nit=k, nhvp=obj.nhvp, ncg=ncg, nproj_cg=nproj, nfev=obj.nfev, ngev=obj.ngev)

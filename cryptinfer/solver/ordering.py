@@ -232,5 +232,8 @@ def metis_nested_dissection(A: sp.spmatrix) -> np.ndarray:
     if n <= 1:
         return np.arange(n, dtype=np.int64)
     G = _pattern(A)
-    perm, _ = pymetis.nested_dissection(xadj=G.indptr, adjncy=G.indices)
+    if hasattr(pymetis, "CSRAdjacency"):    # pymetis >= 2025.2; the keyword form is deprecated there
+        perm, _ = pymetis.nested_dissection(adjacency=pymetis.CSRAdjacency(G.indptr, G.indices))
+    else:
+        perm, _ = pymetis.nested_dissection(xadj=G.indptr, adjncy=G.indices)
     return np.asarray(perm, dtype=np.int64)

@@ -484,6 +484,8 @@ def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift
     if kind == "amg":
         from .amg import solid_dofs
         solid, rows = solid_dofs(blocks, B, dofs.n_nodes)
+        if G is not None:   # a DOF in a low-rank row (a cell volume) stays with the direct block and its Woodbury
+            solid &= np.diff(G.tocsc().indptr) == 0
     if solid is None or not solid.any():   # "lu", or no elastic solid: the sparse LU of everything
         return _direct(A, G, w, x)
     from .amg import BlockGaussSeidel, ElasticAMG

@@ -158,8 +158,9 @@ def _scipy_inner(method: str, obj: Objective, z0: torch.Tensor, gtol: float, max
 
 
 def _shrunk(quality: dict) -> str:
-    """The collapse message's account of cell junctions shrunk below 10% of their length
-    (heading for a T1, which the fixed topology cannot make), if the model reports them."""
+    """The collapse message's account of the (up to six shortest) cell junctions shrunk below
+    10% of their length (heading for a T1, which the fixed topology cannot make), if the
+    model reports them."""
     pairs = quality.get("shrunk_junctions") or []
     if not pairs:
         return ""
@@ -185,7 +186,7 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
     Returns
     -------
     OptimizeResult with ``x`` (N, 3) tensor, ``success``, ``message``, ``n_outer``, ``nit``
-    (Newton steps, all outer steps), ``nhvp``, ``ncg``, ``nfev``, ``ngev``, ``nprecond``
+    (Newton steps, all outer steps), ``nhvp``, ``ncg``, ``nproj_cg`` (:func:`newton_cg`), ``nfev``, ``ngev``, ``nprecond``
     (preconditioner builds), ``grad_max``
     (max|B^T grad W| at the end, nN), ``traction_residual`` (max_j |g_j| / a_j at the end,
     kPa for nN and um), ``gtol_abs`` (the tolerance of the rule in use: nN, or kPa with
@@ -215,7 +216,7 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
     reg_mu = options.reg_eta * gamma_ref
     x = x0.detach().clone()
     x_init = x.clone()
-    counts = dict(nit=0, nhvp=0, ncg=0, nfev=0, ngev=0, nprecond=0)
+    counts = dict(nit=0, nhvp=0, ncg=0, nproj_cg=0, nfev=0, ngev=0, nprecond=0)
     history = []
     success, message = False, f"reached max_outer={options.max_outer} outer steps"
     newton_opts = options.newton
