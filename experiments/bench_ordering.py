@@ -108,7 +108,7 @@ def compare(name: str, A: sp.csc_matrix, skip_bfs_above: int | None = None) -> l
     return rows
 
 
-def main(smoke: bool = False, out: str | Path | None = "experiments/results/bench_ordering.json") -> dict:
+def main(smoke: bool = False, out: str | Path | None = None) -> dict:
     torch.set_num_threads(1)
     spheres, crypts = ((8,), (1,)) if smoke else ((16, 32, 64), (2, 3))
     rows = []
@@ -119,15 +119,13 @@ def main(smoke: bool = False, out: str | Path | None = "experiments/results/benc
         rows += compare(f"crypt n={n}", crypt_pattern(n))
     result = {"machine": machine("float64"), "rows": rows, "smoke": smoke}
     print(markdown_table(rows, COLUMNS))
-    if out is not None:
-        write_json(result, Path(out))
+    write_json(result, out, __file__, "bench_ordering", smoke)   # None: results/bench_ordering[_smoke].json
     return result
 
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--smoke", action="store_true")
-    ap.add_argument("--out", default=None, help="JSON path (default experiments/results/bench_ordering.json, "
-                                                "bench_ordering_smoke.json with --smoke)")
+    ap.add_argument("--out", default=None, help="JSON path (default experiments/results/bench_ordering[_smoke].json)")
     a = ap.parse_args()
-    main(a.smoke, a.out or f"experiments/results/bench_ordering{'_smoke' if a.smoke else ''}.json")
+    main(a.smoke, a.out)

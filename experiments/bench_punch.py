@@ -58,7 +58,7 @@ def run_case(n: int, method: str, precond: str = "lu", timeout: float = 1800.0) 
     return r
 
 
-def main(smoke: bool = False, out: str | Path | None = "experiments/results/bench_punch.json",
+def main(smoke: bool = False, out: str | Path | None = None,
          sizes=None, conditions: str = "alone") -> dict:
     """Each size's group of four solves; ``conditions`` is stamped on every row (what else ran
     on the machine meanwhile, e.g. "beside another benchmark")."""
@@ -79,8 +79,7 @@ def main(smoke: bool = False, out: str | Path | None = "experiments/results/benc
               "peers_reported_elsewhere": {"newton_cg_jacobi_s": {"48000": 41, "162000": 194},
                                            "lbfgsb_s": {"48000": 61}}}
     print(markdown_table(rows, COLUMNS))
-    if out is not None:
-        write_json(result, Path(out))
+    write_json(result, out, __file__, "bench_punch", smoke)   # None: results/bench_punch[_smoke].json
     return result
 
 
@@ -88,9 +87,7 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--smoke", action="store_true")
     ap.add_argument("--sizes", default=None, help="comma-separated n (default 20,30)")
-    ap.add_argument("--out", default=None, help="JSON path (default experiments/results/bench_punch.json, "
-                                                "bench_punch_smoke.json with --smoke)")
+    ap.add_argument("--out", default=None, help="JSON path (default experiments/results/bench_punch[_smoke].json)")
     ap.add_argument("--conditions", default="alone", help="what else ran meanwhile, stamped on every row")
     a = ap.parse_args()
-    out = a.out or f"experiments/results/bench_punch{'_smoke' if a.smoke else ''}.json"
-    main(a.smoke, out, tuple(int(s) for s in a.sizes.split(",")) if a.sizes else None, a.conditions)
+    main(a.smoke, a.out, tuple(int(s) for s in a.sizes.split(",")) if a.sizes else None, a.conditions)
