@@ -75,8 +75,6 @@ class ElasticAMG:
     :meth:`solve` applies it to a float64 numpy vector (m,) on the host.
     """
 
-    kind = "amg"
-
     #: keyword arguments of ``pyamg.smoothed_aggregation_solver`` (docs/solver.md)
     OPTIONS = dict(max_coarse=100, coarse_solver="splu")
     CYCLE = "V"
@@ -97,7 +95,6 @@ class ElasticAMG:
         self.ml = pyamg.smoothed_aggregation_solver(Af.tobsr(blocksize=(3, 3)), B=R, **self.OPTIONS)
         self.cycle = self.ml.aspreconditioner(cycle=self.CYCLE)
         self.n = n
-        self.levels = len(self.ml.levels)
 
     def solve(self, r: np.ndarray) -> np.ndarray:
         """(m,) float64 approximate ``A^-1 r`` (one V-cycle)."""

@@ -457,10 +457,10 @@ def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift
     if kind == "jacobi" and not isinstance(dofs, DofMap):
         A, B = _assemble(blocks, dofs)
         d = A.diagonal()
-        for lr in lowrank:
-            f = sp.coo_matrix((lr.vals.cpu().numpy(), (lr.rows.cpu().numpy(), lr.dofs.cpu().numpy())),
-                              shape=(lr.n_rows, 3 * dofs.n_nodes)).tocsr() @ B
-            d = d + np.asarray(f.multiply(f).T @ lr.weights.cpu().numpy()).ravel()
+        G = _lowrank_matrix(lowrank, B, dofs.n_nodes)
+        if G is not None:   # diag(G^T W G)
+            w = np.concatenate([lr.weights.detach().cpu().numpy() for lr in lowrank])
+            d = d + np.asarray(G.multiply(G).T @ w).ravel()
         d = d + shift_rel * d.mean() + 1e-300
         return _Jacobi(torch.as_tensor(1.0 / d, dtype=x.dtype, device=x.device))
     if kind == "jacobi":
