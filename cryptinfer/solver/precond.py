@@ -380,8 +380,7 @@ _SPLU_OPTS = dict(diag_pivot_thresh=0.0, options={"SymmetricMode": True})   # SP
 
 
 def _ordering(A):
-    """``(perm, lu)``: a fill-reducing ordering of the SPD matrix ``A`` (CSC), new -> old,
-    and, where computing it factorised ``A`` already, that factorisation (else None).
+    """A fill-reducing ordering ``perm`` (new -> old) of the SPD matrix ``A`` (CSC).
 
     Minimum degree on ``A + A^T`` (SuperLU's MMD) unless the pattern is large (``n >=
     8000``) and has dense rows (:func:`~cryptinfer.solver.ordering.dense_rows`: the vertex
@@ -391,18 +390,20 @@ def _ordering(A):
     rows) minimum degree is as good (docs/benchmarks.md, "Orderings").
     """
     if A.shape[0] >= _ND_MIN and dense_rows(A).any():
-        return metis_nested_dissection(A), None
+        return metis_nested_dissection(A)
     lu = spla.splu(A, permc_spec="MMD_AT_PLUS_A", **_SPLU_OPTS)
     # SuperLU factorises Pr A Pc; column j of A Pc is column perm_c^-1[j] of A
-    return np.argsort(lu.perm_c), lu
+    return np.argsort(lu.perm_c)
 
 
 def _factorise(A):
-    """SuperLU of the SPD matrix ``A`` (CSC): ``(lu, perm)`` with ``lu`` of ``A[perm][:, perm]``
-    (``perm`` None: of ``A`` itself).
+    """SuperLU of the SPD matrix ``A`` (CSC): ``(lu, perm)`` with ``lu`` of ``A[perm][:, perm]``.
 
-    The fill-reducing ordering (:func:`_ordering`) is computed once per sparsity pattern;
-    later matrices with the same pattern are permuted and factorised as they are.
+    The fill-reducing ordering (:func:`_ordering`) is computed once per sparsity pattern, and
+    every matrix, the first of its pattern included, is permuted and factorised as it is: a
+    factorisation does not depend on what the process solved before (minimum degree's own
+    factorisation, reused, rounds differently), so a run gives the same numbers alone and
+    after others.
     """
     A.sort_indices()
     key = (A.shape[0], A.nnz, hash(A.indptr.tobytes()), hash(A.indices.tobytes()))
@@ -412,10 +413,7 @@ def _factorise(A):
 
     perm = _ORDERING.get(key, same)
     if perm is None:
-        perm, lu = _ordering(A)
-        _ORDERING.put(key, (A.indptr.copy(), A.indices.copy()), perm)
-        if lu is not None:
-            return lu, None
+        perm = _ORDERING.put(key, (A.indptr.copy(), A.indices.copy()), _ordering(A))
     return spla.splu(A[perm][:, perm].tocsc(), permc_spec="NATURAL", **_SPLU_OPTS), perm
 
 
