@@ -43,7 +43,7 @@ import torch
 
 from cryptinfer.benchmark import machine as _machine, markdown_table, run_fresh, write_json
 from cryptinfer.energy import Energy
-from cryptinfer.mesh import hex_monolayer, single_cell
+from cryptinfer.mesh import BASAL, hex_monolayer, single_cell
 from cryptinfer.model import VertexModel
 from cryptinfer.patterns import radial_pattern
 from cryptinfer.solver import Objective, RelaxOptions, relax, relax_coarse_to_fine
@@ -171,6 +171,72 @@ def sphere_table(ns, dtype, c2f_runs=(), reps: int = 1):
                      "area_rel_error": _sphere_error(r), "newton": int(r.nit), "hvps": int(r.nhvp),
                      "newton_fine": int(r.levels[-1]["newton"]), "outer_fine": int(r.n_outer)})
     return rows
+
+
+def cap_energy(V: float, ratio: float) -> float:
+    """Surface energy of the spherical cap of volume ``V`` at Young's angle
+    ``arccos(-ratio)``: ``A_cap + ratio * A_base`` (tension 1 on the free surface, ``ratio``
+    on the contact disc), the minimum over shapes on the plane at that volume."""
+    c = -ratio
+    R = (3 * V / (math.pi * (2 - 3 * c + c**3))) ** (1 / 3)
+    return 2 * math.pi * R**2 * (1 - c) + ratio * math.pi * R**2 * (1 - c * c)
+
+
+def _cap_model(n, deg, dtype):
+    ratio = -math.cos(math.radians(deg))
+    m = single_cell(n=n)
+    vm = VertexModel(m, dtype=dtype)
+    g = vm.uniform_gamma(1.0)
+    g[torch.as_tensor(m.face_kind == BASAL), 0] = ratio
+    return m, vm, vm.params(g, kappa=KAPPA), ratio
+
+
+def cap_table(degs, direct_ns, c2f_runs, dtype, reps: int = 1):
+    """A cell on a rigid plane (basal nodes slide on z = 0, rim free) relaxing to its
+    Young's-law cap: relative energy error against the exact cap of the same volume,
+    contact angle and wall time.
+
+    ``direct_ns``: a direct :func:`relax` at refinement n (tolerance 1e-8); ``c2f_runs``:
+    tuples ``(n, coarse_tol, gtol, fine_precond)`` as in :func:`sphere_table` (continuation
+    from n = 2 with the rim free at every level). The fastest of ``reps`` runs counts.
+    """
+    rows = []
+    specs = [(n, None, 1e-8, "lu") for n in direct_ns] + list(c2f_runs)
+    for deg in degs:
+        for n, coarse_tol, tol, fine_precond in specs:
+            best = None
+            for _ in range(reps):
+                m, vm, p, ratio = _cap_model(n, deg, dtype)
+                o = RelaxOptions(gtol=tol, xtol=tol)
+                if coarse_tol is None:
+                    r = relax(vm, p, vm.rigid_substrate_dofs(fix_boundary=False), options=o)
+                else:
+                    r = relax_coarse_to_fine(vm, p, "rigid", o, levels=int(round(math.log2(n // 2))), rim="free",
+                                             coarse_tol=coarse_tol, fine_precond=fine_precond)
+                if best is None or r.wall_time < best.wall_time:
+                    best = r
+            r = best
+            x = r.x.detach().cpu().numpy()
+            rim = m.basal & m.boundary
+            a = np.linalg.norm(x[rim, :2] - x[rim, :2].mean(0), axis=1).mean()
+            E = float(r.breakdown["surface_tension"])
+            rows.append({"angle_deg": deg, "n": n, "facets": m.n_tri,
+                         "method": "direct" if coarse_tol is None else f"c2f from n=2 ({len(r.levels) - 1} levels)",
+                         "coarse_tol": coarse_tol, "gtol": tol, "fine_precond": fine_precond,
+                         "success": bool(r.success), "wall_s": r.wall_time,
+                         "energy_rel_error": E / cap_energy(float(r.volumes[0]), ratio) - 1.0,
+                         "contact_angle_deg": 2 * math.degrees(math.atan(x[:, 2].max() / a)),
+                         "outer_fine": int(r.n_outer), "newton": int(r.nit), "hvps": int(r.nhvp)})
+    return rows
+
+
+# Surface Evolver on the same caps, measured on this kind of machine: the time to reach
+# each facet count (its refine-and-iterate protocol) and, at 24 580 facets, its energy error
+SURFACE_EVOLVER_CAPS = [
+    {"facets": 1536, "wall_s": "0.01-0.04"},
+    {"facets": 6144, "wall_s": "0.15-0.2"},
+    {"facets": 24580, "wall_s": "about 1", "energy_rel_error": {"60": 3.3e-5, "90": 3.4e-5, "120": 4.3e-5}},
+]
 
 
 # continuation protocols of the sphere table: (coarse_tol, gtol, fine preconditioner); the

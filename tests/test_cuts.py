@@ -29,8 +29,11 @@ def _cut(eq, **kw):
 
 
 def test_residual_one_moves_nothing(eq):
+    """No cut (residual tension 1): the step moves only as far as the equilibrium's residual
+    force (below the stopping tolerance) drives it, a vanishing fraction of a cut's recoil."""
     out = _cut(eq, residual=1.0)
-    assert out.ok and float(out.recoil.abs().max()) < 1e-7
+    cut = _cut(eq, residual=1e-3)
+    assert out.ok and float(out.recoil.abs().max()) < 1e-4 * float(cut.recoil.abs().max())
 
 
 def test_the_cut_changes_only_the_tension_of_its_triangles(eq):

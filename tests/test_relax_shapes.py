@@ -219,3 +219,79 @@ def test_continuation_fine_level_without_preconditioner():
     assert torch.allclose(none.volumes, lu.volumes, rtol=1e-7)
     with pytest.raises(ValueError, match="precond"):
         relax_coarse_to_fine(vm, p, "free", levels=1, fine_precond="ilu")
+
+
+def _cap(n, ratio):
+    mono = single_cell(n=n)
+    vm = VertexModel(mono)
+    g = vm.uniform_gamma(1.0)
+    g[torch.as_tensor(mono.face_kind == BASAL), 0] = ratio
+    return mono, vm, vm.params(g, kappa=KAPPA)
+
+
+def _contact_angle(mono, x):
+    x = x.numpy()
+    rim = mono.basal & mono.boundary
+    a = np.linalg.norm(x[rim, :2] - x[rim, :2].mean(0), axis=1).mean()
+    return 2 * math.degrees(math.atan(x[:, 2].max() / a))
+
+
+@pytest.mark.parametrize("deg", [60, 90, 120])
+def test_cap_reaches_the_same_equilibrium_with_the_solver_choices_of_a_single_cell(deg):
+    """A cell on a plane relaxing to its Young's-law cap at 60, 90 and 120 degrees, three
+    ways: the solver before its single-cell choices (Gauss-Newton preconditioner blocks, no
+    second-order volume correction), its defaults (projected blocks for one cell, corrected
+    trial points), and coarse-to-fine continuation with the rim free at every level. The
+    same equilibrium: the energies differ by less than a tenth of their distance from the
+    exact cap of the same volume (the slaved layout of face nodes depends on the path, at
+    the discretisation's scale), and Young's angle within the discretisation's 1 degree.
+    The defaults take fewer than half the Newton steps."""
+    from cryptinfer.solver import relax_coarse_to_fine
+    from cryptinfer.solver.newton_cg import NewtonOptions
+    ratio = -math.cos(math.radians(deg))
+    mono, vm, p = _cap(4, ratio)
+    dofs = vm.rigid_substrate_dofs(fix_boundary=False)
+    old = relax(vm, p, dofs, options=RelaxOptions(newton=NewtonOptions(precond_blocks="gauss-newton", correction=False)))
+    new = relax(vm, p, dofs)
+    c2f = relax_coarse_to_fine(vm, p, "rigid", levels=1, rim="free")
+    assert old.success and new.success and c2f.success, (old.message, new.message, c2f.message)
+    assert new.options["newton"]["precond_blocks"] == "projected"
+    e = [float(r.breakdown["surface_tension"]) for r in (old, new, c2f)]
+    c = -ratio
+    V = float(new.volumes[0])
+    R = (3 * V / (math.pi * (2 - 3 * c + c**3))) ** (1 / 3)
+    exact = 2 * math.pi * R**2 * (1 - c) + ratio * math.pi * R**2 * (1 - c * c)
+    assert max(e) - min(e) <= 0.1 * (min(e) - exact), (e, exact)
+    for r in (old, new, c2f):
+        assert _contact_angle(mono, r.x) == pytest.approx(deg, abs=1.0)
+    assert new.nit < 0.5 * old.nit, (new.nit, old.nit)
+
+
+def test_second_order_correction_puts_the_volume_back_on_its_linear_prediction():
+    """A step ``t p`` changes the cell volume by ``t V'(z) p`` plus a second-order error; the
+    corrected trial point leaves a third-order one (it falls 8x per halving of the step
+    where the uncorrected error falls 4x). No stiff penalty, no correction."""
+    from cryptinfer.energy import Energy
+    from cryptinfer.solver import Objective
+    mono, vm, p = _cap(2, 0.5)
+    dofs = vm.rigid_substrate_dofs(fix_boundary=False)
+    x = vm.x0()
+    dk = vm.reduced_dofs(x, dofs)
+    obj = Objective(vm.energy, p, dk, x)
+    z = dk.gather(x)
+    direction = torch.randn(dk.n_free, generator=torch.Generator().manual_seed(3), dtype=x.dtype)
+    corr = obj.stiff_correction(z)
+    V = lambda zz: float(vm.volumes(obj.x(zz))[0])
+    xx = x.clone().requires_grad_(True)
+    (gV,) = torch.autograd.grad(vm.volumes(xx)[0], xx)
+    before, after = [], []
+    for t in (0.02, 0.01):
+        step = t * direction
+        lin = V(z) + float(torch.dot(dk.restrict(gV.reshape(-1)), step))
+        before.append(abs(V(z + step) - lin))
+        after.append(abs(V(corr(z + step, step)) - lin))
+    assert 3.5 < before[0] / before[1] < 4.5          # second order
+    assert after[0] / after[1] > 6.5                  # third order
+    assert after[1] < 0.02 * before[1], (before, after)
+    surface_only = Objective(Energy([t for t in vm.energy.terms if t.name != "volume"]), p, dk, x)
+    assert surface_only.stiff_correction(z) is None

@@ -254,6 +254,7 @@ def test_kept_assembly_pattern_and_ordering_give_the_exact_operator():
     Bd = dk.B.toarray()
     blocks = element_blocks(energy, x, params)
     rng = np.random.default_rng(0)
+    perms = []
     for trial in range(3):   # trial 0 fills the caches, 1 and 2 hit them with other values
         pb = [(dof, P.project_psd(H + (0.3 * trial) * torch.eye(H.shape[-1], dtype=D))) for dof, H in blocks]
         A, _ = P._assemble(pb, dk)
@@ -265,7 +266,9 @@ def test_kept_assembly_pattern_and_ordering_give_the_exact_operator():
         assert np.allclose(A.toarray(), ref, rtol=0, atol=1e-12 * np.abs(ref).max())
         Aj = (A + 1e-3 * abs(A.diagonal()).mean() * sp.identity(A.shape[0])).tocsc()
         lu, perm = P._factorise(Aj)
-        assert (perm is None) == (trial == 0)
+        assert np.array_equal(np.sort(perm), np.arange(A.shape[0]))
+        perms.append(perm)
+        assert perm is perms[0]   # the kept ordering, not a new one
         r = rng.standard_normal(A.shape[0])
         y = P._SparseLU(lu, None, None, None, x.device, D, perm)._solve(r)
         assert np.allclose(Aj @ y, r, rtol=0, atol=1e-9 * np.abs(r).max())
@@ -382,7 +385,7 @@ def test_preconditioner_blocks_auto_resolution_and_the_same_equilibrium():
     and to projected exact blocks for a free cell (recorded in the result's options); the
     preconditioner changes the path, not the equilibrium (the same energy and cell vertices;
     face-interior nodes, which the slaved parametrisation lays out from the path's last
-    reference, may differ tangentially by more)."""
+    reference, may differ tangentially by more, and so the energy by that layout's share)."""
     from cryptinfer.mesh import single_cell
     mono = hex_monolayer(1, n=2)
     vm = VertexModel(mono, dtype=D)
@@ -394,7 +397,7 @@ def test_preconditioner_blocks_auto_resolution_and_the_same_equilibrium():
     assert auto.options["newton"]["precond_blocks"] == "gauss-newton"
     assert proj.options["newton"]["precond_blocks"] == "projected"
     energy = lambda r: sum(float(v) for v in r.breakdown.values())
-    assert abs(energy(auto) - energy(proj)) <= 1e-8 * abs(energy(proj))
+    assert abs(energy(auto) - energy(proj)) <= 1e-7 * abs(energy(proj))
     base = torch.zeros(mono.n_nodes, dtype=torch.bool)
     base[torch.as_tensor(mono.base_tri).reshape(-1)] = True
     assert float((auto.x - proj.x)[base].abs().max()) < 1e-5 * mono.width

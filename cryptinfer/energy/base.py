@@ -84,6 +84,10 @@ class LowRank:
     #: element-local PSD blocks ``(dof_idx (E, m), H (E, m, m))`` a preconditioner may use
     #: instead of a Woodbury update (for low-rank parts with very many rows); None: Woodbury.
     substitute: tuple | None = None
+    #: (C,) values of the functions whose gradients the rows ``g_c`` are, where the term
+    #: offers them (a stiff penalty ``w/2 phi^2``: the cell volumes); Newton-CG's line search
+    #: corrects its trial points with them (:mod:`cryptinfer.solver.correction`). None: not offered.
+    values: torch.Tensor | None = None
 
 
 class EnergyTerm(ABC):

@@ -132,7 +132,8 @@ class VolumePenalty(EnergyTerm):
             rows, dofs, vals = volume_gradient_coo(x, t.tri, t.tri_cells, t.tri_sign)
             kappa = torch.as_tensor(params["kappa"], dtype=x.dtype, device=x.device)
             w = kappa.expand(t.n_cells) if kappa.ndim == 0 else kappa
-        return [LowRank(rows, dofs, vals, w, t.n_cells)]
+            V = self.volumes(x)
+        return [LowRank(rows, dofs, vals, w, t.n_cells, values=V)]
 
 
 def _length_local(xe, lam):

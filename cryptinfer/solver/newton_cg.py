@@ -20,6 +20,9 @@ preconditioner):
    no longer decrease measurably, a trial whose gradient norm drops is accepted. When the
    energy knows the first step at which it becomes infinite (inverting tetrahedra,
    :meth:`~cryptinfer.energy.EnergyTerm.step_limit`) the search starts at 0.9 of it.
+   Each trial point is first corrected for the energy's stiff penalties (the cell volumes):
+   a minimum-norm move along their gradients puts them back on their linear prediction
+   (:mod:`.correction`; ``correction=False`` turns it off).
 
 Stopping (documented criterion, the same for every method in the benchmarks):
 ``max_i |g_i| / s_i <= gtol`` over the free DOFs, with per-DOF scales ``s`` (``gscale``;
@@ -67,9 +70,14 @@ class NewtonOptions:
     precond_blocks : "auto" (default) | "projected" | "gauss-newton": the element blocks of
         an "lu" or "jacobi" preconditioner built by :func:`~cryptinfer.solver.relax`
         (:func:`~cryptinfer.solver.precond.build_preconditioner`). "auto" is resolved by
-        ``relax``: "projected" when every coordinate is free (a free cell: the tensions'
-        curvature terms are balanced by the pressure, which the Gauss-Newton blocks leave
-        out), "gauss-newton" when nodes are held (a substrate, fixed nodes).
+        ``relax``: "projected" for a single cell (free or on a substrate: its curved surfaces'
+        tension is balanced by its pressure, and the Gauss-Newton blocks leave those
+        curvature terms out) and wherever every coordinate is free, "gauss-newton" for a
+        tissue of several cells with held nodes.
+    correction : second-order correction of the trial points for the stiff penalties of the
+        energy (:mod:`.correction`): the quadratic model of a step is then good at full
+        steps, where without it the volume penalty's curvature cuts them (4-5x more Newton
+        steps on the crypt and on a cell on a plane; docs/solver.md).
     precond_refresh : the preconditioner is rebuilt when a CG solve needs more than this
         factor times the iterations of the first solve after the last build (or at least
         8); 0 rebuilds it at every Newton step.
@@ -86,6 +94,7 @@ class NewtonOptions:
     cg_rtol: float = 0.05
     max_stall: int = 5
     precond_blocks: str = "auto"
+    correction: bool = True
 
     def __post_init__(self):
         if self.precond not in PRECOND_KINDS:
@@ -199,12 +208,15 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
             if pm > options.max_step:
                 p = p * (options.max_step / pm)
         gp = float(torch.dot(g, p))
+        corr = obj.stiff_correction(z) if (options.correction and hasattr(obj, "stiff_correction")) else None
         # start below the first step at which the energy is known to become +inf
         # (e.g. a tetrahedron inverting): saves the backtracking through infinite trials
         t_lim = obj.step_limit(z, p) if hasattr(obj, "step_limit") else math.inf
         t, accepted = (1.0 if t_lim > 1.0 else 0.9 * t_lim), False
         for _ in range(options.max_backtrack):
             zt = z + t * p
+            if corr is not None:
+                zt = corr(zt, t * p)
             ft = obj.f(zt)
             if math.isfinite(ft) and ft <= f + options.c1 * t * gp:
                 accepted = True

@@ -6,6 +6,7 @@ from typing import Callable, Mapping
 
 import torch
 
+from .correction import StiffCorrection
 from .dofs import DofMap
 from .precond import ElementHessian, element_blocks
 
@@ -110,6 +111,18 @@ class Objective:
         x = self.x(z)
         dx = self.dofs.lift(p).reshape(-1, 3)
         return sl(x, dx, self.params)
+
+    def stiff_correction(self, z: torch.Tensor):
+        """The second-order correction of the energy's stiff penalties at ``z``
+        (:class:`~cryptinfer.solver.correction.StiffCorrection`), or None when no term offers
+        its function values."""
+        low_rank = getattr(self.energy, "low_rank", None)
+        if low_rank is None:
+            return None
+        with torch.no_grad():
+            parts = [lr for lr in low_rank(self.x(z.detach()), self.params)
+                     if lr.values is not None and lr.substitute is None]
+        return StiffCorrection(self, z, parts) if parts else None
 
     def release(self) -> None:
         self._graph = None

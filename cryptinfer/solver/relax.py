@@ -117,6 +117,24 @@ class RelaxOptions:
             raise ValueError(f"traction_tol must be a positive number or None, got {t!r}")
 
 
+def _block_kind(model, dofs) -> str:
+    """The preconditioner's element blocks for ``precond_blocks="auto"``: "projected" exact
+    blocks for one cell (free, or on a substrate) and wherever every coordinate is free,
+    "gauss-newton" for a tissue of several cells with held nodes.
+
+    A single cell's surfaces are curved, their tension balanced by its pressure, so the
+    tensions' curvature terms, which Gauss-Newton blocks leave out, matter: projected blocks
+    took 2x fewer products and 2x less time on a cell relaxing to its cap on a plane, and
+    1.6x fewer on the free sphere. A monolayer's faces stay close to flat polygons between
+    its junctions, and there Gauss-Newton blocks took 10-40% fewer products (the crypt at
+    refinement 2; the 37-cell crypt-like monolayer at n = 4). docs/solver.md, "Design choices".
+    """
+    mono = getattr(model, "mono", None)
+    one_cell = mono is not None and mono.n_cells == 1
+    held = dofs.n_free < 3 * dofs.n_nodes
+    return "gauss-newton" if (held and not one_cell) else "projected"
+
+
 def dof_areas(model, x: torch.Tensor, dk) -> torch.Tensor:
     """(n_q,) ``a_j = sum_i |B_ij| A_i`` (um^2): the area each coordinate of ``dk`` (a
     :class:`DofMap` or the slaved parametrisation) carries, from the lumped nodal areas
@@ -223,8 +241,7 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
     if newton_opts.max_step is None:
         newton_opts = replace(newton_opts, max_step=0.5 * width)
     if newton_opts.precond_blocks == "auto":
-        held = dofs.n_free < 3 * dofs.n_nodes
-        newton_opts = replace(newton_opts, precond_blocks="gauss-newton" if held else "projected")
+        newton_opts = replace(newton_opts, precond_blocks=_block_kind(model, dofs))
     resolved = replace(resolved, newton=newton_opts)
     # "auto" products use the exact element blocks where the preconditioner is built from
     # them; Gauss-Newton preconditioners do not need them, so products are double backward
