@@ -28,7 +28,14 @@ Tables:
    error is the same to 3 digits), and at 24 576 and 98 304 facets faster protocols that
    loosen the tolerances and skip the fine level's preconditioner build
    (``fine_precond="none"``): what the last digits of accuracy cost in time.
-4. The default crypt scene (127 cells) at refinements 1 and 2, each in a fresh process:
+4. Cell on a plane -> spherical cap at Young's angle 60, 90 and 120 degrees (basal tension
+   -0.5, 0 and 0.5 of the free surface's; the rim slides on the plane): relative energy error
+   against the exact cap of the same volume, contact angle and wall time at 1 536, 6 144 and
+   24 576 facets, direct and by continuation from n = 2 (the rim free at every level), next
+   to Surface Evolver's figures for the same caps (0.01-0.04 s at 384-1 536 facets, 0.15-0.2 s
+   at 6 144, about 1 s through its protocol to 24 580 facets, with energy errors 3.3e-5,
+   3.4e-5 and 4.3e-5).
+5. The default crypt scene (127 cells) at refinements 1 and 2, each in a fresh process:
    wall time, Newton steps, HVPs, time per HVP against time per gradient, peak memory (RSS).
 """
 from __future__ import annotations
@@ -233,10 +240,15 @@ def cap_table(degs, direct_ns, c2f_runs, dtype, reps: int = 1):
 # Surface Evolver on the same caps, measured on this kind of machine: the time to reach
 # each facet count (its refine-and-iterate protocol) and, at 24 580 facets, its energy error
 SURFACE_EVOLVER_CAPS = [
-    {"facets": 1536, "wall_s": "0.01-0.04"},
+    {"facets": "384-1536", "wall_s": "0.01-0.04"},
     {"facets": 6144, "wall_s": "0.15-0.2"},
     {"facets": 24580, "wall_s": "about 1", "energy_rel_error": {"60": 3.3e-5, "90": 3.4e-5, "120": 4.3e-5}},
 ]
+
+
+# continuation protocols of the cap table: converged tightly, and the loose protocol that
+# is read off the error (coarse and fine levels to 1e-3, the fine level with its LU)
+_CAP_PROTOCOLS = ((1e-4, 1e-8, "lu"), (1e-3, 1e-3, "lu"))
 
 
 # continuation protocols of the sphere table: (coarse_tol, gtol, fine preconditioner); the
@@ -307,6 +319,7 @@ def main(smoke: bool = False, out: str | None = None, threads: int = 1, dtype=to
         cases = [("sphere n=2", sphere_case(2), "free", {"max_outer": 3})]
         sph = sphere_table([2], dtype, c2f_runs=[(4, 1e-4, 1e-6, "lu"), (4, 1e-3, 1e-3, "none")])
         crypt = []
+        caps = cap_table([120], [2], [(4, 1e-3, 1e-3, "lu")], dtype)
         reps = 1
     else:
         hv = hvp_table(2, 2, dtype, 20) + hvp_table(2, 4, dtype, 10)
@@ -316,8 +329,10 @@ def main(smoke: bool = False, out: str | None = None, threads: int = 1, dtype=to
         runs = [(n,) + q for n in (8, 16) for q in _STRICT] + [(n,) + q for n in (32, 64) for q in _STRICT + _FAST]
         sph = sphere_table([4, 8, 16], dtype, c2f_runs=runs, reps=reps)
         crypt = crypt_table([1, 2])
+        caps = cap_table([60, 90, 120], [8, 16], [(n,) + q for n in (8, 16, 32) for q in _CAP_PROTOCOLS], dtype, reps)
     sol = solver_table(cases, dtype, reps)
     result = {"machine": dict(_machine(str(dtype)), solver_reps=reps, solver_statistic="min wall over reps"), "hvp": hv, "solvers": sol, "sphere": sph, "crypt": crypt,
+              "caps": caps, "surface_evolver_caps": SURFACE_EVOLVER_CAPS,
               "surface_evolver_reference": [{"facets": 24576, "area_rel_error": 5.8e-5, "wall_s": 1.2},
                                             {"facets": 98304, "area_rel_error": 1.4e-5, "wall_s": 7.7}]}
     print("## HVP cost\n" + markdown_table(hv, ["mode", "triangles", "free_dofs", "t_grad_ms", "t_setup_ms", "t_hvp_ms", "hvp_over_grad"]))
@@ -327,6 +342,11 @@ def main(smoke: bool = False, out: str | None = None, threads: int = 1, dtype=to
                                                        "success", "wall_s", "area_rel_error", "newton", "hvps",
                                                        "newton_fine", "outer_fine"]))
     print("\nSurface Evolver (unit cube -> sphere): 5.8e-5 at 24576 facets in 1.2 s; 1.4e-5 at 98304 facets in 7.7 s")
+    print("\n## Caps on the plane: energy against time\n" + markdown_table(caps, ["angle_deg", "n", "facets", "method", "coarse_tol", "gtol",
+                                                                  "fine_precond", "success", "wall_s", "energy_rel_error",
+                                                                  "contact_angle_deg", "newton", "hvps", "outer_fine"]))
+    print("Surface Evolver (same caps): 0.01-0.04 s at 384-1536 facets, 0.15-0.2 s at 6144, about 1 s to 24580 "
+          "with energy errors 3.3e-5 / 3.4e-5 / 4.3e-5 at 60 / 90 / 120 deg")
     if crypt:
         print("\n## Default crypt (rigid substrate)\n" + markdown_table(crypt, ["case", "cells", "triangles", "success", "wall_s", "outer",
                                                                    "newton", "hvps", "t_grad_ms", "t_hvp_ms", "t_setup_ms",

@@ -27,6 +27,12 @@ def test_bench_relax_smoke(tmp_path):
     assert all(r["success"] and 0 < r["area_rel_error"] < 0.1 for r in res["sphere"])
     # the sphere's area error against Laplace's law, direct at n = 2 and continued to n = 4
     assert [r["area_rel_error"] for r in res["sphere"]] == pytest.approx([0.01402, 0.003500, 0.003512], rel=0.03)
+    # the cap at 120 degrees: the discretisation's energy error falls about 4x from 96 to 384
+    # facets, the contact angle within 1 degree of Young's
+    d, c = res["caps"]
+    assert d["success"] and c["success"] and d["facets"] == 96 and c["facets"] == 384
+    assert d["energy_rel_error"] == pytest.approx(0.0121, rel=0.05) and c["energy_rel_error"] == pytest.approx(0.00306, rel=0.05)
+    assert abs(c["contact_angle_deg"] - 120) < 1.0
 
 
 def test_bench_gel_smoke(tmp_path):
