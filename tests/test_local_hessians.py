@@ -155,3 +155,66 @@ def test_gauss_newton_element_blocks_are_flagged_psd():
     assert [b.psd for b in gn] == [True, False]        # triangles: closed Gauss-Newton form; edges: autograd
     assert torch.equal(gn[1][1], exact[1][1]) and torch.equal(gn[0][0], exact[0][0])
     assert not torch.allclose(gn[0][1], exact[0][1])
+
+
+def _tetrahedra(E=40, seed=0):
+    """Reference tetrahedra around the unit corner tet (positive volume), five flattened to
+    about 1e-2 of their height, and current corners displaced by 5% of a size (5e-5 on the
+    flat ones), none inverted."""
+    g = torch.Generator().manual_seed(seed)
+    Xe = torch.tensor([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=D).expand(E, 4, 3).clone()
+    Xe += 0.1 * torch.randn(E, 4, 3, generator=g, dtype=D)
+    Xe[:5, 3, 2] = Xe[:5, :3, 2].mean(1) + 1e-2          # nearly flat
+    Dm = torch.stack([Xe[:, k] - Xe[:, 0] for k in (1, 2, 3)], dim=-1)
+    neg = torch.linalg.det(Dm) < 0
+    Xe[neg, 1], Xe[neg, 2] = Xe[neg, 2].clone(), Xe[neg, 1].clone()
+    Dm = torch.stack([Xe[:, k] - Xe[:, 0] for k in (1, 2, 3)], dim=-1)
+    size = torch.ones(E, 1, 1, dtype=D)
+    size[:5] = 1e-3                                          # the flat ones move less
+    xe = Xe + 0.05 * size * torch.randn(E, 4, 3, generator=g, dtype=D)
+    cur = torch.stack([xe[:, k] - xe[:, 0] for k in (1, 2, 3)], dim=-1)
+    assert bool((torch.linalg.det(cur) > 0).all())           # no inverted current tetrahedron
+    return xe, Xe, torch.linalg.inv(Dm), torch.linalg.det(Dm) / 6.0, g
+
+
+def _autograd12(fn, xe, *args):
+    return torch.func.vmap(torch.func.hessian(fn))(xe, *args).reshape(len(xe), 12, 12)
+
+
+def test_tetrahedron_hessians_equal_autograd():
+    """The gel's closed forms (shear part, whole neo-Hookean, weighted current volume)
+    against autograd, including nearly flat tetrahedra."""
+    from cryptinfer.gel.energy import _nh_dev_local, _nh_full_local, _wvol_local
+    from cryptinfer.gel.tet_hessians import nh_full_hessian, nh_shear_hessian, weighted_volume_hessian
+    xe, Xe, Dinv, V, g = _tetrahedra()
+    mu = 1.0 + torch.rand(len(xe), generator=g, dtype=D)
+    lam = 10.0 * mu
+    w = torch.randn(len(xe), generator=g, dtype=D)
+    assert _close(nh_shear_hessian(xe, Xe, Dinv, V, mu), _autograd12(_nh_dev_local, xe, Xe, Dinv, V, mu)) < 1e-11
+    assert _close(nh_full_hessian(xe, Xe, Dinv, V, lam, mu), _autograd12(_nh_full_local, xe, Xe, Dinv, V, lam, mu)) < 1e-11
+    assert _close(weighted_volume_hessian(xe, w), _autograd12(_wvol_local, xe, w)) < 1e-11
+
+
+@pytest.mark.parametrize("volumetric", ["nodal", "element"])
+def test_gel_element_blocks_use_the_closed_forms(volumetric):
+    """NeoHookean's elements carry the closed forms, and the preconditioner's blocks from them
+    equal the autograd blocks of the same elements."""
+    from cryptinfer.energy import Energy
+    from cryptinfer.gel.energy import NeoHookean
+    from cryptinfer.solver.precond import element_blocks
+    xe, Xe, Dinv, V, g = _tetrahedra(E=12, seed=1)
+    tets = torch.arange(48).reshape(12, 4)
+    term = NeoHookean(tets.numpy(), Xe.reshape(48, 3).numpy(), volumetric=volumetric, dtype=D)
+    params = {"gel_lam": torch.tensor(8.0, dtype=D), "gel_mu": torch.tensor(1.5, dtype=D)}
+    x = xe.reshape(48, 3)
+    els = term.elements(x, params)
+    assert all(e.hessian is not None for e in els)
+    closed = element_blocks(Energy([term]), x, params)
+
+    class Autograd(NeoHookean):
+        def elements(self, x, params):
+            return [dataclasses.replace(el, hessian=None) for el in super().elements(x, params)]
+    ref = Autograd(tets.numpy(), Xe.reshape(48, 3).numpy(), volumetric=volumetric, dtype=D)
+    auto = element_blocks(Energy([ref]), x, params)
+    assert len(closed) == len(auto) == 1
+    assert _close(closed[0][1], auto[0][1]) < 1e-11

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from ..energy.base import Elements, EnergyTerm, LowRank, element_dofs
+from .tet_hessians import nh_full_hessian, nh_shear_hessian, weighted_volume_hessian
 
 __all__ = ["NeoHookean", "NodalForces", "det3", "strain_measures", "lame", "neo_hookean_psi", "tet_volumes", "tet_step_limit"]
 
@@ -215,7 +216,7 @@ class NeoHookean(EnergyTerm):
         lam, mu = self._per_tet(params["gel_lam"]), self._per_tet(params["gel_mu"])
         if self.volumetric == "element":
             return [Elements(self.tets, _nh_full_local, (self.X[self.tets], self.Dinv, self.V, lam, mu),
-                             translation_invariant=True)]
+                             translation_invariant=True, hessian=nh_full_hessian)]
         with torch.no_grad():
             Jm1a = self._jm1(x)[1]  # J_a - 1 without cancellation
             Ja = 1.0 + Jm1a
@@ -223,8 +224,8 @@ class NeoHookean(EnergyTerm):
             dU = lam_a * torch.log1p(Jm1a) / Ja  # U'(J_a), U = lam/2 (ln J)^2
             w = dU[self._slot].sum(1) / 4.0  # weight of each tet volume in sum_a U'(J_a) v_a
         return [Elements(self.tets, _nh_dev_local, (self.X[self.tets], self.Dinv, self.V, mu),
-                         translation_invariant=True),
-                Elements(self.tets, _wvol_local, (w,), translation_invariant=True)]
+                         translation_invariant=True, hessian=nh_shear_hessian),
+                Elements(self.tets, _wvol_local, (w,), translation_invariant=True, hessian=weighted_volume_hessian)]
 
     def _nodal_curvature(self, x, params):
         with torch.no_grad():
