@@ -22,15 +22,18 @@ def markdown_table(rows, cols) -> str:
 
 def machine(dtype: str = "float64") -> dict:
     """The machine and versions a benchmark ran on: platform, processor, CPU count, torch
-    threads, the dtype, and the package versions of :func:`cryptinfer.io.versions`."""
+    threads, the dtype, the package versions of :func:`cryptinfer.io.versions` and the date
+    (UTC, when the benchmark started: this machine's speed drifts from day to day)."""
     import os
     import platform
+    from datetime import datetime, timezone
 
     import torch
 
     from .io import versions
     return {"platform": platform.platform(), "processor": platform.processor(), "cpus": os.cpu_count(),
-            "threads": torch.get_num_threads(), "dtype": dtype, **versions()}
+            "threads": torch.get_num_threads(), "dtype": dtype, **versions(),
+            "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
 
 
 def peak_rss_mb() -> float:

@@ -5,6 +5,7 @@ Reproduce (writes experiments/results/bench_gel.json and prints markdown tables)
 
     OMP_NUM_THREADS=1 python experiments/bench_gel.py            # ~10-20 min on 2 cores
     OMP_NUM_THREADS=1 python experiments/bench_gel.py --smoke    # tiny sizes (the tests run this)
+    OMP_NUM_THREADS=1 python experiments/bench_gel.py --scene-only   # table 3 alone -> bench_gel_scene.json
 
 Tables:
 
@@ -104,8 +105,18 @@ def scene_table(cases, preconds=("amg", "lu")):
     return rows
 
 
-def main(smoke: bool = False, out: str | None = None) -> dict:
+def main(smoke: bool = False, out: str | None = None, scene_only: bool = False) -> dict:
+    """Every table (``scene_only``: the crypt scene's alone, written to
+    ``results/bench_gel_scene.json``, so the scene's cost can be remeasured without the
+    locking and accuracy tables)."""
     torch.set_num_threads(1)
+    if scene_only:
+        cases = [(1, 1, 2)] if smoke else [(6, 1, 2), (6, 1, 4), (6, 1, 8), (6, 2, 2), (6, 2, 4), (6, 2, 8)]
+        result = {"machine": machine(), "scene": scene_table(cases)}
+        print("## Soft-gel crypt scene (E = 1 kPa), fresh process per row\n")
+        print(markdown_table(result["scene"], SCENE_COLUMNS))
+        write_json(result, out, __file__, "bench_gel_scene", smoke)
+        return result
     if smoke:
         lock = locking_table([4], [0.3, 0.499])
         acc = accuracy_table([4])
@@ -130,5 +141,6 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--smoke", action="store_true")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--scene-only", action="store_true", help="only the crypt scene's table (bench_gel_scene.json)")
     a = ap.parse_args()
-    main(a.smoke, a.out)
+    main(a.smoke, a.out, a.scene_only)

@@ -35,7 +35,7 @@ class _Part:
 
     __slots__ = ("phi0", "rows", "dofs", "vals", "n", "diag")
 
-    def __init__(self, lr, n_full):
+    def __init__(self, lr):
         self.phi0 = lr.values.detach()
         self.rows, self.dofs, self.vals, self.n = lr.rows, lr.dofs, lr.vals.detach(), int(lr.n_rows)
         d = torch.zeros(self.n, dtype=self.vals.dtype, device=self.vals.device)
@@ -63,7 +63,7 @@ class StiffCorrection:
     def __init__(self, obj, z: torch.Tensor, parts, rtol: float = 1e-2, maxiter: int = 100):
         self.obj = obj
         self.n_full = 3 * obj.dofs.n_nodes
-        self.parts = [_Part(lr, self.n_full) for lr in parts]
+        self.parts = [_Part(lr) for lr in parts]
         self.rtol, self.maxiter = rtol, maxiter
 
     def _values(self, zt):
