@@ -295,3 +295,30 @@ def test_second_order_correction_puts_the_volume_back_on_its_linear_prediction()
     assert after[1] < 0.02 * before[1], (before, after)
     surface_only = Objective(Energy([t for t in vm.energy.terms if t.name != "volume"]), p, dk, x)
     assert surface_only.stiff_correction(z) is None
+
+
+def test_lateral_layout_keeps_a_curved_face_on_its_prolonged_shape():
+    """After prolongation, lateral-face nodes move along their face to the Coons layout and keep
+    their distance from it along the normal: on a sphere (the relaxed free cell prolonged
+    from n = 2 to 4) they stay on the prolonged surface, where the bare Coons surface of the
+    faces' boundary curves cuts inside it; on a flat reference monolayer the layout is the
+    Coons one exactly."""
+    from cryptinfer.mesh import prolongation
+    from cryptinfer.solver.slaved import _template, lateral_layout
+    coarse = single_cell(n=2)
+    vm = VertexModel(coarse)
+    r = relax(vm, vm.params(vm.uniform_gamma(1.0), kappa=KAPPA), vm.free_dofs())
+    fine = single_cell(n=4)
+    xf = prolongation(coarse, fine) @ r.x.numpy()
+    c = xf.mean(0)
+    laid = lateral_layout(fine, xf)
+    N = fine.n_nodes
+    coons = (_template(fine, np.zeros(N, bool), np.zeros(N, bool), None, None).G @ xf.reshape(-1)).reshape(N, 3)
+    moved = np.abs(coons - xf).max(1) > 1e-12
+    assert moved.sum() > 0
+    rad = lambda y: np.linalg.norm(y[moved] - c, axis=1)
+    assert np.abs(rad(laid) - rad(xf)).max() < 0.2 * np.abs(rad(coons) - rad(xf)).max()
+    flat = hex_monolayer(1, n=4)
+    x0 = np.asarray(VertexModel(flat).x0().numpy())
+    G = _template(flat, np.zeros(flat.n_nodes, bool), np.zeros(flat.n_nodes, bool), None, None).G
+    assert np.abs(lateral_layout(flat, x0) - (G @ x0.reshape(-1)).reshape(-1, 3)).max() < 1e-12

@@ -416,10 +416,17 @@ def _offset_basis(x: torch.Tensor, t: _Template, ok_fixed=None):
 
 
 def lateral_layout(mono: Monolayer, x: np.ndarray, dofs=None) -> np.ndarray:
-    """(N, 3) positions ``x`` with every free node inside a lateral face moved to the Coons
-    interpolation of its face's boundary nodes (:func:`_lateral_coons`): the layout the
-    slaved parametrisation keeps. Used after prolongation, which places those nodes on the
-    coarse face's diagonal instead. ``dofs``: the constraints (their fixed nodes stay).
+    """(N, 3) positions ``x`` with every free node inside a lateral face moved, along its
+    face, to the Coons interpolation of the face's boundary nodes (:func:`_lateral_coons`):
+    the tangential layout the slaved parametrisation keeps. Used after prolongation, which
+    places those nodes on the coarse face's diagonal instead. ``dofs``: the constraints
+    (their fixed nodes stay).
+
+    Each moved node keeps its distance from the Coons surface along the face normal at the
+    node (area-weighted over its triangles): the prolonged shape of a curved face (a single
+    cell's sides, which become a sphere's or a cap's) is kept, where the Coons surface of its
+    four boundary curves cuts inside it and would leave the fine level that sagitta to undo.
+    A flat face has no normal component to keep.
     """
     N = mono.n_nodes
     fixed = np.zeros(N, bool) if dofs is None or dofs.fixed is None else dofs.fixed
@@ -428,7 +435,18 @@ def lateral_layout(mono: Monolayer, x: np.ndarray, dofs=None) -> np.ndarray:
     rad = None if dofs is None else getattr(dofs, "radial", None)
     t = _template(mono, np.asarray(fixed, bool), np.asarray(pinned, bool), held, rad)
     x = np.asarray(x, dtype=np.float64)
-    return (t.G @ x.reshape(-1)).reshape(N, 3)
+    G = t.G.tocsr()
+    xc = (G @ x.reshape(-1)).reshape(N, 3)
+    moved = ((np.diff(G.indptr) != 1) | (G.diagonal() != 1.0)).reshape(N, 3).any(1)
+    tri = np.asarray(mono.tri)
+    c = np.cross(x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]])
+    nrm = np.zeros((N, 3))
+    for k in range(3):
+        np.add.at(nrm, tri[:, k], c)
+    nrm = nrm[moved] / np.maximum(np.linalg.norm(nrm[moved], axis=1, keepdims=True), 1e-300)
+    d = x[moved] - xc[moved]
+    xc[moved] += (d * nrm).sum(1, keepdims=True) * nrm
+    return xc
 
 
 def slaved_dofs(mono: Monolayer, x: torch.Tensor, fixed=None, pinned_z=None, full=None, held_xy=None,
