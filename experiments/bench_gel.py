@@ -6,6 +6,7 @@ Reproduce (writes experiments/results/bench_gel.json and prints markdown tables)
     OMP_NUM_THREADS=1 python experiments/bench_gel.py            # ~10-20 min on 2 cores
     OMP_NUM_THREADS=1 python experiments/bench_gel.py --smoke    # tiny sizes (the tests run this)
     OMP_NUM_THREADS=1 python experiments/bench_gel.py --scene-only   # table 3 alone -> bench_gel_scene.json
+    OMP_NUM_THREADS=1 python experiments/bench_gel.py --scene-only --preconds amg --layers 4,8   # its rows chosen
 
 Tables:
 
@@ -105,14 +106,15 @@ def scene_table(cases, preconds=("amg", "lu")):
     return rows
 
 
-def main(smoke: bool = False, out: str | None = None, scene_only: bool = False) -> dict:
+def main(smoke: bool = False, out: str | None = None, scene_only: bool = False,
+         preconds=("amg", "lu"), layers=(2, 4, 8)) -> dict:
     """Every table (``scene_only``: the crypt scene's alone, written to
     ``results/bench_gel_scene.json``, so the scene's cost can be remeasured without the
-    locking and accuracy tables)."""
+    locking and accuracy tables; ``preconds`` and ``layers`` select its rows)."""
     torch.set_num_threads(1)
     if scene_only:
-        cases = [(1, 1, 2)] if smoke else [(6, 1, 2), (6, 1, 4), (6, 1, 8), (6, 2, 2), (6, 2, 4), (6, 2, 8)]
-        result = {"machine": machine(), "scene": scene_table(cases)}
+        cases = [(1, 1, 2)] if smoke else [(6, n, k) for n in (1, 2) for k in layers]
+        result = {"machine": machine(), "scene": scene_table(cases, tuple(preconds))}
         print("## Soft-gel crypt scene (E = 1 kPa), fresh process per row\n")
         print(markdown_table(result["scene"], SCENE_COLUMNS))
         write_json(result, out, __file__, "bench_gel_scene", smoke)
@@ -142,5 +144,7 @@ if __name__ == "__main__":
     ap.add_argument("--smoke", action="store_true")
     ap.add_argument("--out", default=None)
     ap.add_argument("--scene-only", action="store_true", help="only the crypt scene's table (bench_gel_scene.json)")
+    ap.add_argument("--preconds", default="amg,lu", help="preconditioners of the scene table, comma-separated")
+    ap.add_argument("--layers", default="2,4,8", help="gel layers of the scene table, comma-separated")
     a = ap.parse_args()
-    main(a.smoke, a.out, a.scene_only)
+    main(a.smoke, a.out, a.scene_only, tuple(a.preconds.split(",")), tuple(int(k) for k in a.layers.split(",")))

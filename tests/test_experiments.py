@@ -53,6 +53,13 @@ def test_bench_gel_smoke(tmp_path):
     assert res["scene"][0]["indentation_um"] == pytest.approx(0.3929, rel=0.02)
 
 
+def test_bench_gel_scene_table_alone(tmp_path):
+    res = _load("bench_gel").main(smoke=True, out=tmp_path / "s.json", scene_only=True, preconds=("amg",))
+    assert (tmp_path / "s.json").exists() and set(res) == {"machine", "scene"} and "date" in res["machine"]
+    (row,) = res["scene"]
+    assert row["precond"] == "amg" and row["success"] and row["time_over_lu"] is None
+
+
 @pytest.mark.slow
 def test_crypt_soft_vs_stiff_smoke(tmp_path):
     res = _load("crypt_soft_vs_stiff").main(tmp_path / "svs", smoke=True)
