@@ -6,8 +6,8 @@ steps: the model sees ``phi`` change linearly along the step, the energy sees it
 as well, ``phi(z + t p) = phi(z) + t phi'(z) p + O(t^2 |p|^2)``, and that second-order
 change is charged at the full stiffness ``kappa``. Steps that the model calls good then
 raise the energy, the line search cuts them and Newton's quadratic convergence is lost
-(on a cell relaxing to its Young's-law cap, and on the crypt, 4-5x more Newton steps than
-with a soft constraint). This is the Maratos effect of constrained optimisation, and its
+(without the correction, 4.4x the Newton steps on the default crypt at refinement 1 and 6x
+on a cell relaxing to its Young's-law cap; docs/solver.md). This is the Maratos effect of constrained optimisation, and its
 standard remedy (Nocedal & Wright, *Numerical Optimization*, 2nd ed., §15.3 and §18.3) is
 a second-order correction: after the trial step, a minimum-norm displacement ``d`` along
 the penalty gradients restores the functions to their linear prediction,

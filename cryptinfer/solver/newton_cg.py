@@ -76,7 +76,7 @@ class NewtonOptions:
         tissue of several cells with held nodes.
     correction : second-order correction of the trial points for the stiff penalties of the
         energy (:mod:`.correction`): the quadratic model of a step is then good at full
-        steps, where without it the volume penalty's curvature cuts them (4-5x more Newton
+        steps, where without it the volume penalty's curvature cuts them (4-6x more Newton
         steps on the crypt and on a cell on a plane; docs/solver.md).
     precond_refresh : the preconditioner is rebuilt when a CG solve needs more than this
         factor times the iterations of the first solve after the last build (or at least
