@@ -426,7 +426,8 @@ def lateral_layout(mono: Monolayer, x: np.ndarray, dofs=None) -> np.ndarray:
     node (area-weighted over its triangles): the prolonged shape of a curved face (a single
     cell's sides, which become a sphere's or a cap's) is kept, where the Coons surface of its
     four boundary curves cuts inside it and would leave the fine level that sagitta to undo.
-    A flat face has no normal component to keep.
+    A flat face has no normal component to keep; a coordinate the Coons layout leaves in place
+    (a fixed node's) is not moved.
     """
     N = mono.n_nodes
     fixed = np.zeros(N, bool) if dofs is None or dofs.fixed is None else dofs.fixed
@@ -437,7 +438,8 @@ def lateral_layout(mono: Monolayer, x: np.ndarray, dofs=None) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
     G = t.G.tocsr()
     xc = (G @ x.reshape(-1)).reshape(N, 3)
-    moved = ((np.diff(G.indptr) != 1) | (G.diagonal() != 1.0)).reshape(N, 3).any(1)
+    free = ((np.diff(G.indptr) != 1) | (G.diagonal() != 1.0)).reshape(N, 3)   # coordinates G moves
+    moved = free.any(1)
     tri = np.asarray(mono.tri)
     c = np.cross(x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]])
     nrm = np.zeros((N, 3))
@@ -445,7 +447,8 @@ def lateral_layout(mono: Monolayer, x: np.ndarray, dofs=None) -> np.ndarray:
         np.add.at(nrm, tri[:, k], c)
     nrm = nrm[moved] / np.maximum(np.linalg.norm(nrm[moved], axis=1, keepdims=True), 1e-300)
     d = x[moved] - xc[moved]
-    xc[moved] += (d * nrm).sum(1, keepdims=True) * nrm
+    keep = xc[moved] + (d * nrm).sum(1, keepdims=True) * nrm
+    xc[moved] = np.where(free[moved], keep, xc[moved])   # a coordinate G leaves in place stays
     return xc
 
 
