@@ -25,10 +25,10 @@ def _check_stable(sim):
     x = res.x
     assert torch.isfinite(x).all()
     assert res.quality["gel_min_J"] > 0 and res.quality["n_flipped"] == 0
-    # what the stopping rule may leave unbalanced, relative to the forces: the residual
-    # traction it allows over the largest normal traction (or the relative rule's gtol)
+    # what the stopping rule may leave unbalanced, relative to the forces (sums of |force|):
+    # the residual traction it allows over the mean normal traction (or the relative rule's gtol)
     o = res.options
-    bound = (o["traction_tol"] / float(sim.interface["normal_traction"].abs().max())
+    bound = (o["traction_tol"] / float(sim.interface["normal_traction"].abs().mean())
              if o["traction_tol"] is not None else o["gtol"])
     assert float(sim.balance["relative"]) < bound
 

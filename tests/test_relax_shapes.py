@@ -297,6 +297,31 @@ def test_second_order_correction_puts_the_volume_back_on_its_linear_prediction()
     assert surface_only.stiff_correction(z) is None
 
 
+def test_second_order_correction_solves_its_coupled_system_on_a_monolayer():
+    """On 19 cells with a clamped rim (cells coupled through shared faces, rim cells with few
+    free coordinates) the correction ``d`` meets ``G_q^T d = r`` to the CG tolerance, in the
+    slaved and in the full parametrisation, and a correction larger than the step is refused."""
+    from cryptinfer.solver import Objective
+    mono = hex_monolayer(2, n=2)
+    vm = VertexModel(mono)
+    p = vm.params(vm.uniform_gamma(1.0), kappa=KAPPA)
+    x = vm.x0()
+    for dk in (vm.reduced_dofs(x, vm.rigid_substrate_dofs()), vm.rigid_substrate_dofs()):
+        obj = Objective(vm.energy, p, dk, x)
+        z = dk.gather(x)
+        step = 0.02 * torch.randn(dk.n_free, generator=torch.Generator().manual_seed(5), dtype=x.dtype)
+        corr = obj.stiff_correction(z)
+        zt = z + step
+        d = corr(zt, step) - zt
+        (part,) = corr.parts
+        V = lambda zz: vm.volumes(obj.x(zz))
+        r = V(z) + part.Gt(dk.lift(step)) - V(zt)
+        Gq_d = part.Gt(dk.lift(d))
+        assert float(d.abs().max()) > 0
+        assert float((Gq_d - r).norm()) <= 0.02 * float(r.norm())
+        assert torch.equal(corr(zt, 1e-9 * step), zt)   # larger than the step: not used
+
+
 def test_lateral_layout_keeps_a_curved_face_on_its_prolonged_shape():
     """After prolongation, lateral-face nodes move along their face to the Coons layout and keep
     their distance from it along the normal: on a sphere (the relaxed free cell prolonged
@@ -319,6 +344,13 @@ def test_lateral_layout_keeps_a_curved_face_on_its_prolonged_shape():
     rad = lambda y: np.linalg.norm(y[moved] - c, axis=1)
     assert np.abs(rad(laid) - rad(xf)).max() < 0.2 * np.abs(rad(coons) - rad(xf)).max()
     flat = hex_monolayer(1, n=4)
-    x0 = np.asarray(VertexModel(flat).x0().numpy())
+    x0 = np.asarray(VertexModel(flat).x0().numpy()).copy()
     G = _template(flat, np.zeros(flat.n_nodes, bool), np.zeros(flat.n_nodes, bool), None, None).G
-    assert np.abs(lateral_layout(flat, x0) - (G @ x0.reshape(-1)).reshape(-1, 3)).max() < 1e-12
+    Gc = G.tocsr()
+    inside = ((np.diff(Gc.indptr) != 1) | (Gc.diagonal() != 1.0)).reshape(-1, 3).any(1)   # what it lays out
+    assert inside.sum() > 0
+    # slide those nodes (inside lateral faces) within their vertical, planar faces: z only
+    x0[inside, 2] += 0.05 * np.sin(7.0 * x0[inside, 0] + 3.0 * x0[inside, 1] + 5.0 * x0[inside, 2])
+    coons = (G @ x0.reshape(-1)).reshape(-1, 3)
+    assert np.abs(coons - x0).max() > 1e-3          # the layout moves them back ...
+    assert np.abs(lateral_layout(flat, x0) - coons).max() < 1e-12   # ... with nothing normal to keep

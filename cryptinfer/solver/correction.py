@@ -19,9 +19,11 @@ Surface Evolver projects onto its volume constraints after each move in the same
 The energy and its minimiser are unchanged: the correction only picks the trial point.
 
 Only :class:`~cryptinfer.energy.base.LowRank` parts that carry their function values
-(``values``) and have no element substitute are corrected. ``G^T G`` is a sparse (C, C)
-matrix (cells that share a face couple); it is solved by conjugate gradients with its
-diagonal as preconditioner, in torch on the energy's device.
+(``values``) and have no element substitute are corrected, and a correction larger than the
+step itself (max norm) is not used. ``G^T G`` is a sparse (C, C) matrix (cells that share a
+face couple); it is solved by conjugate gradients to 1e-2 with a Jacobi preconditioner (its
+diagonal over the free coordinates of a :class:`~cryptinfer.solver.dofs.DofMap`; over all
+coordinates for a slaved basis, whose ``B^T`` mixes them), in torch on the energy's device.
 """
 from __future__ import annotations
 
@@ -33,13 +35,21 @@ __all__ = ["StiffCorrection"]
 class _Part:
     """One low-rank part: ``phi0`` (C,), the COO gradient (rows, dofs, vals) and its size."""
 
-    __slots__ = ("phi0", "rows", "dofs", "vals", "n", "diag")
+    __slots__ = ("phi0", "rows", "dofs", "vals", "n", "diag", "active")
 
-    def __init__(self, lr):
+    def __init__(self, lr, n_full, free_mask=None):
         self.phi0 = lr.values.detach()
-        self.rows, self.dofs, self.vals, self.n = lr.rows, lr.dofs, lr.vals.detach(), int(lr.n_rows)
-        d = torch.zeros(self.n, dtype=self.vals.dtype, device=self.vals.device)
-        d.index_add_(0, self.rows, self.vals * self.vals)
+        self.n = int(lr.n_rows)
+        # coalesce (cell, dof) duplicates once: the entries of a cell's gradient cancel in sums
+        key = lr.rows * n_full + lr.dofs
+        uniq, inv = torch.unique(key, return_inverse=True)
+        vals = torch.zeros(len(uniq), dtype=lr.vals.dtype, device=lr.vals.device).index_add_(0, inv, lr.vals.detach())
+        self.rows, self.dofs, self.vals = uniq // n_full, uniq % n_full, vals
+        # the diagonal of G^T G over the coordinates that move (exact for a DofMap, the
+        # full-coordinate one for a slaved basis): CG's Jacobi preconditioner
+        w = vals * vals if free_mask is None else torch.where(free_mask[self.dofs], vals * vals, torch.zeros_like(vals))
+        d = torch.zeros(self.n, dtype=vals.dtype, device=vals.device).index_add_(0, self.rows, w)
+        self.active = d > 0          # a function no free coordinate moves is not corrected
         self.diag = d.clamp_min(torch.finfo(d.dtype).tiny)
 
     def G(self, y, n_full):
@@ -63,7 +73,12 @@ class StiffCorrection:
     def __init__(self, obj, z: torch.Tensor, parts, rtol: float = 1e-2, maxiter: int = 100):
         self.obj = obj
         self.n_full = 3 * obj.dofs.n_nodes
-        self.parts = [_Part(lr) for lr in parts]
+        free = getattr(obj.dofs, "free", None)   # a DofMap's free coordinates (None: a slaved basis)
+        mask = None
+        if free is not None:
+            mask = torch.zeros(self.n_full, dtype=torch.bool, device=free.device)
+            mask[free] = True
+        self.parts = [_Part(lr, self.n_full, mask) for lr in parts]
         self.rtol, self.maxiter = rtol, maxiter
 
     def _values(self, zt):
@@ -79,15 +94,19 @@ class StiffCorrection:
             dx = dofs.lift(tp)
             d = torch.zeros_like(zt)
             for part, phi in zip(self.parts, self._values(zt)):
-                r = part.phi0 + part.Gt(dx) - phi
+                r = torch.where(part.active, part.phi0 + part.Gt(dx) - phi, torch.zeros_like(phi))
                 if not torch.isfinite(r).all():
                     return zt
                 y = self._solve(part, r)
                 d = d + dofs.restrict(part.G(y, self.n_full))
+            # a second-order correction is smaller than the step; one that is not (far from
+            # where the linear prediction holds) is not used
+            if not bool(torch.isfinite(d).all()) or float(d.abs().max()) > float(tp.abs().max()):
+                return zt
             return zt + d
 
     def _solve(self, part, r):
-        """``(G_q^T G_q) y = r`` by Jacobi-preconditioned CG, ``G_q = B^T G``."""
+        """``(G_q^T G_q) y = r`` by CG, ``G_q = B^T G``, preconditioned by ``part.diag``."""
         dofs = self.obj.dofs
 
         def S(v):

@@ -403,7 +403,8 @@ def _factorise(A):
     every matrix, the first of its pattern included, is permuted and factorised as it is: a
     factorisation does not depend on what the process solved before (minimum degree's own
     factorisation, reused, rounds differently), so a run gives the same numbers alone and
-    after others.
+    after others. A new pattern costs one factorisation more (minimum degree's, for its
+    ordering).
     """
     A.sort_indices()
     key = (A.shape[0], A.nnz, hash(A.indptr.tobytes()), hash(A.indices.tobytes()))

@@ -426,8 +426,9 @@ def lateral_layout(mono: Monolayer, x: np.ndarray, dofs=None) -> np.ndarray:
     node (area-weighted over its triangles): the prolonged shape of a curved face (a single
     cell's sides, which become a sphere's or a cap's) is kept, where the Coons surface of its
     four boundary curves cuts inside it and would leave the fine level that sagitta to undo.
-    A flat face has no normal component to keep; a coordinate the Coons layout leaves in place
-    (a fixed node's) is not moved.
+    A flat face has no normal component to keep. Nodes under a constraint (held in x and y,
+    sliding radially, on a plane) get the Coons layout alone: a normal move could leave the
+    directions the constraint allows.
     """
     N = mono.n_nodes
     fixed = np.zeros(N, bool) if dofs is None or dofs.fixed is None else dofs.fixed
@@ -438,8 +439,10 @@ def lateral_layout(mono: Monolayer, x: np.ndarray, dofs=None) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
     G = t.G.tocsr()
     xc = (G @ x.reshape(-1)).reshape(N, 3)
-    free = ((np.diff(G.indptr) != 1) | (G.diagonal() != 1.0)).reshape(N, 3)   # coordinates G moves
-    moved = free.any(1)
+    moved = ((np.diff(G.indptr) != 1) | (G.diagonal() != 1.0)).reshape(N, 3).any(1)
+    for mask in (fixed, pinned, held, rad):
+        if mask is not None:
+            moved &= ~np.asarray(mask, bool)
     tri = np.asarray(mono.tri)
     c = np.cross(x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]])
     nrm = np.zeros((N, 3))
@@ -447,8 +450,7 @@ def lateral_layout(mono: Monolayer, x: np.ndarray, dofs=None) -> np.ndarray:
         np.add.at(nrm, tri[:, k], c)
     nrm = nrm[moved] / np.maximum(np.linalg.norm(nrm[moved], axis=1, keepdims=True), 1e-300)
     d = x[moved] - xc[moved]
-    keep = xc[moved] + (d * nrm).sum(1, keepdims=True) * nrm
-    xc[moved] = np.where(free[moved], keep, xc[moved])   # a coordinate G leaves in place stays
+    xc[moved] += (d * nrm).sum(1, keepdims=True) * nrm
     return xc
 
 
