@@ -43,7 +43,9 @@ def test_bench_gel_smoke(tmp_path):
     assert [r["precond"] for r in res["scene"]] == ["amg", "lu"]
     assert all(r["success"] and r["gel_tets"] > 0 for r in res["scene"])
     amg, lu = res["scene"]
-    assert amg["indentation_um"] == pytest.approx(lu["indentation_um"], rel=1e-5) and lu["time_over_lu"] == 1.0
+    # the same indentation to the solver's tolerance (as in tests/test_amg.py): the balanced
+    # preset's residual traction 1e-4 kPa over one cell width (6 um) moves a 1 kPa gel by 6e-4 um
+    assert abs(amg["indentation_um"] - lu["indentation_um"]) < 1e-4 * 6.0 / 1.0 and lu["time_over_lu"] == 1.0
     assert res["accuracy"][0]["lbfgs_wall_s"] > 0
     # the layer problem's error (standard tets lock at nu = 0.499, the nodal formulation less)
     err = {(r["volumetric"], r["nu"]): r["err"] for r in res["locking"]}
