@@ -115,6 +115,13 @@ class EnergyTerm(ABC):
     def low_rank(self, x, params) -> list[LowRank]:
         return []
 
+    def low_rank_values(self, x, params) -> list[torch.Tensor]:
+        """The ``values`` of this term's :meth:`low_rank` parts that offer them (no element
+        substitute), in the same order, without their gradients: what Newton-CG's line search
+        re-evaluates at each trial point. A term with such parts overrides it when the
+        values are cheaper than the whole low-rank description."""
+        return [lr.values for lr in self.low_rank(x, params) if lr.values is not None and lr.substitute is None]
+
     def step_limit(self, x, dx, params) -> float:
         """Largest ``t`` such that ``x + s dx`` keeps the energy finite for ``s < t``, where
         the term can tell cheaply (inf: no limit known). Line searches start below it."""
@@ -169,6 +176,10 @@ class Energy:
 
     def low_rank(self, x, params) -> list[LowRank]:
         return [lr for t in self.terms for lr in t.low_rank(x, params)]
+
+    def low_rank_values(self, x, params) -> list[torch.Tensor]:
+        """:meth:`EnergyTerm.low_rank_values` of every term, in term order."""
+        return [v for t in self.terms for v in t.low_rank_values(x, params)]
 
     def step_limit(self, x, dx, params) -> float:
         """Smallest :meth:`EnergyTerm.step_limit` of the terms."""

@@ -135,6 +135,11 @@ class VolumePenalty(EnergyTerm):
             V = self.volumes(x)
         return [LowRank(rows, dofs, vals, w, t.n_cells, values=V)]
 
+    def low_rank_values(self, x, params):
+        """The cell volumes (C,), the functions of :meth:`low_rank`'s rows."""
+        with torch.no_grad():
+            return [self.volumes(x)]
+
 
 def _length_local(xe, lam):
     x0, x1 = xe.unbind(-2)

@@ -84,8 +84,7 @@ class StiffCorrection:
     def _values(self, zt):
         x = self.obj.x(zt)
         with torch.no_grad():
-            return [lr.values for lr in self.obj.energy.low_rank(x, self.obj.params)
-                    if lr.values is not None and lr.substitute is None]
+            return self.obj.energy.low_rank_values(x, self.obj.params)
 
     def __call__(self, zt: torch.Tensor, tp: torch.Tensor) -> torch.Tensor:
         """The corrected trial point for the trial ``zt = z + tp`` (both (n_free,))."""

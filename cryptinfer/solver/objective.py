@@ -117,7 +117,7 @@ class Objective:
         (:class:`~cryptinfer.solver.correction.StiffCorrection`), or None when no term offers
         its function values."""
         low_rank = getattr(self.energy, "low_rank", None)
-        if low_rank is None:
+        if low_rank is None or not hasattr(self.energy, "low_rank_values"):
             return None
         with torch.no_grad():
             parts = [lr for lr in low_rank(self.x(z.detach()), self.params)
