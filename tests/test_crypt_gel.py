@@ -120,3 +120,55 @@ def test_refined_interface_balances_and_reports_the_coupling_residual():
     bal = sim.balance
     assert float(bal["relative"]) < 1e-6
     assert 0 <= float(bal["coupling_residual"]) < 1e-2
+
+
+@pytest.mark.parametrize("refinement", [1, 2])
+def test_elastic_rim_on_a_gel_margin_slides_radially_with_upright_edges(refinement):
+    """With a gel margin the tissue's rim keeps its elastic condition in the joint solve: rim
+    nodes move only radially and in z (no azimuthal displacement), the rim's vertical edges
+    stay upright (apical and basal vertex share their radial displacement), the rim's basal
+    nodes move with the gel's surface, and the gel's own load balances its supports. At
+    refinement 2 the rim's basal junction nodes are gel surface nodes with two unknowns
+    (``e_r`` and z) of their own."""
+    # 3 rings at lateral 0.15 (its stress-free height 12 um), where the elastic rim converges
+    # on the rigid substrate (docs/robustness.md)
+    sim = _gel(E_kPa=1.0, **{"tissue.rings": 3, "tissue.refinement": refinement, "substrate.rim": "elastic",
+                             "substrate.margin_um": 12.0, "tension.lateral": 0.15, "tissue.cell_height_um": 12.0})
+    assert sim.rigid_start.success
+    _check_stable(sim)
+    mono, coupled = sim.mono, sim.coupled
+    assert coupled.rim == "elastic" and coupled.gel.n_tets > 3 * 6 * 37 * refinement**2 * 3   # the margin's too
+    x = sim.result.x.detach().numpy()[: mono.n_nodes]
+    X0 = np.asarray(coupled.gel.X)[: mono.n_nodes]   # the gel's stress-free top: the rigid start
+    X = np.asarray(mono.X)
+    # the rim's basal nodes (cell vertices and, at refinement 2, junction midpoints) slide
+    # radially from the joint solve's start (the rigid-substrate equilibrium)
+    basal_rim = np.nonzero(mono.boundary & mono.basal)[0]
+    er = X[basal_rim, :2] / np.linalg.norm(X[basal_rim, :2], axis=1, keepdims=True)
+    et = np.column_stack([-er[:, 1], er[:, 0]])
+    u = x[basal_rim, :2] - X0[basal_rim, :2]
+    assert np.abs((u * et).sum(1)).max() < 1e-9 * 6.0
+    assert np.abs((u * er).sum(1)).max() > 1e-3    # it did slide
+    assert np.abs(x[basal_rim, 2] - X0[basal_rim, 2]).max() > 1e-3    # on the gel's surface, not a plane
+    # upright vertical edges: every apical rim vertex above a basal one moved radially as it did
+    from scipy.spatial import cKDTree
+    corner = np.zeros(mono.n_nodes, bool)
+    corner[np.asarray(mono.base_tri)] = True   # cell vertices (and face centres, none on the rim)
+    rim = np.nonzero(mono.boundary & corner)[0]
+    top, bot = rim[~mono.basal[rim]], rim[mono.basal[rim]]
+    d, j = cKDTree(X[bot, :2]).query(X[top, :2])
+    pair = d < 1e-9
+    ur = lambda i: ((x[i, :2] - X[i, :2]) * (X[i, :2] / np.linalg.norm(X[i, :2], axis=1, keepdims=True))).sum(1)
+    assert pair.sum() >= 12 and np.abs(ur(top[pair]) - ur(bot[j[pair]])).max() < 1e-9 * 6.0
+
+
+def test_a_gel_margin_refuses_a_rim_it_cannot_hold():
+    from cryptinfer.scene import SceneError
+    for rim in ("rollers", "free"):
+        with pytest.raises(SceneError, match=r"\[substrate\] rim = '%s' with a gel margin" % rim):
+            default_scene().updated(dict(SMALL, **{"substrate.rim": rim, "substrate.margin_um": 10.0}))
+    from cryptinfer.gel import TissueOnGel
+    from cryptinfer.model import VertexModel
+    from cryptinfer.mesh import hex_monolayer
+    with pytest.raises(ValueError, match="needs a gel margin"):
+        TissueOnGel(VertexModel(hex_monolayer(1, width=6.0, height=18.0, n=1)), 10.0, 2, rim="elastic")

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from cryptinfer.gel import (NeoHookean, extrude_gel, lame, layer_depths, neo_hookean_psi, rectangle_triangulation,
-                            tet_step_limit, tet_volumes)
+from cryptinfer.gel import (NeoHookean, boundary_loop, extrude_gel, lame, layer_depths, margin_triangulation,
+                            neo_hookean_psi, rectangle_triangulation, tet_step_limit, tet_volumes)
 from cryptinfer.gel.verify import solve_layer
 from cryptinfer.mesh import BASAL, hex_monolayer, voronoi_monolayer
 
@@ -47,6 +47,62 @@ def test_extruded_mesh_is_conforming_and_fills_the_block(make):
     # graded: the top layer is the thinnest
     assert np.all(np.diff(np.diff(g.depths)) > 0)
     assert g.bottom.sum() == len(g.top_nodes) and np.allclose(X[g.bottom, 2], -10.0)
+
+
+@pytest.mark.parametrize("make", [lambda: hex_monolayer(3, width=6.0, height=18.0, n=2),
+                                  lambda: voronoi_monolayer(3, width=6.0, height=18.0, n=1, jitter=0.2, seed=3)],
+                         ids=["hex", "voronoi"])
+def test_margin_conforms_to_the_patch_and_fills_the_annulus_to_a_circle(make):
+    """The gel margin: an annulus from the patch's basal boundary out to a circle, node for
+    node on the boundary, every triangle counter-clockwise, its area the annulus' area, and
+    the block extruded from patch plus margin conforming, with its sides on the circle."""
+    mono = make()
+    tri = mono.tri[mono.face_kind[mono.tri_face] == BASAL]
+    X = np.asarray(mono.X)
+    loop = boundary_loop(tri)
+    assert set(loop.tolist()) == set(np.nonzero(mono.boundary & mono.basal)[0].tolist())
+    width = 12.0
+    Xm, tm = margin_triangulation(X, loop, width, offset=len(X))
+    XX = np.concatenate([X, Xm])
+    a, b, c = XX[tm[:, 0], :2], XX[tm[:, 1], :2], XX[tm[:, 2], :2]
+    area = 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+    assert (area > 0).all()
+    R = np.linalg.norm(X[loop, :2], axis=1).max() + width
+    p = X[loop, :2]
+    polygon = 0.5 * abs(np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1]))
+    outer = Xm[-len(loop):, :2]
+    assert np.allclose(np.linalg.norm(outer, axis=1), R)
+    ring = 0.5 * abs(np.sum(outer[:, 0] * np.roll(outer[:, 1], -1) - np.roll(outer[:, 0], -1) * outer[:, 1]))
+    assert area.sum() == pytest.approx(ring - polygon, rel=1e-12)   # the inscribed M-gon of the circle
+    # rows graded outward along every ray: each spacing larger than the one inside it
+    rows = [X[loop, :2]] + [Xm[k * len(loop):(k + 1) * len(loop), :2] for k in range(len(Xm) // len(loop))]
+    rows = np.stack([r[np.argsort(np.arctan2(r[:, 1], r[:, 0]))] for r in rows])   # ray by ray
+    gaps = np.linalg.norm(np.diff(rows, axis=0), axis=2)
+    assert len(gaps) >= 2 and (np.diff(gaps, axis=0) > 0).all()
+    g = extrude_gel(XX, np.concatenate([tri, tm]), 10.0, 2)
+    faces, cnt = _faces(np.asarray(g.tets))
+    assert set(np.unique(cnt)) <= {1, 2}
+    vol = tet_volumes(torch.tensor(np.array(g.X)), torch.tensor(np.array(g.tets))).numpy()
+    assert (vol > 0).all() and vol.sum() == pytest.approx(ring * 10.0, rel=1e-12)
+    side_r = np.linalg.norm(np.asarray(g.X)[g.side, :2], axis=1)
+    assert np.allclose(side_r, R)   # the patch's rim is no longer a side: the gel goes on beyond it
+
+
+def test_margin_and_loop_refuse_what_they_cannot_lay():
+    X, tri = rectangle_triangulation(2, 2, 1.0, 1.0)
+    with pytest.raises(ValueError, match="several loops|simple closed"):
+        boundary_loop(np.concatenate([tri, tri + len(X)]))
+    loop = boundary_loop(tri)
+    with pytest.raises(ValueError, match="crypt axis"):   # the square's corner is the axis
+        margin_triangulation(X, loop, 1.0)
+    with pytest.raises(ValueError, match="margin width"):
+        margin_triangulation(X - [0.5, 0.5, 0.0], loop, 0.0)
+    # a boundary that turns back around the axis (a C shape) is not star-shaped
+    t = np.linspace(0.2, 1.8 * np.pi, 12)
+    c = np.column_stack([np.cos(t), np.sin(t)])
+    pts = np.concatenate([2 * c, 1 * c[::-1]])
+    with pytest.raises(ValueError, match="star-shaped"):
+        margin_triangulation(pts, np.arange(len(pts)), 1.0)
 
 
 def test_layer_depths_validate_their_input():

@@ -5,9 +5,20 @@ the gel's top surface, node for node), then the gel's own nodes
 (:mod:`cryptinfer.gel.mesh`). The energy is ``W_tissue(x) + W_gel(x)``, both evaluated on the
 same vector, so the coupling is exact (no interpolation, no penalty).
 
-Constraints (:meth:`TissueOnGel.dofs`): the tissue's outer lateral boundary nodes are fixed
-(as on the rigid substrate); the gel's bottom is fixed; the gel's lateral sides are either
-``"fixed"`` or on ``"rollers"`` (horizontal displacement held, free to slide vertically).
+Constraints (:meth:`TissueOnGel.dofs`): the tissue's rim (its outer lateral boundary
+nodes) is clamped, or, where the gel extends beyond the patch (``margin > 0``), slides
+radially (``rim = "elastic"`` or ``"sliding"``: held azimuthally, free along ``e_r`` and
+``z``, its vertical edges upright; the rim's basal nodes move with the gel's surface, the
+:class:`~cryptinfer.energy.rim.ElasticRim` term of an elastic-rim model holds it); the gel's
+bottom is fixed; the gel's lateral sides are either ``"fixed"`` or on ``"rollers"``
+(horizontal displacement held, free to slide vertically).
+
+The gel margin: a block that ends under the patch's rim is a gel as wide as the patch, so
+a larger patch is also a wider, less confined gel. With ``margin`` the gel's top extends
+beyond the rim by that width as a traction-free surface (the surrounding tissue, in its
+stress-free reference state, loads it with nothing), triangulated by
+:func:`~cryptinfer.gel.mesh.margin_triangulation` and extruded with the rest; its nodes are
+gel nodes of their own, numbered after the tissue's.
 
 Unknowns of the relaxation (:meth:`TissueOnGel.reduced_dofs`): the tissue's slaved
 parametrisation (:mod:`cryptinfer.solver.slaved`) except at the interface, where every
@@ -25,11 +36,13 @@ from ..traction import basal_triangles
 from ..solver.dofs import DofMap
 from ..solver.slaved import LinearDofs, slaved_dofs
 from .energy import NeoHookean, lame
-from .mesh import GelMesh, extrude_gel
+from .mesh import GelMesh, boundary_loop, extrude_gel, margin_triangulation
 
-__all__ = ["TissueOnGel", "SIDES"]
+__all__ = ["TissueOnGel", "SIDES", "GEL_RIMS"]
 
 SIDES = ("rollers", "fixed")
+#: the tissue's rim conditions in the joint solve (rollers and a free rim exist on the rigid substrate only)
+GEL_RIMS = ("clamped", "elastic", "sliding")
 
 
 class TissueOnGel:
@@ -47,6 +60,10 @@ class TissueOnGel:
         ``E -> inf`` the joint equilibrium tends to the rigid-substrate one (on which the
         basal nodes slide freely; a gel bonded to the flat reference would instead tend to a
         no-slip substrate).
+    margin : width (um) of the gel beyond the patch's rim (module docstring); 0 ends the gel
+        under the rim.
+    rim : one of :data:`GEL_RIMS` (module docstring); ``"elastic"`` and ``"sliding"`` need
+        ``margin > 0`` (the rim's basal nodes are then gel surface nodes, not gel sides).
 
     Exposes the interface :func:`~cryptinfer.solver.relax` uses: ``energy`` (tissue + gel),
     ``regulariser`` (tissue only), ``mono``, ``n_nodes``, ``x0()``, ``volumes(x)``,
@@ -54,9 +71,16 @@ class TissueOnGel:
     """
 
     def __init__(self, model, thickness: float, layers: int, grading: float = 1.5, sides: str = "rollers",
-                 volumetric: str = "nodal", x_start=None):
+                 volumetric: str = "nodal", x_start=None, margin: float = 0.0, rim: str = "clamped"):
         if sides not in SIDES:
             raise ValueError(f"sides must be one of {SIDES}, got {sides!r}")
+        if rim not in GEL_RIMS:
+            raise ValueError(f"rim must be one of {GEL_RIMS} on a gel, got {rim!r}")
+        if not (np.isfinite(margin) and margin >= 0):
+            raise ValueError(f"margin must be a width >= 0 (um), got {margin!r}")
+        if rim != "clamped" and margin <= 0:
+            raise ValueError(f"rim = {rim!r} on a gel needs a gel margin beyond the rim (margin > 0): a gel that ends "
+                             "under the rim holds the rim's basal nodes on its sides")
         self.tissue, self.mono = model, model.mono
         self.device, self.dtype, self.sides = model.device, model.dtype, sides
         mono = model.mono
@@ -67,6 +91,10 @@ class TissueOnGel:
             X = (x_start.detach().cpu().numpy() if hasattr(x_start, "detach") else np.asarray(x_start)).astype(np.float64)
         if X.shape != (mono.n_nodes, 3):
             raise ValueError(f"x_start must have shape ({mono.n_nodes}, 3), got {X.shape}")
+        self.margin, self.rim = float(margin), rim
+        if margin > 0:
+            X_m, tri_m = margin_triangulation(X, boundary_loop(tri_b), margin)
+            X, tri_b = np.concatenate([X, X_m]), np.concatenate([tri_b, tri_m])
         self.gel: GelMesh = extrude_gel(X, tri_b, thickness, layers, grading)
         self.gel_term = NeoHookean(self.gel.tets, self.gel.X, volumetric=volumetric, device=model.device,
                                    dtype=model.dtype)
@@ -111,17 +139,23 @@ class TissueOnGel:
 
     # -- constraints -------------------------------------------------------------------------------
     def dofs(self) -> DofMap:
-        """Tissue boundary fixed, gel bottom fixed, gel sides fixed or on rollers."""
+        """The tissue's rim clamped or sliding radially (``rim``), gel bottom fixed, gel sides
+        fixed or on rollers."""
         g, N = self.gel, self.n_nodes
         fixed = np.zeros(N, bool)
-        fixed[: self.n_tissue] = self.mono.boundary
+        radial = None
+        if self.rim == "clamped":
+            fixed[: self.n_tissue] = self.mono.boundary
+        else:
+            radial = np.zeros(N, bool)
+            radial[: self.n_tissue] = self.mono.boundary
         fixed |= g.bottom
         held = np.zeros((N, 3), bool)
         if self.sides == "fixed":
             fixed |= g.side
         else:
             held[g.side, :2] = True
-        return DofMap.from_masks(N, fixed=fixed, held=held, device=self.device)
+        return DofMap.from_masks(N, fixed=fixed, held=held, radial=radial, device=self.device)
 
     def reduced_dofs(self, x: torch.Tensor, dofs: DofMap) -> LinearDofs:
         """Slaved tissue coordinates with full interface nodes, plus every free gel DOF."""
@@ -131,7 +165,8 @@ class TissueOnGel:
         if (held_t & ~fixed).any():
             raise ValueError("reduced_dofs: tissue nodes with some (not all) coordinates held are not supported "
                              f"(nodes {np.nonzero(held_t & ~fixed)[0][:5].tolist()}...); fix them fully")
-        lt = slaved_dofs(self.mono, x[:Nt], fixed=fixed, full=self.mono.basal)
+        radial = None if dofs.radial is None else dofs.radial[:Nt]
+        lt = slaved_dofs(self.mono, x[:Nt], fixed=fixed, full=self.mono.basal, radial=radial)
         free_g = dofs.dof_to_free[3 * Nt:] >= 0
         idx = np.nonzero(free_g)[0]
         Bg = sp.csr_matrix((np.ones(len(idx)), (idx, np.arange(len(idx)))), shape=(3 * (N - Nt), len(idx)))

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["GelMesh", "extrude_gel", "layer_depths", "rectangle_triangulation"]
+__all__ = ["GelMesh", "boundary_loop", "extrude_gel", "layer_depths", "margin_triangulation", "rectangle_triangulation"]
 
 
 def _ro(a):
@@ -188,3 +188,117 @@ def rectangle_triangulation(nx: int, ny: int, Lx: float, Ly: float):
     b, c, d = a + 1, a + nx + 2, a + nx + 1
     tri = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
     return X, tri
+
+
+def boundary_loop(tri: np.ndarray) -> np.ndarray:
+    """(M,) node indices of the one boundary loop of the triangulation ``tri`` (T, 3), in
+    walking order (edges used by one triangle; either direction). A triangulation whose
+    boundary is not one simple closed curve raises ``ValueError``."""
+    tri = np.asarray(tri, dtype=np.int64)
+    ed = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [0, 2]]]), axis=1)
+    ue, cnt = np.unique(ed, axis=0, return_counts=True)
+    b = ue[cnt == 1]
+    nodes, deg = np.unique(b, return_counts=True)
+    if len(b) < 3 or (deg != 2).any():
+        raise ValueError("the triangulation's boundary is not a simple closed curve")
+    nbr = {int(v): [] for v in nodes}
+    for a, c in b:
+        nbr[int(a)].append(int(c))
+        nbr[int(c)].append(int(a))
+    loop = [int(b[0, 0]), int(b[0, 1])]
+    while True:
+        u, v = nbr[loop[-1]]
+        nxt = u if u != loop[-2] else v
+        if nxt == loop[0]:
+            break
+        loop.append(nxt)
+    if len(loop) != len(nodes):
+        raise ValueError(f"the triangulation's boundary has several loops ({len(nodes)} nodes, "
+                         f"the first loop {len(loop)})")
+    return np.asarray(loop, dtype=np.int64)
+
+
+def margin_triangulation(xy: np.ndarray, loop: np.ndarray, width: float, h0: float | None = None,
+                         ratio: float = 1.5, offset: int | None = None):
+    """Triangulate the annulus between the closed curve ``xy[loop]`` around the z axis and the
+    circle of radius ``max |xy[loop]| + width``: a traction-free gel surface beyond a patch.
+
+    The new nodes lie on rows along the rays from the axis through the loop's nodes: row
+    ``k`` at ``p + s_k (R e_r - p)`` for a loop node ``p`` (``e_r`` its radial direction,
+    ``R`` the outer radius), so the annulus conforms to the loop node for node and its last
+    row is the circle. Rows are graded outward: the first is ``h0`` (default: the loop's mean
+    edge length) from the loop and each further row ``ratio`` times farther than the last,
+    the rows' count chosen so that they span ``width``. Every quad between two rays is cut by
+    the diagonal that leaves both triangles positively oriented (the shorter if both do).
+
+    Parameters
+    ----------
+    xy : (N, 2) or (N, 3) positions (um; only x and y are used).
+    loop : (M,) indices into ``xy`` of the curve, in walking order; the curve must be
+        star-shaped around the axis (its polar angle strictly monotone along ``loop``).
+    width : radial width of the annulus beyond the loop's farthest node (um), > 0.
+    h0, ratio : first row's distance (um) and the growth of the row spacing (>= 1).
+    offset : index of the first new node (default ``len(xy)``).
+
+    Returns ``(X_new (M K, 3), tri (2 M K, 3))``: the new nodes (row by row, ``z = 0``), and
+    the triangles, in the numbering ``loop`` node indices for the loop and
+    ``offset + (k - 1) M + i`` for row ``k`` of ray ``i``, counter-clockwise (+z normal).
+    """
+    xy = np.asarray(xy, dtype=np.float64)[:, :2]
+    loop = np.asarray(loop, dtype=np.int64)
+    if not (np.isfinite(width) and width > 0):
+        raise ValueError(f"margin width must be positive, got {width!r}")
+    if not (np.isfinite(ratio) and ratio >= 1.0):
+        raise ValueError(f"margin row ratio must be >= 1, got {ratio!r}")
+    p = xy[loop]
+    M = len(loop)
+    th = np.unwrap(np.arctan2(p[:, 1], p[:, 0]))
+    dth = np.diff(np.concatenate([th, th[:1] + np.sign(th[-1] - th[0]) * 2 * np.pi]))
+    if not ((dth > 0).all() or (dth < 0).all()):
+        raise ValueError("the patch boundary is not star-shaped around the crypt axis (its polar angle turns "
+                         "back): no radial margin can be laid around it")
+    if dth[0] < 0:   # counter-clockwise order
+        loop, p = loop[::-1].copy(), p[::-1].copy()
+    r = np.linalg.norm(p, axis=1)
+    if (r <= 0).any():
+        raise ValueError("the patch boundary passes through the crypt axis")
+    R = float(r.max()) + float(width)
+    h0 = float(np.linalg.norm(np.roll(p, -1, 0) - p, axis=1).mean()) if h0 is None else float(h0)
+    steps = [h0]
+    while sum(steps) < width * (1 - 1e-9):
+        steps.append(steps[-1] * ratio)
+    if len(steps) > 1 and sum(steps) - width > 0.5 * steps[-1]:   # the last row would sit closer than half a step
+        steps.pop()
+    s = np.cumsum(steps) / sum(steps)   # (K,) fractions of the way to the circle, last = 1
+    K = len(s)
+    off = len(xy) if offset is None else int(offset)
+    target = R * p / r[:, None]
+    X_new = np.concatenate([p + sk * (target - p) for sk in s])
+    X_new = np.column_stack([X_new, np.zeros(len(X_new))])
+
+    def ids(k):
+        return loop if k == 0 else off + (k - 1) * M + np.arange(M)
+
+    def pos(k):
+        return p if k == 0 else X_new[(k - 1) * M: k * M, :2]
+
+    def orient(a, b, c):
+        return (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+
+    tris = []
+    for k in range(K):
+        i0, i1 = ids(k), ids(k + 1)
+        q0, q1 = pos(k), pos(k + 1)
+        j = np.roll(np.arange(M), -1)
+        a, b, c, d = q0, q1, q1[j], q0[j]      # quad a b c d, counter-clockwise (out along ray i, back along ray j)
+        ok1 = (orient(a, b, c) > 0) & (orient(a, c, d) > 0)    # diagonal a-c
+        ok2 = (orient(a, b, d) > 0) & (orient(b, c, d) > 0)    # diagonal b-d
+        if not (ok1 | ok2).all():
+            raise ValueError("the margin's rows cross: the patch boundary is too far from star-shaped")
+        shorter1 = np.linalg.norm(c - a, axis=1) <= np.linalg.norm(d - b, axis=1)
+        use1 = ok1 & (shorter1 | ~ok2)
+        A, B, C, D = i0, i1, i1[j], i0[j]
+        t = np.where(use1[:, None], np.stack([A, B, C], 1), np.stack([A, B, D], 1))
+        u = np.where(use1[:, None], np.stack([A, C, D], 1), np.stack([B, C, D], 1))
+        tris += [t, u]
+    return X_new, np.concatenate(tris).astype(np.int64)

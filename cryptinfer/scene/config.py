@@ -192,13 +192,19 @@ class SubstrateConfig:
         in the plane, free to rise or sink), ``"clamped"`` (every rim node fixed),
         ``"sliding"`` (radially, with nothing holding it) or ``"free"``; see
         docs/robustness.md for what each does to the tractions. A gel run uses it for its
-        rigid-substrate start and clamps the tissue's rim in the joint tissue-gel solve.
+        rigid-substrate start; in the joint tissue-gel solve the rim keeps it where the gel
+        has a margin (``margin_um > 0``; ``"rollers"`` and ``"free"`` are refused there) and
+        is clamped where the gel ends under it.
     E_kPa : float > 0, the gel's Young's modulus (kPa); ``mu = E / (2 (1 + nu))``.
     nu : float in (-1, 0.5), Poisson's ratio.
     thickness_um : float > 0, gel thickness (um).
     layers : int >= 1, element layers through the thickness.
     grading : float >= 1, thickness ratio of consecutive layers (thin at the top).
     sides : ``"rollers"`` (horizontal displacement held, vertical free) or ``"fixed"``.
+    margin_um : float >= 0, width (um) of gel beyond the patch's rim, a traction-free
+        surface (docs/physics.md §5); 0 ends the gel block under the rim. With a margin the
+        tissue's rim keeps ``rim`` in the joint solve (``"elastic"``, ``"sliding"`` or
+        ``"clamped"``); without one it is clamped.
     volumetric : ``"nodal"`` (average nodal pressure, locking-free, default) or
         ``"element"`` (standard linear tetrahedra; lock as ``nu -> 0.5``).
     start : ``"rigid"`` (relax on the rigid substrate first, then on the gel) or ``"flat"``
@@ -213,6 +219,7 @@ class SubstrateConfig:
     layers: int = _int(4, 1)
     grading: float = _f(1.5, "float", "a number in [1, 10]", lambda v: 1.0 <= v <= 10.0)
     sides: str = _choice("rollers", ("rollers", "fixed"))
+    margin_um: float = _num(0.0, _between(0.0, 1e4, unit="um"))
     volumetric: str = _choice("nodal", ("nodal", "element"))
     start: str = _choice("rigid", ("rigid", "flat"))
 
@@ -634,6 +641,10 @@ def parse_scene(data: Mapping[str, Any], source: str = "<string>", base_dir: str
     if levels and parts["effects"].get("line_tension", False):
         raise SceneError(f"{src}: [solver] continuation = {levels} cannot carry [effects] line_tension across "
                          f"refinements; set continuation = 0 or line_tension = false")
+    sub = SubstrateConfig(**parts["substrate"])
+    if sub.kind == "neo-hookean" and sub.margin_um > 0 and sub.rim not in ("elastic", "sliding", "clamped"):
+        raise SceneError(f"{src}: [substrate] rim = {sub.rim!r} with a gel margin (margin_um = {sub.margin_um:g}): on a "
+                         f"gel the rim is 'elastic', 'sliding' or 'clamped' (its basal nodes are the gel's surface nodes)")
     ens = parts["ensemble"]
     if ens is not None:
         key, vals = ens.get("sweep_key"), ens.get("sweep_values", ())
@@ -647,7 +658,7 @@ def parse_scene(data: Mapping[str, Any], source: str = "<string>", base_dir: str
     out = parts["output"]
     if out.get("traction_filter_width_um") is None:
         out["traction_filter_width_um"] = tissue.cell_width_um
-    return Scene(tissue=tissue, tension=TensionConfig(**ten), substrate=SubstrateConfig(**parts["substrate"]),
+    return Scene(tissue=tissue, tension=TensionConfig(**ten), substrate=sub,
                  effects=EffectsConfig(**parts["effects"]), solver=SolverConfig(**parts["solver"]),
                  output=OutputConfig(**out), cut=None if parts["cut"] is None else CutConfig(**parts["cut"]),
                  ensemble=None if ens is None else EnsembleConfig(**ens), source=src, explicit=explicit)

@@ -304,8 +304,10 @@ def solve(built: Built, callback=None, rigid_start=None) -> Solved:
             log.warning("the rigid-substrate start did not converge (%s): the gel starts under the flat monolayer",
                         rigid.message)
     coupled = TissueOnGel(model, thickness=sub.thickness_um, layers=sub.layers, grading=sub.grading,
-                          sides=sub.sides, volumetric=sub.volumetric, x_start=x_start)
-    log.info("%s", coupled.gel.summary())
+                          sides=sub.sides, volumetric=sub.volumetric, x_start=x_start, margin=sub.margin_um,
+                          rim=gel_rim(sub))
+    log.info("%s; gel margin %g um beyond the rim, the tissue's rim %s in the joint solve", coupled.gel.summary(),
+             sub.margin_um, coupled.rim)
     gparams = coupled.params(params, sub.E_kPa, sub.nu)
     x0 = coupled.x0()
     log.info("relaxing the tissue on the gel (E = %g kPa, nu = %g)", sub.E_kPa, sub.nu)
@@ -416,6 +418,13 @@ def simulate(scene: Scene, device=None, callback=None, profile=None, rigid_start
     """
     built = build(scene, device=device, profile=profile, allow_large=allow_large)
     return observe(solve(built, callback=callback, rigid_start=rigid_start))
+
+
+def gel_rim(sub) -> str:
+    """The tissue's rim condition in the joint tissue-gel solve of ``[substrate]`` ``sub``:
+    its ``rim`` where the gel has a margin (``margin_um > 0``), clamped where the gel ends
+    under the rim (:class:`~cryptinfer.gel.TissueOnGel`)."""
+    return sub.rim if sub.margin_um > 0 else "clamped"
 
 
 def _relax_rigid(model, params, opts: RelaxOptions, levels: int, callback, rim: str = "clamped"):

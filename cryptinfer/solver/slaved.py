@@ -185,8 +185,10 @@ class _Template:
         ccol = -np.ones((N, 3), np.int64)
         ccol[cmask] = np.arange(cmask.sum())
         # the rim's vertical edges stay vertical: an apical radially sliding vertex shares the
-        # radial coordinate of the basal one below it (a sliding rim wall does not tilt)
-        top, bot = np.nonzero(corner & radial & ~pinned & ~fixed)[0], np.nonzero(corner & radial & pinned & ~fixed)[0]
+        # radial coordinate of the basal one below it (a sliding rim wall does not tilt; the
+        # basal vertex is on a plane, or on a gel's surface with its z free)
+        low = pinned | np.asarray(mono.basal, bool)
+        top, bot = np.nonzero(corner & radial & ~low & ~fixed)[0], np.nonzero(corner & radial & low & ~fixed)[0]
         if len(top) and len(bot):
             from scipy.spatial import cKDTree
             d, j = cKDTree(np.asarray(mono.X)[bot, :2]).query(np.asarray(mono.X)[top, :2])
@@ -464,7 +466,8 @@ def slaved_dofs(mono: Monolayer, x: torch.Tensor, fixed=None, pinned_z=None, ful
     the reference positions) and z (a rim sliding radially);
     ``full`` (N,) bool: nodes that keep all three coordinates as unknowns of their own
     (e.g. basal nodes bonded to a gel, whose elasticity fixes their tangential position).
-    Vertices already have three; for other ``full`` nodes the slaved row is replaced.
+    Vertices already have three; for other ``full`` nodes the slaved row is replaced (a
+    ``full`` node that is also ``radial`` keeps two, along ``e_r`` and z).
     Built with sparse algebra: ``B = (W kron I3) D + D + O`` with ``D`` the displacement of
     the base nodes (vertices: their own coordinates; face centres: the mean of their
     polygon's vertices plus a normal offset), ``W`` the lattice interpolation weights of every
@@ -502,8 +505,14 @@ def slaved_dofs(mono: Monolayer, x: torch.Tensor, fixed=None, pinned_z=None, ful
             m = np.ones((N, 3), bool)
             m[~own] = False
             m[own & pinned, 2] = False
+            rad = own & t.radial
+            m[rad, 1] = False   # a radially sliding node: e_r in place of x, no y
             oi, od = np.nonzero(m)
-            E = sp.csr_matrix((np.ones(len(oi)), (3 * oi + od, np.arange(len(oi)))), shape=(3 * N, len(oi)))
+            er_i = rad[oi] & (od == 0)
+            rows = np.concatenate([3 * oi[~er_i] + od[~er_i], 3 * oi[er_i], 3 * oi[er_i] + 1])
+            cols = np.concatenate([np.nonzero(~er_i)[0], np.nonzero(er_i)[0], np.nonzero(er_i)[0]])
+            vals = np.concatenate([np.ones(int((~er_i).sum())), t.er[oi[er_i], 0], t.er[oi[er_i], 1]])
+            E = sp.csr_matrix((vals, (rows, cols)), shape=(3 * N, len(oi)))
             # the replaced rows enter the lateral-face stencils with their own coordinates
             B1 = sp.hstack([keep @ (t.P0 @ D), E]).tocsr()
             B = (t.G @ B1 + sp.hstack([t.own @ D, sp.csr_matrix((3 * N, len(oi)))])).tocsc()
