@@ -10,7 +10,7 @@ import torch
 
 from .energy import Energy, LineTension, MembraneRegulariser, SurfaceTension, Topology, VolumePenalty
 from .geometry import cell_volumes, edge_lengths, triangle_areas, triangle_normals
-from .mesh import FACE_KIND_NAMES, Monolayer
+from .mesh import APICAL, BASAL, FACE_KIND_NAMES, Monolayer
 from .solver.dofs import DofMap
 from .solver.slaved import slaved_dofs
 
@@ -180,7 +180,11 @@ def mesh_quality(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor, area_to
     Returns min triangle area ratio and min edge length ratio (current / initial), the
     number of triangles whose normal reversed against ``x_init``, and the cells and faces
     that own a triangle with area ratio below ``area_tol`` or an edge with length ratio below
-    ``edge_tol`` (collapsed).
+    ``edge_tol`` (collapsed); the shortest cell junctions (:func:`junction_ratios`); and,
+    against the undeformed monolayer, the smallest apical or basal face area ratio
+    (``min_face_area_ratio``) and the faces below :data:`CONSTRICTED_FACE`
+    (``constricted_faces``, ``constricted_cells``, ``constricted_face_kinds``,
+    ``constricted_face_ratios``; :func:`constricted_faces`).
     """
     tri = torch.tensor(np.array(mono.tri), device=x.device)
     with torch.no_grad():
@@ -197,6 +201,7 @@ def mesh_quality(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor, area_to
     pairs, kinds, jr = junction_ratios(mono, x, x_init)
     short = np.argsort(jr)[:6]
     short = short[jr[short] < SHRUNK_JUNCTION]
+    fk, ff, fr = constricted_faces(mono, x)
     return {
         "min_area_ratio": float(ar.min()), "min_edge_ratio": float(er.min()), "n_flipped": int(flip.sum()),
         "collapsed": bool(bad.any()), "collapsed_faces": faces.tolist(), "collapsed_cells": cells.tolist(),
@@ -205,11 +210,42 @@ def mesh_quality(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor, area_to
         "shrunk_junctions": pairs[short].tolist(),
         "shrunk_junction_kinds": [FACE_KIND_NAMES[k] for k in kinds[short]],
         "shrunk_junction_ratios": jr[short].tolist(),
+        "min_face_area_ratio": float(fr.min()) if len(fr) else 1.0,
+        "constricted_faces": ff.tolist(), "constricted_cells": mono.face_cells[ff, 0].tolist(),
+        "constricted_face_kinds": [FACE_KIND_NAMES[k] for k in fk], "constricted_face_ratios": fr[:len(ff)].tolist(),
     }
 
 
 #: a cell junction shorter than this fraction of its initial length is reported as shrunk
 SHRUNK_JUNCTION = 0.1
+#: an apical or basal face below this fraction of its area in the undeformed monolayer is
+#: reported as constricted (a cell close to leaving that surface: an extrusion)
+CONSTRICTED_FACE = 0.01
+
+
+def constricted_faces(mono: Monolayer, x: torch.Tensor, below: float = CONSTRICTED_FACE, count: int = 6):
+    """The apical and basal faces whose area at ``x`` (N, 3) is smallest against the
+    undeformed monolayer's (``mono.X``), the reference of the whole run (a gel run's own
+    start is the rigid-substrate equilibrium, so its collapse check does not see what that
+    relax already shrank).
+
+    Returns ``(kinds (k,), faces (k,), ratios (F_ab,))``: the face kinds and indices of the
+    at most ``count`` faces below ``below``, smallest first, and every apical and basal
+    face's ratio sorted ascending (its first ``k`` entries are those faces').
+    """
+    tri = torch.tensor(np.array(mono.tri), device=x.device)
+    with torch.no_grad():
+        a = triangle_areas(x, tri).double().cpu().numpy()
+        a0 = triangle_areas(torch.tensor(np.array(mono.X), dtype=torch.float64, device=x.device), tri).cpu().numpy()
+    F = mono.n_faces
+    fa = np.bincount(mono.tri_face, weights=a, minlength=F)
+    fa0 = np.bincount(mono.tri_face, weights=a0, minlength=F)
+    ab = np.nonzero((mono.face_kind == APICAL) | (mono.face_kind == BASAL))[0]
+    r = fa[ab] / np.maximum(fa0[ab], 1e-300)
+    r = np.where(np.isfinite(r), r, 0.0)
+    order = np.argsort(r)
+    low = order[:count][r[order[:count]] < below]
+    return mono.face_kind[ab[low]], ab[low], r[order]
 
 
 def junction_ratios(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor):

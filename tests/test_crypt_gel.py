@@ -172,3 +172,27 @@ def test_a_gel_margin_refuses_a_rim_it_cannot_hold():
     from cryptinfer.mesh import hex_monolayer
     with pytest.raises(ValueError, match="needs a gel margin"):
         TissueOnGel(VertexModel(hex_monolayer(1, width=6.0, height=18.0, n=1)), 10.0, 2, rim="elastic")
+
+
+def test_gel_margin_converges_with_its_width_and_unconfines_the_gel():
+    """The gel beyond the patch: at a margin of one gel thickness the profile and the
+    indentation have converged in the margin's width (twice as wide changes the centre and the
+    depth by less than 0.5%, the profile out to the rim by less than 1.5% of its peak), while the block that ends under a clamped rim, a gel as wide as the
+    patch, indents more than 10% less (docs/robustness.md, the gel table)."""
+    base = {"tissue.rings": 3, "tissue.refinement": 1, "substrate.kind": "neo-hookean", "substrate.thickness_um": 10.0,
+            "substrate.layers": 2, "tension.lateral": 0.15, "tissue.cell_height_um": 12.0, "output.png": False}
+    run = lambda **kw: simulate(default_scene().updated({**base, **{f"substrate.{k}": v for k, v in kw.items()}}))
+    one = run(margin_um=10.0, rim="elastic")
+    two = simulate(default_scene().updated({**base, "substrate.margin_um": 20.0, "substrate.rim": "elastic"}),
+                   rigid_start=one.rigid_start)
+    block = run(margin_um=0.0, rim="clamped")
+    for s in (one, two, block):
+        _check_stable(s)
+    assert two.coupled.gel.n_tets > one.coupled.gel.n_tets > block.coupled.gel.n_tets
+    p1, p2 = (s.profile["mean"].detach().numpy() for s in (one, two))
+    peak = np.nanmax(np.abs(p1))
+    assert abs(p1[0] - p2[0]) < 5e-3 * peak              # the crypt's centre
+    assert np.nanmax(np.abs(p1 - p2)) < 1.5e-2 * peak     # out to the rim, where the margin begins
+    depth = [float(-s.interface["indentation"].min()) for s in (one, two, block)]
+    assert abs(depth[0] - depth[1]) < 5e-3 * depth[1]
+    assert depth[2] < 0.9 * depth[1]

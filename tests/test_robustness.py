@@ -88,3 +88,37 @@ def test_a_junction_heading_for_a_t1_is_named():
     # the junctions that share a moved vertex change too, but none shrinks below 10%; at 2%
     # of its length no edge is below the collapse threshold (1%) yet
     assert len(q["shrunk_junctions"]) == 1 and not q["collapsed"]
+
+
+def test_a_constricted_apex_is_named_against_the_reference(caplog):
+    """The central cell's apical face shrunk about its centre to 5% of its size (0.25% of
+    its area) is reported against the undeformed monolayer, whatever the start the collapse
+    check compares with: that face, at 0.25%, and no other; the pipeline's warning names it."""
+    import torch
+    from cryptinfer.mesh import BASAL
+    from cryptinfer.model import constricted_faces
+    from cryptinfer.scene.pipeline import warn_constricted
+    mono = hex_monolayer(2, width=6.0, height=18.0, n=2)
+    X = torch.tensor(mono.X)
+    f = int(np.nonzero((mono.face_kind == APICAL) & (mono.face_cells[:, 0] == 0))[0][0])
+    nodes = np.unique(mono.tri[mono.tri_face == f])
+    x = X.clone()
+    c = X[nodes].mean(0)
+    x[nodes] = c + 0.05 * (X[nodes] - c)
+    kinds, faces, ratios = constricted_faces(mono, x)
+    assert faces.tolist() == [f] and kinds.tolist() == [APICAL]
+    assert ratios[0] == pytest.approx(0.0025, rel=1e-9) and ratios[1] > 0.5
+    q = mesh_quality(mono, x, x)   # against itself: nothing collapsed, yet constricted
+    assert not q["collapsed"] and q["constricted_cells"] == [0] and q["constricted_face_kinds"] == ["apical"]
+    assert q["min_face_area_ratio"] == pytest.approx(0.0025, rel=1e-9)
+    with caplog.at_level(logging.WARNING):
+        assert warn_constricted(q)
+    assert "apical face of cell 0 at 0.25%" in caplog.text
+    assert not warn_constricted(mesh_quality(mono, X, X))
+    # a basal face counts as well
+    g = int(np.nonzero((mono.face_kind == BASAL) & (mono.face_cells[:, 0] == 5))[0][0])
+    nb = np.unique(mono.tri[mono.tri_face == g])
+    y = X.clone()
+    cb = X[nb].mean(0)
+    y[nb] = cb + 0.05 * (X[nb] - cb)
+    assert constricted_faces(mono, y)[1].tolist() == [g]

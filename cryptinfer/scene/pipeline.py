@@ -316,6 +316,22 @@ def solve(built: Built, callback=None, rigid_start=None) -> Solved:
     return Solved(built=built, result=res, coupled=coupled, gel_params=gparams, rigid_start=rigid, dofs=jdofs)
 
 
+def warn_constricted(quality: dict) -> bool:
+    """Log a warning naming the apical and basal faces of an equilibrium that are below
+    :data:`~cryptinfer.model.CONSTRICTED_FACE` of their reference area (``quality`` as
+    :func:`~cryptinfer.model.mesh_quality` returns it); True if there are any."""
+    from ..model import CONSTRICTED_FACE
+    q = quality
+    if not q.get("constricted_faces"):
+        return False
+    log.warning("at the equilibrium faces are below %g%% of their reference area (%s): those cells are close to "
+                "leaving that surface, an extrusion the fixed topology cannot make, and the tractions around them "
+                "are those of a nearly point-like face (docs/robustness.md)", 100 * CONSTRICTED_FACE,
+                ", ".join(f"{k} face of cell {c} at {100 * r:.2g}%" for k, c, r in
+                          zip(q["constricted_face_kinds"], q["constricted_cells"], q["constricted_face_ratios"])))
+    return True
+
+
 def observe(solved: Solved) -> Simulation:
     """What instruments measure at the equilibrium (module docstring), with the build's and
     the solve's records (:class:`Simulation`)."""
@@ -324,6 +340,8 @@ def observe(solved: Solved) -> Simulation:
                 margin_tension=built.margin_tension, kappa_phys=built.kappa_phys)
     scene, mono, model = built.scene, built.mono, built.model
     w = scene.tissue.cell_width_um
+    if res.success:
+        warn_constricted(res.quality or {})
     if solved.coupled is None:
         xx = res.x.detach().clone().requires_grad_(True)
         (grad,) = torch.autograd.grad(model.energy(xx, res.params), xx)

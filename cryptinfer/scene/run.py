@@ -61,6 +61,7 @@ def _summary(sim, wall):
         "max_volume_error": float(res.volume_rel_error.max()),
         "force_balance_relative_residual": float(bal["relative"]),
         "neumann_margin": float(sim.neumann["min_margin"]),
+        "min_face_area_ratio": float(res.quality.get("min_face_area_ratio", 1.0)),
         "margin_tension": float(sim.margin_tension["tension"]),
         "energy_terms": list(res.breakdown),
         "profile_max_sector_spread_kPa": float(np.nanmax(np.asarray(prof["sector_spread"]))),
