@@ -90,8 +90,21 @@ def test_shape_does_not_depend_on_gamma_max(rigid):
     assert float(eq.sensitivity("lateral").abs().max()) > 1.0
 
 
-def test_gel_gradients_match_finite_differences(gel):
-    """Indentation and the load under the centre on a 1 kPa gel: gamma_max, E and the lateral tension."""
+@pytest.fixture(scope="module")
+def gel_margin():
+    """A gel with a margin beyond the patch and the elastic rim sliding on it (radial rim DOFs
+    on the gel's surface); 4 rings at lateral 0.15 and its stress-free height, 12 um."""
+    sim = simulate(default_scene().updated({**SMALL, **GEL, "substrate.rim": "elastic", "substrate.margin_um": 10.0,
+                                            "tissue.cell_height_um": 12.0}))
+    assert sim.result.success and sim.coupled.rim == "elastic"
+    return sim
+
+
+@pytest.mark.parametrize("case", ["gel", "gel_margin"])
+def test_gel_gradients_match_finite_differences(case, request):
+    """Indentation and the load under the centre on a 1 kPa gel: gamma_max, E and the lateral
+    tension; also on a gel margin with the elastic rim."""
+    gel = request.getfixturevalue(case)
     eq = Equilibrium.from_simulation(gel)
     co = gel.coupled
     top = torch.as_tensor(np.array(co.gel.top_nodes))

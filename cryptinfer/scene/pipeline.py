@@ -358,7 +358,8 @@ def observe(solved: Solved) -> Simulation:
     (grad_g,) = torch.autograd.grad(coupled.gel_term.energy(xx, gparams), xx)
     fw = scene.output.traction_filter_width_um or w
     on_support = np.zeros(coupled.n_nodes, bool)
-    on_support[: mono.n_nodes] = mono.boundary
+    if coupled.rim == "clamped":   # a held rim's reactions are not the gel's load; a sliding rim's are
+        on_support[: mono.n_nodes] = mono.boundary
     itf = interface_tractions(grad_g, res.x, coupled.gel, filter_width=fw, on_support=on_support)
     r_max = float(np.linalg.norm(mono.cell_centres, axis=1).max())
     bins, sectors = scene.output.profile_bins, scene.output.sectors
