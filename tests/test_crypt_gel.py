@@ -185,7 +185,10 @@ def test_gel_margin_converges_with_its_width_and_unconfines_the_gel():
     one = run(margin_um=10.0, rim="elastic")
     two = simulate(default_scene().updated({**base, "substrate.margin_um": 20.0, "substrate.rim": "elastic"}),
                    rigid_start=one.rigid_start)
-    block = run(margin_um=0.0, rim="clamped")
+    # the block under the patch from the same rigid start: only the gel differs
+    block = simulate(default_scene().updated({**base, "substrate.margin_um": 0.0, "substrate.rim": "elastic"}),
+                     rigid_start=one.rigid_start)
+    assert block.coupled.rim == "clamped"
     for s in (one, two, block):
         _check_stable(s)
     assert two.coupled.gel.n_tets > one.coupled.gel.n_tets > block.coupled.gel.n_tets
@@ -196,3 +199,22 @@ def test_gel_margin_converges_with_its_width_and_unconfines_the_gel():
     depth = [float(-s.interface["indentation"].min()) for s in (one, two, block)]
     assert abs(depth[0] - depth[1]) < 5e-3 * depth[1]
     assert depth[2] < 0.9 * depth[1]
+
+
+def test_margin_scene_writes_its_outputs(tmp_path):
+    """A gel margin's own surface nodes are in the gel's interface records, not in the
+    tissue's: the tissue VTU and ``/traction`` keep the tissue's basal nodes, as on the
+    rigid substrate, while ``/gel/interface`` covers the whole gel surface."""
+    out = tmp_path / "margin"
+    sc = default_scene().updated({"tissue.rings": 3, "tissue.refinement": 1, "substrate.kind": "neo-hookean",
+                                  "substrate.thickness_um": 10.0, "substrate.layers": 2, "tension.lateral": 0.15,
+                                  "tissue.cell_height_um": 12.0, "substrate.margin_um": 10.0, "output.png": False})
+    summary = run_scene(sc, out)
+    assert summary["success"] and 0 < summary["min_face_area_ratio"] <= 1
+    a = read_archive(out / "crypt.h5")
+    n_t = len(a["final_positions"])
+    nodes = np.asarray(a["traction"]["nodes"])
+    assert nodes.max() < n_t and len(nodes) == int((np.asarray(a["reference_positions"])[:, 2] == 0).sum())
+    assert len(a["gel"]["interface"]["nodes"]) > len(nodes)
+    assert meshio.read(out / "crypt.vtu").point_data["normal_traction_kPa"].shape == (n_t,)
+    assert meshio.read(out / "gel.vtu").cells[0].type == "tetra"

@@ -85,7 +85,7 @@ def test_margin_conforms_to_the_patch_and_fills_the_annulus_to_a_circle(make):
     vol = tet_volumes(torch.tensor(np.array(g.X)), torch.tensor(np.array(g.tets))).numpy()
     assert (vol > 0).all() and vol.sum() == pytest.approx(ring * 10.0, rel=1e-12)
     side_r = np.linalg.norm(np.asarray(g.X)[g.side, :2], axis=1)
-    assert np.allclose(side_r, R)   # the patch's rim is no longer a side: the gel goes on beyond it
+    assert np.allclose(side_r, R)   # the patch's rim is not a side: the gel goes on beyond it
 
 
 def test_margin_and_loop_refuse_what_they_cannot_lay():
@@ -93,7 +93,7 @@ def test_margin_and_loop_refuse_what_they_cannot_lay():
     with pytest.raises(ValueError, match="several loops|simple closed"):
         boundary_loop(np.concatenate([tri, tri + len(X)]))
     loop = boundary_loop(tri)
-    with pytest.raises(ValueError, match="crypt axis"):   # the square's corner is the axis
+    with pytest.raises(ValueError, match="passes through the crypt axis"):   # the square's corner is the axis
         margin_triangulation(X, loop, 1.0)
     with pytest.raises(ValueError, match="margin width"):
         margin_triangulation(X - [0.5, 0.5, 0.0], loop, 0.0)

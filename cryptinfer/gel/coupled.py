@@ -112,7 +112,8 @@ class TissueOnGel:
         return self.mono.n_nodes
 
     def x0(self) -> torch.Tensor:
-        """(N_t + G, 3) start positions: the tissue at ``x_start`` on the undeformed gel (um)."""
+        """(N_t + M + G, 3) start positions: the tissue at ``x_start`` on the undeformed gel
+        (um; ``M`` the margin's top nodes, ``G`` the layers' nodes)."""
         return torch.tensor(np.array(self.gel.X), dtype=self.dtype, device=self.device)
 
     def params(self, tissue_params: dict, E_kPa: float, nu: float) -> dict:
@@ -125,9 +126,10 @@ class TissueOnGel:
         return self.tissue.volumes(x)
 
     def node_areas(self, x: torch.Tensor) -> torch.Tensor:
-        """(N_t + G,) the area (um^2) that turns a nodal force into a traction for the stopping
-        rule: the tissue's lumped surface areas (:meth:`VertexModel.node_areas`; the interface
-        nodes are tissue nodes) and, for the gel's own nodes, ``V_i^(2/3)`` of the lumped
+        """(N_t + M + G,) the area (um^2) that turns a nodal force into a traction for the
+        stopping rule: the tissue's lumped surface areas (:meth:`VertexModel.node_areas`; the
+        interface under the patch is the tissue's basal nodes) and, for the gel's own nodes
+        (a margin's surface nodes included), ``V_i^(2/3)`` of the lumped
         reference volume ``V_i`` (a quarter of each adjacent tetrahedron's), the area of a
         face of the node's share of the block."""
         Nt = self.n_tissue

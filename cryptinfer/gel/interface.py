@@ -110,7 +110,9 @@ def gel_force_balance(grad_g: torch.Tensor, gel: GelMesh, dofs, grad_t: torch.Te
     ``relative = |residual| / (sum |interface terms| + sum |support terms|)`` and, with
     ``grad_t`` (the tissue energy's gradient), ``coupling_residual``: max over free interface
     DOFs of ``|grad_t + grad_g|`` relative to max ``|grad_g|`` there (zero at nodes with
-    their own coordinates; the slaved nodes' share at cell vertices).
+    their own coordinates; the slaved nodes' share at cell vertices; at the nodes of a
+    radially sliding rim, ``dofs.radial``, without the azimuthal part, which the rim's
+    constraint holds).
     """
     N = gel.n_nodes
     dev = grad_g.device
@@ -128,6 +130,15 @@ def gel_force_balance(grad_g: torch.Tensor, gel: GelMesh, dofs, grad_t: torch.Te
         out = {"interface": fi.sum(0), "supports": fs.sum(0), "residual": res, "scale": scale,
                "relative": torch.linalg.vector_norm(res) / scale if float(scale) > 0 else torch.zeros_like(scale)}
         if grad_t is not None:
-            d = torch.where(m_i, grad_t + grad_g, torch.zeros_like(grad_g)).abs().max()
+            d = torch.where(m_i, grad_t + grad_g, torch.zeros_like(grad_g))
+            rad = getattr(dofs, "radial", None)
+            if rad is not None and rad.any():   # a radially sliding rim: its azimuthal reaction is the constraint's
+                i = torch.as_tensor(np.nonzero(rad)[0], device=dev)
+                er = _t(np.asarray(gel.X)[np.nonzero(rad)[0], :2], grad_g)
+                er = er / torch.linalg.vector_norm(er, dim=1, keepdim=True)
+                et = torch.stack([-er[:, 1], er[:, 0]], 1)
+                dt = (d[i, :2] * et).sum(1, keepdim=True)
+                d[i, :2] = d[i, :2] - dt * et
+            d = d.abs().max()
             out["coupling_residual"] = d / fi.abs().max().clamp_min(torch.finfo(grad_g.dtype).tiny)
     return out

@@ -16,9 +16,11 @@ the diagonal from its lower-numbered top corner to the other column's bottom cor
 both prisms, so neighbouring prisms conform whatever the triangulation. Tetrahedra are
 wound to positive volume.
 
-Numbering: the joint position vector holds the ``n_offset`` nodes that already exist (the
-tissue) first; the top layer reuses their indices (``top_nodes``) and the nodes of layer
-``l = 1..layers`` below column ``j`` get index ``n_offset + (l - 1) * n_columns + j``.
+Numbering: the joint position vector holds the ``n_offset`` nodes that already exist first
+(the tissue's, then any top nodes of the gel's own, such as a margin beyond the patch,
+:func:`margin_triangulation`); the top layer reuses their indices (``top_nodes``) and the
+nodes of layer ``l = 1..layers`` below column ``j`` get index
+``n_offset + (l - 1) * n_columns + j``.
 """
 from __future__ import annotations
 
@@ -58,7 +60,7 @@ class GelMesh:
     Attributes (Nc columns, G = layers * Nc new nodes, K tetrahedra)
     ----------
     X : (n_offset + G, 3) float64 reference positions of *all* joint nodes (the first
-        ``n_offset`` rows are a copy of the given top positions' owners, unchanged).
+        ``n_offset`` rows are the given positions, unchanged).
     tets : (K, 4) int64 joint node indices, positive reference volume.
     tet_layer : (K,) int64 layer of each tetrahedron (0 = top).
     top_tri : (Tt, 3) int64 the top triangulation (joint indices).
@@ -67,7 +69,8 @@ class GelMesh:
     bottom, side, top : (n_offset + G,) bool node masks (gel bottom face, gel lateral
         sides including their top and bottom rows, interface nodes).
     depths : (layers + 1,) depths of the layer interfaces (um).
-    n_offset : int, nodes before the gel's own nodes.
+    n_offset : int, nodes given before the extrusion (the tissue's and any extra top
+        nodes); the layers' nodes follow.
     """
 
     X: np.ndarray
@@ -252,6 +255,9 @@ def margin_triangulation(xy: np.ndarray, loop: np.ndarray, width: float, h0: flo
         raise ValueError(f"margin row ratio must be >= 1, got {ratio!r}")
     p = xy[loop]
     M = len(loop)
+    r = np.linalg.norm(p, axis=1)
+    if (r <= 0).any():
+        raise ValueError("the patch boundary passes through the crypt axis")
     th = np.unwrap(np.arctan2(p[:, 1], p[:, 0]))
     dth = np.diff(np.concatenate([th, th[:1] + np.sign(th[-1] - th[0]) * 2 * np.pi]))
     if not ((dth > 0).all() or (dth < 0).all()):
@@ -260,8 +266,6 @@ def margin_triangulation(xy: np.ndarray, loop: np.ndarray, width: float, h0: flo
     if dth[0] < 0:   # counter-clockwise order
         loop, p = loop[::-1].copy(), p[::-1].copy()
     r = np.linalg.norm(p, axis=1)
-    if (r <= 0).any():
-        raise ValueError("the patch boundary passes through the crypt axis")
     R = float(r.max()) + float(width)
     h0 = float(np.linalg.norm(np.roll(p, -1, 0) - p, axis=1).mean()) if h0 is None else float(h0)
     steps = [h0]

@@ -112,7 +112,7 @@ def observe_gel_normal_traction(grad_g: torch.Tensor, x: torch.Tensor, coupled, 
     :mod:`cryptinfer.gel.interface`), the normal traction ``t_n = -f_i . n_i / A_i`` with the
     deformed lumped area ``A_i`` and area-weighted normal ``n_i`` out of the gel (positive
     when the tissue pushes into the gel), placed at the node's reference position; nodes of
-    the tissue's clamped rim carry no weight. Smoothed and bin-averaged as in
+    the tissue's rim carry no weight. Smoothed and bin-averaged as in
     :func:`bin_average`; differentiable in ``grad_g`` and ``x``.
 
     grad_g, x : (N, 3) joint vectors (tissue then gel nodes); coupled : the
@@ -131,7 +131,6 @@ def observe_gel_normal_traction(grad_g: torch.Tensor, x: torch.Tensor, coupled, 
     tn = -(grad_g[nodes] * n).sum(-1) / A
     X = torch.as_tensor(np.asarray(gel.X)[np.asarray(gel.top_nodes), :2], dtype=x.dtype, device=x.device)
     sup = np.zeros(gel.n_nodes, bool)
-    if coupled.rim == "clamped":   # a sliding rim's basal nodes carry the gel's load (pipeline.observe)
-        sup[: mono.n_nodes] = mono.boundary
+    sup[: mono.n_nodes] = mono.boundary
     wgt = torch.where(torch.as_tensor(sup[np.asarray(gel.top_nodes)], device=x.device), torch.zeros_like(A), A)
     return bin_average(X, tn, wgt, r_data, filter_width, model_radius(mono))

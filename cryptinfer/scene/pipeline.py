@@ -358,8 +358,9 @@ def observe(solved: Solved) -> Simulation:
     (grad_g,) = torch.autograd.grad(coupled.gel_term.energy(xx, gparams), xx)
     fw = scene.output.traction_filter_width_um or w
     on_support = np.zeros(coupled.n_nodes, bool)
-    if coupled.rim == "clamped":   # a held rim's reactions are not the gel's load; a sliding rim's are
-        on_support[: mono.n_nodes] = mono.boundary
+    # the rim's basal nodes carry the rim's reaction (clamped) or the vertical balance of its
+    # upright walls (sliding), concentrated there: no weight, as on the rigid substrate
+    on_support[: mono.n_nodes] = mono.boundary
     itf = interface_tractions(grad_g, res.x, coupled.gel, filter_width=fw, on_support=on_support)
     r_max = float(np.linalg.norm(mono.cell_centres, axis=1).max())
     bins, sectors = scene.output.profile_bins, scene.output.sectors
@@ -368,8 +369,12 @@ def observe(solved: Solved) -> Simulation:
         return radial_profile(itf["points"], itf[key], itf["weight"], centre=(0.0, 0.0), bins=bins, r_max=r_max,
                               sectors=sectors)
 
-    tr = {"nodes": itf["nodes"], "points": itf["points"], "force_z": itf["force"][:, 2], "area": itf["area"],
-          "weight": itf["weight"], "traction": itf["normal_traction"], "traction_filtered": itf["normal_traction_filtered"]}
+    # the tissue's basal nodes (the layout of a rigid scene's /traction); a gel margin's own
+    # surface nodes are in ``interface`` only
+    own = itf["nodes"] < mono.n_nodes
+    tr = {"nodes": itf["nodes"][own], "points": itf["points"][own], "force_z": itf["force"][own, 2],
+          "area": itf["area"][own], "weight": itf["weight"][own], "traction": itf["normal_traction"][own],
+          "traction_filtered": itf["normal_traction_filtered"][own]}
     bal = gel_force_balance(grad_g, coupled.gel, jdofs, grad_t=grad_t)
     return Simulation(**base, result=res, grad=grad_t, traction=tr, profile=prof_of("normal_traction_filtered"),
                 balance=bal, coupled=coupled, gel_params=gparams, interface=itf, rigid_start=rigid,

@@ -1,0 +1,169 @@
+"""The crypt on a gel with and without a gel margin, over patch size and gel stiffness.
+
+For each patch size (rings) the default crypt is relaxed once on the rigid substrate (the
+elastic rim), and from that start on gels of each stiffness: as a block that ends under the
+patch (``margin_um = 0``, the default: the tissue's rim clamped in the joint solve) and with
+a margin of gel beyond the rim (``margin_um = 30``, one gel thickness; the rim elastic in the
+joint solve too). Each row records the filtered normal traction in 4 um annuli (Pa), the
+indentation depth (um), the central cell's apical area against the undeformed monolayer,
+the smallest apical or basal face ratio, and the solver's counts. Extra rows: a margin twice
+as wide (its width convergence), and the central apex on the rigid substrate at refinements
+1, 2 and 4 and on the 1 kPa block at refinement 2. docs/robustness.md ("On a gel") shows the
+result.
+
+Reproduce::
+
+    python experiments/gel_margin.py                  # 28 solves on 2 processes, about 15 min on 2 cores
+    python experiments/gel_margin.py --smoke          # a 3-ring patch on a thin gel (tests)
+
+Writes ``experiments/results/gel_margin/gel_margin.json`` (rows, per-scene resolved
+configuration, machine) and ``gel_margin.md``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+ANNULI = tuple(range(0, 32, 4))   # inner radii (um) of the 4 um annuli
+FULL = {"rings": (6, 8, 10), "E_kPa": (1.0, 2.0), "margin_um": 30.0, "wide_margin_um": 60.0, "refinement": 1,
+        "base": {}}
+SMOKE = {"rings": (3,), "E_kPa": (1.0,), "margin_um": 10.0, "wide_margin_um": 20.0, "refinement": 1,
+         "base": {"substrate.thickness_um": 10.0, "substrate.layers": 2, "tension.lateral": 0.15,
+                  "tissue.cell_height_um": 12.0}}
+
+
+def _apex(sim, x) -> float:
+    """Area of the central cell's apical face at ``x`` over its area in the undeformed monolayer."""
+    import torch
+    from cryptinfer.geometry import triangle_areas
+    from cryptinfer.mesh import APICAL
+    mono = sim.mono
+    tri = torch.tensor(np.array(mono.tri))
+    m = torch.as_tensor((mono.face_kind[mono.tri_face] == APICAL) & (mono.face_cells[mono.tri_face, 0] == 0))
+    X = torch.tensor(np.array(mono.X))
+    return float(triangle_areas(x[: mono.n_nodes].detach().cpu().double(), tri[m]).sum() / triangle_areas(X, tri[m]).sum())
+
+
+def _row(sim, wall: float, **keys) -> dict:
+    res = sim.result
+    row = dict(keys, success=bool(res.success), outer=int(res.n_outer), newton=int(res.nit), wall_s=wall,
+               apex=_apex(sim, res.x), min_face_area_ratio=float(res.quality.get("min_face_area_ratio", 1.0)),
+               message="" if res.success else res.message[:160])
+    if sim.interface is not None:
+        itf = sim.interface
+        pts = itf["points"].detach().cpu().numpy()
+        tf = itf["normal_traction_filtered"].detach().cpu().numpy()
+        wt = itf["weight"].detach().cpu().numpy()
+        r = np.hypot(pts[:, 0], pts[:, 1])
+        for a in ANNULI:
+            m = (r >= a) & (r < a + 4) & (wt > 0)
+            row[f"t_{a}_{a + 4}_Pa"] = float((tf[m] * wt[m]).sum() / wt[m].sum() * 1e3) if m.any() else None
+        row.update(tets=int(sim.coupled.gel.n_tets), depth_um=float(-itf["indentation"].min()),
+                   gel_rim=sim.coupled.rim)
+    row["config"] = sim.scene.to_dict()
+    return row
+
+
+def _task(rings: int, grid: dict, extra: bool) -> list[dict]:
+    """One patch size: its rigid start, then every gel from it (and the extra rows)."""
+    import torch
+    torch.set_num_threads(1)
+    from cryptinfer.scene import default_scene
+    from cryptinfer.scene.run import simulate
+    base = default_scene().updated({"tissue.rings": rings, "tissue.refinement": grid["refinement"], "output.vtu": False,
+                                    "output.png": False, **grid["base"]})
+    t0 = time.perf_counter()
+    rigid = simulate(base)
+    rows = [_row(rigid, time.perf_counter() - t0, rings=rings, refinement=grid["refinement"], substrate="rigid")]
+    gels = [(E, m) for E in grid["E_kPa"] for m in (0.0, grid["margin_um"])]
+    if extra:
+        gels.append((grid["E_kPa"][0], grid["wide_margin_um"]))
+    for E, m in gels:
+        sc = base.updated({"substrate.kind": "neo-hookean", "substrate.E_kPa": E, "substrate.margin_um": m})
+        t0 = time.perf_counter()
+        sim = simulate(sc, rigid_start=rigid.result)
+        rows.append(_row(sim, time.perf_counter() - t0, rings=rings, refinement=grid["refinement"],
+                         substrate="gel", E_kPa=E, margin_um=m))
+        print(json.dumps({k: v for k, v in rows[-1].items() if k != "config"}), flush=True)
+    return rows
+
+
+def _refinement_task(grid: dict) -> list[dict]:
+    """The central apex on the rigid substrate at refinements 2 and 4, and on the block at 2."""
+    import torch
+    torch.set_num_threads(1)
+    from cryptinfer.scene import default_scene
+    from cryptinfer.scene.run import simulate
+    rows = []
+    rings = grid["rings"][0]
+    for n in (2, 4):
+        base = default_scene().updated({"tissue.rings": rings, "tissue.refinement": n, "output.vtu": False,
+                                        "output.png": False, **grid["base"]})
+        t0 = time.perf_counter()
+        rigid = simulate(base)
+        rows.append(_row(rigid, time.perf_counter() - t0, rings=rings, refinement=n, substrate="rigid"))
+        if n == 2:
+            t0 = time.perf_counter()
+            sim = simulate(base.updated({"substrate.kind": "neo-hookean", "substrate.E_kPa": grid["E_kPa"][0]}),
+                           rigid_start=rigid.result)
+            rows.append(_row(sim, time.perf_counter() - t0, rings=rings, refinement=n, substrate="gel",
+                             E_kPa=grid["E_kPa"][0], margin_um=0.0))
+    return rows
+
+
+def summarise(rows: list[dict], grid: dict) -> dict:
+    """Largest change of the profile for r < 24 um between the two largest patches, per gel."""
+    out = {}
+    big = sorted(grid["rings"])[-2:]
+    if len(big) < 2:
+        return out
+    keys = [f"t_{a}_{a + 4}_Pa" for a in ANNULI if a + 4 <= 24]
+    for E in grid["E_kPa"]:
+        for m in (0.0, grid["margin_um"]):
+            pick = [r for r in rows if r["substrate"] == "gel" and r["E_kPa"] == E and r["margin_um"] == m
+                    and r["refinement"] == grid["refinement"] and r["rings"] in big]
+            pick.sort(key=lambda r: r["rings"])
+            if len(pick) == 2 and all(r["success"] for r in pick):
+                d = max(abs(pick[1][k] - pick[0][k]) for k in keys)
+                out[f"E={E:g} margin={m:g}"] = {"rings": big, "max_change_Pa": d,
+                                                "relative_to_peak": d / abs(pick[1][keys[0]])}
+    return out
+
+
+def main(out=None, smoke: bool = False, workers: int = 2) -> dict:
+    from cryptinfer.benchmark import machine, markdown_table
+    grid = SMOKE if smoke else FULL
+    tasks = sorted(grid["rings"], reverse=True)   # the largest first: they take longest
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(workers) as ex:
+        futs = [ex.submit(_task, r, grid, r == min(grid["rings"])) for r in tasks]
+        futs.append(ex.submit(_refinement_task, grid)) if not smoke else None
+        rows = [row for f in futs for row in f.result()]
+    result = {"rows": rows, "grid": {k: v for k, v in grid.items()}, "patch_change": summarise(rows, grid),
+              "machine": machine("float64"), "wall_s": time.perf_counter() - t0, "smoke": smoke}
+    cols = ["substrate", "rings", "refinement", "E_kPa", "margin_um", "success", "tets", "depth_um", "t_0_4_Pa",
+            "t_12_16_Pa", "t_24_28_Pa", "apex", "outer", "newton", "wall_s"]
+    table = markdown_table([{c: r.get(c) for c in cols} for r in rows], cols)
+    print(table)
+    print(json.dumps(result["patch_change"], indent=1))
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "gel_margin.json").write_text(json.dumps(result, indent=1, default=str))
+        (out / "gel_margin.md").write_text(table + "\n")
+    return result
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default=None, help="directory (default experiments/results/gel_margin; "
+                                                "with --smoke nothing is written unless given)")
+    ap.add_argument("--smoke", action="store_true")
+    ap.add_argument("--workers", type=int, default=2)
+    a = ap.parse_args()
+    main(a.out if a.out or a.smoke else "experiments/results/gel_margin", smoke=a.smoke, workers=a.workers)
