@@ -140,10 +140,12 @@ def main(out=None, smoke: bool = False, workers: int = 2) -> dict:
     grid = SMOKE if smoke else FULL
     tasks = sorted(grid["rings"], reverse=True)   # the largest first: they take longest
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(workers) as ex:
-        futs = [ex.submit(_task, r, grid, r == min(grid["rings"])) for r in tasks]
-        futs.append(ex.submit(_refinement_task, grid)) if not smoke else None
-        rows = [row for f in futs for row in f.result()]
+    jobs = [(_task, (r, grid, r == min(grid["rings"]))) for r in tasks] + ([] if smoke else [(_refinement_task, (grid,))])
+    if workers > 1:
+        with ProcessPoolExecutor(workers) as ex:
+            rows = [row for f in [ex.submit(fn, *a) for fn, a in jobs] for row in f.result()]
+    else:   # in this process
+        rows = [row for fn, a in jobs for row in fn(*a)]
     result = {"rows": rows, "grid": {k: v for k, v in grid.items()}, "patch_change": summarise(rows, grid),
               "machine": machine("float64"), "wall_s": time.perf_counter() - t0, "smoke": smoke}
     cols = ["substrate", "rings", "refinement", "E_kPa", "margin_um", "success", "tets", "depth_um", "t_0_4_Pa",

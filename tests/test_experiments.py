@@ -2,6 +2,7 @@
 numbers its smoke run gives (stored here with tolerances that cover the solvers' stopping
 tolerances, not a change of the physics), besides what must hold at any size."""
 import importlib.util
+import json
 from pathlib import Path
 
 import pytest
@@ -116,6 +117,17 @@ def test_bench_fit_smoke(tmp_path):
 
 
 @pytest.mark.slow
+def test_gel_margin_smoke(tmp_path):
+    res = _load("gel_margin").main(tmp_path, smoke=True, workers=1)
+    data = json.loads((tmp_path / "gel_margin.json").read_text())
+    gels = [r for r in data["rows"] if r["substrate"] == "gel"]
+    assert len(gels) == 3 and {r["gel_rim"] for r in gels if r["margin_um"] > 0} == {"elastic"}
+    block = next(r for r in gels if r["margin_um"] == 0)
+    assert block["gel_rim"] == "clamped" and all(r["tets"] > block["tets"] for r in gels if r is not block)
+    assert all(r["success"] and 0 < r["apex"] <= 1 and r["config"]["substrate"]["kind"] == "neo-hookean" for r in gels)
+    assert res["rows"][0]["substrate"] == "rigid"
+
+
 def test_robustness_map_smoke(tmp_path):
     res = _load("robustness_map").main(tmp_path, smoke=True)
     assert (tmp_path / "robustness_map.json").exists() and (tmp_path / "robustness_map.png").exists()
