@@ -13,7 +13,7 @@ result.
 
 Reproduce::
 
-    python experiments/gel_margin.py                  # 28 solves on 2 processes, about 15 min on 2 cores
+    python experiments/gel_margin.py                  # 19 solves on 2 processes, about 6 min on 2 cores
     python experiments/gel_margin.py --smoke          # a 3-ring patch on a thin gel (tests)
 
 Writes ``experiments/results/gel_margin/gel_margin.json`` (rows, per-scene resolved
