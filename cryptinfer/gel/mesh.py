@@ -229,9 +229,9 @@ def margin_triangulation(xy: np.ndarray, loop: np.ndarray, width: float, h0: flo
     The new nodes lie on rows along the rays from the axis through the loop's nodes: row
     ``k`` at ``p + s_k (R e_r - p)`` for a loop node ``p`` (``e_r`` its radial direction,
     ``R`` the outer radius), so the annulus conforms to the loop node for node and its last
-    row is the circle. Rows are graded outward: the first is ``h0`` (default: the loop's mean
-    edge length) from the loop and each further row ``ratio`` times farther than the last,
-    the rows' count chosen so that they span ``width``. Every quad between two rays is cut by
+    row is the circle. Rows are graded outward: along each ray the spacings grow by ``ratio``
+    from about ``h0`` (default: the loop's mean edge length), their count chosen so that they
+    span ``width``, scaled to the ray's own distance to the circle. Every quad between two rays is cut by
     the diagonal that leaves both triangles positively oriented (the shorter if both do).
 
     Parameters
