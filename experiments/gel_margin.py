@@ -7,13 +7,13 @@ a margin of gel beyond the rim (``margin_um = 30``, one gel thickness; the rim e
 joint solve too). Each row records the filtered normal traction in 4 um annuli (Pa), the
 indentation depth (um), the central cell's apical area against the undeformed monolayer,
 the smallest apical or basal face ratio, and the solver's counts. Extra rows: a margin twice
-as wide (its width convergence), and the central apex on the rigid substrate at refinements
-1, 2 and 4 and on the 1 kPa block at refinement 2. docs/robustness.md ("On a gel") shows the
-result.
+as wide (its width convergence), the central apex on the rigid substrate at refinements 1, 2
+and 4 and on the 1 kPa block at refinement 2, and the largest patch on 1 kPa at refinement 2
+with and without the margin. docs/robustness.md ("On a gel") shows the result.
 
 Reproduce::
 
-    python experiments/gel_margin.py                  # 19 solves on 2 processes, about 6 min on 2 cores
+    python experiments/gel_margin.py                  # 22 solves on 2 processes, about 12 min on 2 cores
     python experiments/gel_margin.py --smoke          # a 3-ring patch on a thin gel (tests)
 
 Writes ``experiments/results/gel_margin/gel_margin.json`` (rows, per-scene resolved
@@ -31,7 +31,7 @@ import numpy as np
 
 ANNULI = tuple(range(0, 32, 4))   # inner radii (um) of the 4 um annuli
 FULL = {"rings": (6, 8, 10), "E_kPa": (1.0, 2.0), "margin_um": 30.0, "wide_margin_um": 60.0, "refinement": 1,
-        "base": {}}
+        "base": {}, "refined_rings": 10}
 SMOKE = {"rings": (3,), "E_kPa": (1.0,), "margin_um": 10.0, "wide_margin_um": 20.0, "refinement": 1,
          "base": {"substrate.thickness_um": 10.0, "substrate.layers": 2, "tension.lateral": 0.15,
                   "tissue.cell_height_um": 12.0}}
@@ -116,6 +116,29 @@ def _refinement_task(grid: dict) -> list[dict]:
     return rows
 
 
+def _refined_gel_task(grid: dict) -> list[dict]:
+    """The largest patch at refinement 2 on the softest gel, block and margin: whether what
+    refinement 1 shows there survives refinement."""
+    import torch
+    torch.set_num_threads(1)
+    from cryptinfer.scene import default_scene
+    from cryptinfer.scene.run import simulate
+    rings, E = grid["refined_rings"], grid["E_kPa"][0]
+    base = default_scene().updated({"tissue.rings": rings, "tissue.refinement": 2, "output.vtu": False,
+                                    "output.png": False, **grid["base"]})
+    t0 = time.perf_counter()
+    rigid = simulate(base)
+    rows = [_row(rigid, time.perf_counter() - t0, rings=rings, refinement=2, substrate="rigid")]
+    for m in (0.0, grid["margin_um"]):
+        t0 = time.perf_counter()
+        sim = simulate(base.updated({"substrate.kind": "neo-hookean", "substrate.E_kPa": E, "substrate.margin_um": m}),
+                       rigid_start=rigid.result)
+        rows.append(_row(sim, time.perf_counter() - t0, rings=rings, refinement=2, substrate="gel", E_kPa=E,
+                         margin_um=m))
+        print(json.dumps({k: v for k, v in rows[-1].items() if k != "config"}), flush=True)
+    return rows
+
+
 def summarise(rows: list[dict], grid: dict) -> dict:
     """Largest change of the profile for r < 24 um between the two largest patches, per gel."""
     out = {}
@@ -140,7 +163,8 @@ def main(out=None, smoke: bool = False, workers: int = 2) -> dict:
     grid = SMOKE if smoke else FULL
     tasks = sorted(grid["rings"], reverse=True)   # the largest first: they take longest
     t0 = time.perf_counter()
-    jobs = [(_task, (r, grid, r == min(grid["rings"]))) for r in tasks] + ([] if smoke else [(_refinement_task, (grid,))])
+    jobs = ([] if smoke else [(_refined_gel_task, (grid,))]) + [(_task, (r, grid, r == min(grid["rings"]))) for r in tasks]
+    jobs += [] if smoke else [(_refinement_task, (grid,))]
     if workers > 1:
         with ProcessPoolExecutor(workers) as ex:
             rows = [row for f in [ex.submit(fn, *a) for fn, a in jobs] for row in f.result()]
