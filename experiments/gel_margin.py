@@ -9,11 +9,12 @@ indentation depth (um), the central cell's apical area against the undeformed mo
 the smallest apical or basal face ratio, and the solver's counts. Extra rows: a margin twice
 as wide (its width convergence), the central apex on the rigid substrate at refinements 1, 2
 and 4 and on the 1 kPa block at refinement 2, and the largest patch on 1 kPa at refinement 2
-with and without the margin. docs/robustness.md ("On a gel") shows the result.
+with and without the margin; and each patch at 2 kPa from a rigid start with a clamped rim.
+docs/robustness.md ("On a gel") shows the result.
 
 Reproduce::
 
-    python experiments/gel_margin.py                  # 22 solves on 2 processes, about 12 min on 2 cores
+    python experiments/gel_margin.py                  # 28 solves on 2 processes, about 13 min on 2 cores
     python experiments/gel_margin.py --smoke          # a 3-ring patch on a thin gel (tests)
 
 Writes ``experiments/results/gel_margin/gel_margin.json`` (rows, per-scene resolved
@@ -31,7 +32,7 @@ import numpy as np
 
 ANNULI = tuple(range(0, 32, 4))   # inner radii (um) of the 4 um annuli
 FULL = {"rings": (6, 8, 10), "E_kPa": (1.0, 2.0), "margin_um": 30.0, "wide_margin_um": 60.0, "refinement": 1,
-        "base": {}, "refined_rings": 10}
+        "base": {}, "refined_rings": 10, "clamped_E_kPa": 2.0}
 SMOKE = {"rings": (3,), "E_kPa": (1.0,), "margin_um": 10.0, "wide_margin_um": 20.0, "refinement": 1,
          "base": {"substrate.thickness_um": 10.0, "substrate.layers": 2, "tension.lateral": 0.15,
                   "tissue.cell_height_um": 12.0}}
@@ -54,6 +55,7 @@ def _row(sim, wall: float, **keys) -> dict:
     row = dict(keys, success=bool(res.success), outer=int(res.n_outer), newton=int(res.nit), wall_s=wall,
                apex=_apex(sim, res.x), min_face_area_ratio=float(res.quality.get("min_face_area_ratio", 1.0)),
                message="" if res.success else res.message[:160])
+    row.setdefault("rim", sim.scene.substrate.rim)   # the rim of the scene (and of its rigid start)
     if sim.interface is not None:
         itf = sim.interface
         pts = itf["points"].detach().cpu().numpy()
@@ -90,6 +92,17 @@ def _task(rings: int, grid: dict, extra: bool) -> list[dict]:
         rows.append(_row(sim, time.perf_counter() - t0, rings=rings, refinement=grid["refinement"],
                          substrate="gel", E_kPa=E, margin_um=m))
         print(json.dumps({k: v for k, v in rows[-1].items() if k != "config"}), flush=True)
+    if grid.get("clamped_E_kPa"):   # the same from a rigid start with a clamped rim
+        cl = base.updated({"substrate.rim": "clamped"})
+        t0 = time.perf_counter()
+        rc = simulate(cl)
+        rows.append(_row(rc, time.perf_counter() - t0, rings=rings, refinement=grid["refinement"], substrate="rigid",
+                         rim="clamped"))
+        t0 = time.perf_counter()
+        sim = simulate(cl.updated({"substrate.kind": "neo-hookean", "substrate.E_kPa": grid["clamped_E_kPa"]}),
+                       rigid_start=rc.result)
+        rows.append(_row(sim, time.perf_counter() - t0, rings=rings, refinement=grid["refinement"], substrate="gel",
+                         E_kPa=grid["clamped_E_kPa"], margin_um=0.0, rim="clamped"))
     return rows
 
 
@@ -149,7 +162,7 @@ def summarise(rows: list[dict], grid: dict) -> dict:
     for E in grid["E_kPa"]:
         for m in (0.0, grid["margin_um"]):
             pick = [r for r in rows if r["substrate"] == "gel" and r["E_kPa"] == E and r["margin_um"] == m
-                    and r["refinement"] == grid["refinement"] and r["rings"] in big]
+                    and r["refinement"] == grid["refinement"] and r["rings"] in big and r.get("rim") != "clamped"]
             pick.sort(key=lambda r: r["rings"])
             if len(pick) == 2 and all(r["success"] for r in pick):
                 d = max(abs(pick[1][k] - pick[0][k]) for k in keys)
@@ -172,7 +185,7 @@ def main(out=None, smoke: bool = False, workers: int = 2) -> dict:
         rows = [row for fn, a in jobs for row in fn(*a)]
     result = {"rows": rows, "grid": {k: v for k, v in grid.items()}, "patch_change": summarise(rows, grid),
               "machine": machine("float64"), "wall_s": time.perf_counter() - t0, "smoke": smoke}
-    cols = ["substrate", "rings", "refinement", "E_kPa", "margin_um", "success", "tets", "depth_um", "t_0_4_Pa",
+    cols = ["substrate", "rim", "rings", "refinement", "E_kPa", "margin_um", "success", "tets", "depth_um", "t_0_4_Pa",
             "t_12_16_Pa", "t_24_28_Pa", "apex", "outer", "newton", "wall_s"]
     table = markdown_table([{c: r.get(c) for c in cols} for r in rows], cols)
     print(table)
