@@ -14,7 +14,7 @@ docs/robustness.md ("On a gel") shows the result.
 
 Reproduce::
 
-    python experiments/gel_margin.py                  # 28 solves on 2 processes, about 13 min on 2 cores
+    python experiments/gel_margin.py                  # 28 solves on 2 processes, about 9 min on 2 cores
     python experiments/gel_margin.py --smoke          # a 3-ring patch on a thin gel (tests)
 
 Writes ``experiments/results/gel_margin/gel_margin.json`` (rows, per-scene resolved
