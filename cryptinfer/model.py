@@ -188,7 +188,8 @@ def mesh_quality(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor, area_to
     """
     tri = torch.tensor(np.array(mono.tri), device=x.device)
     with torch.no_grad():
-        ar = (triangle_areas(x, tri) / triangle_areas(x_init, tri)).cpu().numpy()
+        a = triangle_areas(x, tri)
+        ar = (a / triangle_areas(x_init, tri)).cpu().numpy()
         e = torch.cat([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
         er = (edge_lengths(x, e) / edge_lengths(x_init, e)).cpu().numpy().reshape(3, -1).min(0)
         flip = ((triangle_normals(x, tri) * triangle_normals(x_init, tri)).sum(-1) <= 0).cpu().numpy()
@@ -201,7 +202,7 @@ def mesh_quality(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor, area_to
     pairs, kinds, jr = junction_ratios(mono, x, x_init)
     short = np.argsort(jr)[:6]
     short = short[jr[short] < SHRUNK_JUNCTION]
-    fk, ff, fr = constricted_faces(mono, x)
+    fk, ff, fr = constricted_faces(mono, x, tri_areas=a)
     return {
         "min_area_ratio": float(ar.min()), "min_edge_ratio": float(er.min()), "n_flipped": int(flip.sum()),
         "collapsed": bool(bad.any()), "collapsed_faces": faces.tolist(), "collapsed_cells": cells.tolist(),
@@ -223,25 +224,25 @@ SHRUNK_JUNCTION = 0.1
 CONSTRICTED_FACE = 0.01
 
 
-def constricted_faces(mono: Monolayer, x: torch.Tensor, below: float = CONSTRICTED_FACE, count: int = 6):
+def constricted_faces(mono: Monolayer, x: torch.Tensor, below: float = CONSTRICTED_FACE, count: int = 6,
+                      tri_areas=None):
     """The apical and basal faces whose area at ``x`` (N, 3) is smallest against the
-    undeformed monolayer's (``mono.X``), the reference of the whole run (a gel run's own
-    start is the rigid-substrate equilibrium, so its collapse check does not see what that
-    relax already shrank).
+    undeformed monolayer's (:attr:`Monolayer.face_areas_reference`), the reference of the
+    whole run (a gel run's own start is the rigid-substrate equilibrium, so its collapse
+    check does not see what that relax already shrank). ``tri_areas`` (T,): the triangle
+    areas at ``x`` if already computed.
 
     Returns ``(kinds (k,), faces (k,), ratios (F_ab,))``: the face kinds and indices of the
     at most ``count`` faces below ``below``, smallest first, and every apical and basal
     face's ratio sorted ascending (its first ``k`` entries are those faces').
     """
-    tri = torch.tensor(np.array(mono.tri), device=x.device)
-    with torch.no_grad():
-        a = triangle_areas(x, tri).double().cpu().numpy()
-        a0 = triangle_areas(torch.tensor(np.array(mono.X), dtype=torch.float64, device=x.device), tri).cpu().numpy()
-    F = mono.n_faces
-    fa = np.bincount(mono.tri_face, weights=a, minlength=F)
-    fa0 = np.bincount(mono.tri_face, weights=a0, minlength=F)
+    if tri_areas is None:
+        with torch.no_grad():
+            tri_areas = triangle_areas(x, torch.tensor(np.array(mono.tri), device=x.device))
+    a = tri_areas.detach().double().cpu().numpy()
+    fa = np.bincount(mono.tri_face, weights=a, minlength=mono.n_faces)
     ab = np.nonzero((mono.face_kind == APICAL) | (mono.face_kind == BASAL))[0]
-    r = fa[ab] / np.maximum(fa0[ab], 1e-300)
+    r = fa[ab] / np.maximum(mono.face_areas_reference[ab], 1e-300)
     r = np.where(np.isfinite(r), r, 0.0)
     order = np.argsort(r)
     low = order[:count][r[order[:count]] < below]

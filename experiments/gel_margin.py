@@ -40,14 +40,11 @@ SMOKE = {"rings": (3,), "E_kPa": (1.0,), "margin_um": 10.0, "wide_margin_um": 20
 
 def _apex(sim, x) -> float:
     """Area of the central cell's apical face at ``x`` over its area in the undeformed monolayer."""
-    import torch
-    from cryptinfer.geometry import triangle_areas
     from cryptinfer.mesh import APICAL
+    from cryptinfer.model import constricted_faces
     mono = sim.mono
-    tri = torch.tensor(np.array(mono.tri))
-    m = torch.as_tensor((mono.face_kind[mono.tri_face] == APICAL) & (mono.face_cells[mono.tri_face, 0] == 0))
-    X = torch.tensor(np.array(mono.X))
-    return float(triangle_areas(x[: mono.n_nodes].detach().cpu().double(), tri[m]).sum() / triangle_areas(X, tri[m]).sum())
+    kinds, faces, ratios = constricted_faces(mono, x[: mono.n_nodes], below=np.inf, count=mono.n_faces)
+    return float(ratios[np.nonzero((mono.face_kind[faces] == APICAL) & (mono.face_cells[faces, 0] == 0))[0][0]])
 
 
 def _row(sim, wall: float, **keys) -> dict:
@@ -71,85 +68,43 @@ def _row(sim, wall: float, **keys) -> dict:
     return row
 
 
-def _task(rings: int, grid: dict, extra: bool) -> list[dict]:
-    """One patch size: its rigid start, then every gel from it (and the extra rows)."""
+def _group(rings: int, refinement: int, gels, base_overrides: dict, rim: str | None = None) -> list[dict]:
+    """One rigid start (the default scene with ``rings``, ``refinement``, ``base_overrides``
+    and, if given, ``rim``), then a gel of each ``(E_kPa, margin_um)`` of ``gels`` from it."""
     import torch
     torch.set_num_threads(1)
     from cryptinfer.scene import default_scene
     from cryptinfer.scene.run import simulate
-    base = default_scene().updated({"tissue.rings": rings, "tissue.refinement": grid["refinement"], "output.vtu": False,
-                                    "output.png": False, **grid["base"]})
+    base = default_scene().updated({"tissue.rings": rings, "tissue.refinement": refinement, "output.vtu": False,
+                                    "output.png": False, **base_overrides, **({"substrate.rim": rim} if rim else {})})
+    keys = dict(rings=rings, refinement=refinement)
     t0 = time.perf_counter()
     rigid = simulate(base)
-    rows = [_row(rigid, time.perf_counter() - t0, rings=rings, refinement=grid["refinement"], substrate="rigid")]
-    gels = [(E, m) for E in grid["E_kPa"] for m in (0.0, grid["margin_um"])]
-    if extra:
-        gels.append((grid["E_kPa"][0], grid["wide_margin_um"]))
+    rows = [_row(rigid, time.perf_counter() - t0, **keys, substrate="rigid")]
     for E, m in gels:
-        sc = base.updated({"substrate.kind": "neo-hookean", "substrate.E_kPa": E, "substrate.margin_um": m})
-        t0 = time.perf_counter()
-        sim = simulate(sc, rigid_start=rigid.result)
-        rows.append(_row(sim, time.perf_counter() - t0, rings=rings, refinement=grid["refinement"],
-                         substrate="gel", E_kPa=E, margin_um=m))
-        print(json.dumps({k: v for k, v in rows[-1].items() if k != "config"}), flush=True)
-    if grid.get("clamped_E_kPa"):   # the same from a rigid start with a clamped rim
-        cl = base.updated({"substrate.rim": "clamped"})
-        t0 = time.perf_counter()
-        rc = simulate(cl)
-        rows.append(_row(rc, time.perf_counter() - t0, rings=rings, refinement=grid["refinement"], substrate="rigid",
-                         rim="clamped"))
-        t0 = time.perf_counter()
-        sim = simulate(cl.updated({"substrate.kind": "neo-hookean", "substrate.E_kPa": grid["clamped_E_kPa"]}),
-                       rigid_start=rc.result)
-        rows.append(_row(sim, time.perf_counter() - t0, rings=rings, refinement=grid["refinement"], substrate="gel",
-                         E_kPa=grid["clamped_E_kPa"], margin_um=0.0, rim="clamped"))
-    return rows
-
-
-def _refinement_task(grid: dict) -> list[dict]:
-    """The central apex on the rigid substrate at refinements 2 and 4, and on the block at 2."""
-    import torch
-    torch.set_num_threads(1)
-    from cryptinfer.scene import default_scene
-    from cryptinfer.scene.run import simulate
-    rows = []
-    rings = grid["rings"][0]
-    for n in (2, 4):
-        base = default_scene().updated({"tissue.rings": rings, "tissue.refinement": n, "output.vtu": False,
-                                        "output.png": False, **grid["base"]})
-        t0 = time.perf_counter()
-        rigid = simulate(base)
-        rows.append(_row(rigid, time.perf_counter() - t0, rings=rings, refinement=n, substrate="rigid"))
-        if n == 2:
-            t0 = time.perf_counter()
-            sim = simulate(base.updated({"substrate.kind": "neo-hookean", "substrate.E_kPa": grid["E_kPa"][0]}),
-                           rigid_start=rigid.result)
-            rows.append(_row(sim, time.perf_counter() - t0, rings=rings, refinement=n, substrate="gel",
-                             E_kPa=grid["E_kPa"][0], margin_um=0.0))
-    return rows
-
-
-def _refined_gel_task(grid: dict) -> list[dict]:
-    """The largest patch at refinement 2 on the softest gel, block and margin: whether what
-    refinement 1 shows there survives refinement."""
-    import torch
-    torch.set_num_threads(1)
-    from cryptinfer.scene import default_scene
-    from cryptinfer.scene.run import simulate
-    rings, E = grid["refined_rings"], grid["E_kPa"][0]
-    base = default_scene().updated({"tissue.rings": rings, "tissue.refinement": 2, "output.vtu": False,
-                                    "output.png": False, **grid["base"]})
-    t0 = time.perf_counter()
-    rigid = simulate(base)
-    rows = [_row(rigid, time.perf_counter() - t0, rings=rings, refinement=2, substrate="rigid")]
-    for m in (0.0, grid["margin_um"]):
         t0 = time.perf_counter()
         sim = simulate(base.updated({"substrate.kind": "neo-hookean", "substrate.E_kPa": E, "substrate.margin_um": m}),
                        rigid_start=rigid.result)
-        rows.append(_row(sim, time.perf_counter() - t0, rings=rings, refinement=2, substrate="gel", E_kPa=E,
-                         margin_um=m))
+        rows.append(_row(sim, time.perf_counter() - t0, **keys, substrate="gel", E_kPa=E, margin_um=m))
         print(json.dumps({k: v for k, v in rows[-1].items() if k != "config"}), flush=True)
     return rows
+
+
+def jobs_of(grid: dict, smoke: bool) -> list[tuple]:
+    """The ``_group`` arguments of every rigid start, the longest first (for the pool)."""
+    n, base, E0, m = grid["refinement"], grid["base"], grid["E_kPa"][0], grid["margin_um"]
+    jobs = [] if smoke else [(grid["refined_rings"], 2, [(E0, 0.0), (E0, m)], base)]   # does refinement 1 hold?
+    for r in sorted(grid["rings"], reverse=True):
+        gels = [(E, mm) for E in grid["E_kPa"] for mm in (0.0, m)]
+        if r == min(grid["rings"]):
+            gels.append((E0, grid["wide_margin_um"]))   # the margin's width
+        jobs.append((r, n, gels, base))
+        if grid.get("clamped_E_kPa"):                   # the same from a clamped rigid start
+            jobs.append((r, n, [(grid["clamped_E_kPa"], 0.0)], base, "clamped"))
+    if not smoke:   # the central apex under refinement
+        r0 = min(grid["rings"])
+        jobs += [(r0, 2, [(E0, 0.0)], base), (r0, 4, [], base)]
+    return jobs
 
 
 def summarise(rows: list[dict], grid: dict) -> dict:
@@ -174,15 +129,13 @@ def summarise(rows: list[dict], grid: dict) -> dict:
 def main(out=None, smoke: bool = False, workers: int = 2) -> dict:
     from cryptinfer.benchmark import machine, markdown_table
     grid = SMOKE if smoke else FULL
-    tasks = sorted(grid["rings"], reverse=True)   # the largest first: they take longest
     t0 = time.perf_counter()
-    jobs = ([] if smoke else [(_refined_gel_task, (grid,))]) + [(_task, (r, grid, r == min(grid["rings"]))) for r in tasks]
-    jobs += [] if smoke else [(_refinement_task, (grid,))]
+    jobs = jobs_of(grid, smoke)
     if workers > 1:
         with ProcessPoolExecutor(workers) as ex:
-            rows = [row for f in [ex.submit(fn, *a) for fn, a in jobs] for row in f.result()]
+            rows = [row for f in [ex.submit(_group, *a) for a in jobs] for row in f.result()]
     else:   # in this process
-        rows = [row for fn, a in jobs for row in fn(*a)]
+        rows = [row for a in jobs for row in _group(*a)]
     result = {"rows": rows, "grid": {k: v for k, v in grid.items()}, "patch_change": summarise(rows, grid),
               "machine": machine("float64"), "wall_s": time.perf_counter() - t0, "smoke": smoke}
     cols = ["substrate", "rim", "rings", "refinement", "E_kPa", "margin_um", "success", "tets", "depth_um", "t_0_4_Pa",

@@ -24,6 +24,7 @@ tessellation (micrometres in scenes).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -111,6 +112,14 @@ class Monolayer:
         return self.cell_centres.shape[0]
 
     # -- derived topology ----------------------------------------------------------------
+    @cached_property
+    def face_areas_reference(self) -> np.ndarray:
+        """(F,) float64 area of every face in the undeformed monolayer ``X`` (um^2 in a
+        scene's units), computed once."""
+        a, b, c = (self.X[self.tri[:, k]] for k in range(3))
+        t = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+        return np.bincount(self.tri_face, weights=t, minlength=self.n_faces)
+
     @property
     def tri_cells(self) -> np.ndarray:
         """(T, 2) owning cells of each triangle (``-1`` where none)."""
