@@ -155,6 +155,7 @@ def _run_gel(case: dict) -> dict:
     scene = default_scene().updated({
         "tissue.rings": case["rings"], "tissue.refinement": case["refinement"], "substrate.rim": case["rim"],
         "substrate.kind": "neo-hookean", "substrate.layers": case["layers"], "substrate.grading": case["grading"],
+        "substrate.isotropic_top": False,  # the grading column is the grading used
         "substrate.volumetric": case["volumetric"], "solver.traction_tol_kPa": case["tol"],
         "solver.xtol": 1e-4, "solver.threads": 1})
     torch.set_num_threads(1)

@@ -6,7 +6,8 @@ Reproduce (writes experiments/results/bench_gel.json and prints markdown tables)
     OMP_NUM_THREADS=1 python experiments/bench_gel.py            # ~10-20 min on 2 cores
     OMP_NUM_THREADS=1 python experiments/bench_gel.py --smoke    # tiny sizes (the tests run this)
     OMP_NUM_THREADS=1 python experiments/bench_gel.py --scene-only   # table 3 alone -> bench_gel_scene.json
-    OMP_NUM_THREADS=1 python experiments/bench_gel.py --scene-only --preconds amg --layers 4,8   # its rows chosen
+    OMP_NUM_THREADS=1 python experiments/bench_gel.py --scene-only --preconds amg --layers 2,4,8 --graded 8
+        # its rows chosen; --graded: those layer counts with the grading as given too (flat top layer)
 
 Tables:
 
@@ -68,8 +69,9 @@ torch.set_num_threads(1)
 from cryptinfer.benchmark import peak_rss_mb
 from cryptinfer.scene import default_scene
 from cryptinfer.scene.run import simulate
-rings, n, layers, precond = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+rings, n, layers, precond, top = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], sys.argv[5]
 base = default_scene().updated({"tissue.rings": rings, "tissue.refinement": n, "solver.precond": precond,
+                                "substrate.isotropic_top": top == "isotropic",
                                 **({"substrate.rim": "rollers"} if rings < 5 else {})})   # too small to embed
 rigid = simulate(base)
 t0 = time.perf_counter()
@@ -77,7 +79,9 @@ sim = simulate(base.updated({"substrate.kind": "neo-hookean", "substrate.E_kPa":
                rigid_start=rigid.result)
 wall = time.perf_counter() - t0
 res = sim.result
-print(json.dumps({"rings": rings, "n": n, "layers": layers, "precond": precond, "gel_tets": sim.coupled.gel.n_tets,
+gel = sim.coupled.gel
+print(json.dumps({"rings": rings, "n": n, "layers": layers, "top": top, "top_layer_um": float(gel.depths[1]),
+                  "grading": gel.grading, "precond": precond, "gel_tets": gel.n_tets,
                   "gel_nodes": int(len(sim.coupled.gel.gel_nodes)), "success": bool(res.success),
                   "outer": int(res.n_outer), "newton": int(res.nit), "hvp": int(res.nhvp),
                   "cg_per_newton": res.ncg / max(res.nit, 1), "wall_s": wall, "s_per_newton": wall / max(res.nit, 1),
@@ -87,17 +91,21 @@ print(json.dumps({"rings": rings, "n": n, "layers": layers, "precond": precond, 
 """
 
 
-SCENE_COLUMNS = ["rings", "n", "layers", "precond", "gel_tets", "success", "outer", "newton", "cg_per_newton", "wall_s",
+SCENE_COLUMNS = ["rings", "n", "layers", "top", "top_layer_um", "grading", "precond", "gel_tets", "success", "outer", "newton", "cg_per_newton", "wall_s",
                  "s_per_newton", "us_per_newton_per_tet", "time_over_lu", "indentation_um", "peak_rss_MB"]
 
 
 def scene_table(cases, preconds=("amg", "lu")):
-    """Each case with each preconditioner in a fresh process; ``time_over_lu``: the wall time
-    over the sparse-LU run's of the same case; ``us_per_newton_per_tet``: the time per Newton
-    step per gel tetrahedron (flat = linear in the size)."""
+    """Each case ``(rings, n, layers)`` or ``(rings, n, layers, top)`` with each preconditioner
+    in a fresh process. ``top``: ``"isotropic"`` (the default, ``[substrate] isotropic_top``:
+    the grading lowered where the top layer would be thinner than the interface triangles) or
+    ``"graded"`` (the grading 1.5 as given). ``time_over_lu``: the wall time over the
+    sparse-LU run's of the same case; ``us_per_newton_per_tet``: the time per Newton step per
+    gel tetrahedron (flat = linear in the size)."""
     rows = []
-    for rings, n, layers in cases:
-        group = [run_fresh(_SCENE_CHILD, rings, n, layers, p, timeout=3600.0) for p in preconds]
+    for case in cases:
+        rings, n, layers, top = (*case, "isotropic")[:4]
+        group = [run_fresh(_SCENE_CHILD, rings, n, layers, p, top, timeout=3600.0) for p in preconds]
         lu = next((r["wall_s"] for r in group if r["precond"] == "lu"), None)
         for r in group:
             r["time_over_lu"] = r["wall_s"] / lu if lu else None
@@ -107,13 +115,15 @@ def scene_table(cases, preconds=("amg", "lu")):
 
 
 def main(smoke: bool = False, out: str | None = None, scene_only: bool = False,
-         preconds=("amg", "lu"), layers=(2, 4, 8)) -> dict:
+         preconds=("amg", "lu"), layers=(2, 4, 8), graded=()) -> dict:
     """Every table (``scene_only``: the crypt scene's alone, written to
     ``results/bench_gel_scene.json``, so the scene's cost can be remeasured without the
-    locking and accuracy tables; ``preconds`` and ``layers`` select its rows)."""
+    locking and accuracy tables; ``preconds`` and ``layers`` select its rows, ``graded`` the
+    layer counts also run with the grading as given, the flat-topped peer of the isotropic top)."""
     torch.set_num_threads(1)
     if scene_only:
-        cases = [(1, 1, 2)] if smoke else [(6, n, k) for n in (1, 2) for k in layers]
+        cases = ([(1, 1, 2)] if smoke else
+                 [c for n in (1, 2) for k in layers for c in [(6, n, k)] + ([(6, n, k, "graded")] if k in graded else [])])
         result = {"machine": machine(), "scene": scene_table(cases, tuple(preconds))}
         print("## Soft-gel crypt scene (E = 1 kPa), fresh process per row\n")
         print(markdown_table(result["scene"], SCENE_COLUMNS))
@@ -146,5 +156,8 @@ if __name__ == "__main__":
     ap.add_argument("--scene-only", action="store_true", help="only the crypt scene's table (bench_gel_scene.json)")
     ap.add_argument("--preconds", default="amg,lu", help="preconditioners of the scene table, comma-separated")
     ap.add_argument("--layers", default="2,4,8", help="gel layers of the scene table, comma-separated")
+    ap.add_argument("--graded", default="", help="layer counts of the scene table also run with the grading as "
+                    "given (isotropic_top = false), comma-separated")
     a = ap.parse_args()
-    main(a.smoke, a.out, a.scene_only, tuple(a.preconds.split(",")), tuple(int(k) for k in a.layers.split(",")))
+    main(a.smoke, a.out, a.scene_only, tuple(a.preconds.split(",")), tuple(int(k) for k in a.layers.split(",")),
+         tuple(int(k) for k in a.graded.split(",") if k))

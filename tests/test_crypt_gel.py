@@ -69,6 +69,23 @@ def test_nearly_incompressible_gels_stay_stable(nu, soft_and_rigid):
     _check_stable(_gel(soft_and_rigid[1], E_kPa=1.0, nu=nu))
 
 
+def test_an_isotropic_top_layer_needs_fewer_cg_iterations_for_the_same_equilibrium(soft_and_rigid):
+    """Eight layers graded by 1.5 over 20 um make a 0.4 um top layer under 3.6 um interface
+    triangles; the isotropic top (the default) grades them so that the top layer is as thick
+    as the interface edge. Same indentation within 1%, at most 0.7x the CG iterations per
+    Newton step (measured: 7.9 against 14.6)."""
+    rigid = soft_and_rigid[1]
+    iso, flat = (_gel(rigid, E_kPa=1.0, layers=8, isotropic_top=v) for v in (True, False))
+    g_iso, g_flat = iso.coupled.gel, flat.coupled.gel
+    assert g_flat.grading == pytest.approx(1.5) and g_flat.depths[1] < 0.5
+    assert g_iso.depths[1] == pytest.approx(min(iso.coupled.interface_edge, 20.0 / 8)) and g_iso.grading < 1.5
+    assert iso.result.success and flat.result.success
+    d_iso, d_flat = (float(-s.interface["indentation"].min()) for s in (iso, flat))
+    assert d_iso == pytest.approx(d_flat, rel=1e-2)
+    cg = [s.result.ncg / s.result.nit for s in (iso, flat)]
+    assert cg[0] < 0.7 * cg[1], cg
+
+
 def test_start_from_the_flat_monolayer_reaches_an_equilibrium():
     """start = "flat": the gel is stress-free under the flat monolayer and the joint solve
     starts there (no rigid pre-relaxation)."""
@@ -97,6 +114,8 @@ def test_gel_outputs_are_written_and_rigid_scenes_build_no_gel(tmp_path):
     assert summary["success"] and summary["gel_tetrahedra"] > 0
     a = read_archive(out / "crypt.h5")
     g = a["gel"]
+    d = np.diff(g["mesh"]["depths"])  # the layering used, as summary.json states it
+    assert summary["gel_top_layer_um"] == pytest.approx(d[0]) and summary["gel_grading"] == pytest.approx(d[1] / d[0])
     assert set(g) >= {"mesh", "interface", "profiles", "moduli"}
     assert g["moduli"]["mu_kPa"] == pytest.approx(5.0 / (2 * 1.45))
     assert a["dataset_units"]["/gel/interface/radial_traction"] == "kPa"

@@ -112,6 +112,19 @@ def test_layer_depths_validate_their_input():
             layer_depths(**bad)
     with pytest.raises(ValueError, match="nu"):
         lame(1.0, 0.5)
+    with pytest.raises(ValueError, match="min_top"):
+        layer_depths(1.0, 2, 1.5, min_top=0.0)
+
+
+def test_layer_depths_lower_the_grading_to_keep_the_top_layer_as_thick_as_min_top():
+    graded = layer_depths(30.0, 4, 1.5)
+    assert layer_depths(30.0, 4, 1.5, min_top=graded[1] * 0.99) == pytest.approx(graded, abs=1e-12)  # inactive
+    d = layer_depths(30.0, 8, 1.5, min_top=3.0)  # 1.5 would give a 0.61 top layer
+    t = np.diff(d)
+    assert t[0] == pytest.approx(3.0, rel=1e-10) and d[-1] == pytest.approx(30.0, rel=1e-14)
+    g = t[1:] / t[:-1]
+    assert np.ptp(g) < 1e-10 and 1.0 < g[0] < 1.5  # still geometric, thinnest at the top
+    assert layer_depths(30.0, 8, 1.5, min_top=4.0) == pytest.approx(np.linspace(0, 30, 9))  # uniform: 3.75 < 4
 
 
 def _box(n=2, nu=0.3, volumetric="nodal"):

@@ -36,7 +36,7 @@ from ..traction import basal_triangles
 from ..solver.dofs import DofMap
 from ..solver.slaved import LinearDofs, slaved_dofs
 from .energy import NeoHookean, lame
-from .mesh import GelMesh, boundary_loop, extrude_gel, margin_triangulation
+from .mesh import GelMesh, boundary_loop, extrude_gel, margin_triangulation, mean_edge
 
 __all__ = ["TissueOnGel", "SIDES", "GEL_RIMS"]
 
@@ -52,6 +52,10 @@ class TissueOnGel:
     ----------
     model : the tissue model (its energy terms are reused unchanged).
     thickness, layers, grading : gel block (um; see :func:`~cryptinfer.gel.mesh.layer_depths`).
+    isotropic_top : where ``grading`` would make the top layer thinner than the mean edge of
+        the tissue's basal triangles (``interface_edge``, um), lower the grading so that the
+        top layer is that thick (its elements then close to isotropic; flat ones need more CG
+        iterations per Newton step, docs/benchmarks.md); ``False`` keeps ``grading``.
     sides : "rollers" (default) or "fixed".
     volumetric : "nodal" (default, locking-free) or "element" (:class:`NeoHookean`).
     x_start : (N_t, 3) tissue positions whose basal nodes (on ``z = 0``) define the gel's
@@ -71,7 +75,8 @@ class TissueOnGel:
     """
 
     def __init__(self, model, thickness: float, layers: int, grading: float = 1.5, sides: str = "rollers",
-                 volumetric: str = "nodal", x_start=None, margin: float = 0.0, rim: str = "clamped"):
+                 volumetric: str = "nodal", x_start=None, margin: float = 0.0, rim: str = "clamped",
+                 isotropic_top: bool = True):
         if sides not in SIDES:
             raise ValueError(f"sides must be one of {SIDES}, got {sides!r}")
         if rim not in GEL_RIMS:
@@ -92,10 +97,12 @@ class TissueOnGel:
         if X.shape != (mono.n_nodes, 3):
             raise ValueError(f"x_start must have shape ({mono.n_nodes}, 3), got {X.shape}")
         self.margin, self.rim = float(margin), rim
+        self.interface_edge = mean_edge(X, tri_b)
         if margin > 0:
             X_m, tri_m = margin_triangulation(X, boundary_loop(tri_b), margin)
             X, tri_b = np.concatenate([X, X_m]), np.concatenate([tri_b, tri_m])
-        self.gel: GelMesh = extrude_gel(X, tri_b, thickness, layers, grading)
+        self.gel: GelMesh = extrude_gel(X, tri_b, thickness, layers, grading,
+                                        min_top=self.interface_edge if isotropic_top else None)
         self.gel_term = NeoHookean(self.gel.tets, self.gel.X, volumetric=volumetric, device=model.device,
                                    dtype=model.dtype)
         self.energy = Energy(list(model.energy.terms) + [self.gel_term])

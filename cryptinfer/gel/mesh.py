@@ -27,8 +27,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import brentq
 
-__all__ = ["GelMesh", "boundary_loop", "extrude_gel", "layer_depths", "margin_triangulation", "rectangle_triangulation"]
+__all__ = ["GelMesh", "boundary_loop", "extrude_gel", "layer_depths", "margin_triangulation", "mean_edge",
+           "rectangle_triangulation"]
 
 
 def _ro(a):
@@ -37,11 +39,14 @@ def _ro(a):
     return a
 
 
-def layer_depths(thickness: float, layers: int, grading: float = 1.0) -> np.ndarray:
+def layer_depths(thickness: float, layers: int, grading: float = 1.0, min_top: float | None = None) -> np.ndarray:
     """(layers + 1,) depths of the layer interfaces below the top, from 0 to ``thickness``.
 
-    Layer ``l`` (0 = top) has thickness ``t0 * grading**l``; ``grading >= 1`` makes the top
-    layer the thinnest. Lengths in the unit of ``thickness`` (um in scenes).
+    Layer ``l`` (0 = top) has thickness ``t0 * g**l``; ``g >= 1`` makes the top layer the
+    thinnest. ``g = grading``, except where that would make the top layer thinner than
+    ``min_top``: then ``g`` is the ratio in ``[1, grading)`` whose top layer is ``min_top``
+    thick (uniform layers, ``g = 1``, when even they are thinner, ``thickness / layers <=
+    min_top``). Lengths in the unit of ``thickness`` (um in scenes).
     """
     if not (np.isfinite(thickness) and thickness > 0):
         raise ValueError(f"gel thickness must be positive, got {thickness!r}")
@@ -49,8 +54,28 @@ def layer_depths(thickness: float, layers: int, grading: float = 1.0) -> np.ndar
         raise ValueError(f"gel layers must be an integer >= 1, got {layers!r}")
     if not (np.isfinite(grading) and grading >= 1.0):
         raise ValueError(f"gel grading must be >= 1 (thin layers at the top), got {grading!r}")
-    t = grading ** np.arange(int(layers), dtype=np.float64)
+    if min_top is not None and not (np.isfinite(min_top) and min_top > 0):
+        raise ValueError(f"min_top must be a positive thickness, got {min_top!r}")
+    L = int(layers)
+    g = float(grading)
+
+    def top(g):  # thickness of the top layer at ratio g
+        return thickness / (g ** np.arange(L, dtype=np.float64)).sum()
+
+    if min_top is not None and top(g) < min_top:
+        if thickness / L <= min_top:
+            g = 1.0
+        else:  # top(g) falls monotonically from thickness / L at g = 1
+            g = float(brentq(lambda q: top(q) - min_top, 1.0, g, xtol=1e-14, rtol=1e-12))
+    t = g ** np.arange(L, dtype=np.float64)
     return np.concatenate([[0.0], np.cumsum(t) / t.sum() * thickness])
+
+
+def mean_edge(X: np.ndarray, tri: np.ndarray) -> float:
+    """Mean edge length of the triangles ``tri`` (T, 3) over positions ``X`` (N, 3), each
+    edge counted once per triangle (unit of ``X``)."""
+    X, tri = np.asarray(X, dtype=np.float64), np.asarray(tri, dtype=np.int64)
+    return float(np.mean([np.linalg.norm(X[tri[:, i]] - X[tri[:, (i + 1) % 3]], axis=1) for i in range(3)]))
 
 
 @dataclass(frozen=True, eq=False)
@@ -99,17 +124,24 @@ class GelMesh:
         return len(self.depths) - 1
 
     @property
+    def grading(self) -> float:
+        """Thickness ratio of the second layer to the top one (1.0 for a single layer)."""
+        d = np.diff(self.depths)
+        return float(d[1] / d[0]) if len(d) > 1 else 1.0
+
+    @property
     def gel_nodes(self) -> np.ndarray:
         """(Nc * (layers + 1),) joint indices of every gel node (interface included)."""
         return np.nonzero(self.columns >= 0)[0]
 
     def summary(self) -> str:
         return (f"gel: {self.n_tets} tetrahedra, {len(self.gel_nodes)} nodes ({len(self.top_nodes)} on the "
-                f"interface), {self.layers} layers, thickness {self.depths[-1]:g}, top layer {self.depths[1]:.3g}")
+                f"interface), {self.layers} layers, thickness {self.depths[-1]:g}, top layer {self.depths[1]:.3g}, "
+                f"grading {self.grading:.3g}")
 
 
 def extrude_gel(X_top: np.ndarray, top_tri: np.ndarray, thickness: float, layers: int,
-                grading: float = 1.0) -> GelMesh:
+                grading: float = 1.0, min_top: float | None = None) -> GelMesh:
     """Extrude the triangulation ``top_tri`` of the plane ``z = 0`` into a tetrahedral block.
 
     Parameters
@@ -117,7 +149,7 @@ def extrude_gel(X_top: np.ndarray, top_tri: np.ndarray, thickness: float, layers
     X_top : (n_offset, 3) positions of the existing nodes; the rows used by ``top_tri``
         must lie on ``z = 0`` (um).
     top_tri : (Tt, 3) int indices into ``X_top`` (any winding).
-    thickness, layers, grading : see :func:`layer_depths`; the block spans
+    thickness, layers, grading, min_top : see :func:`layer_depths`; the block spans
         ``-thickness <= z <= 0``.
     """
     X_top = np.asarray(X_top, dtype=np.float64)
@@ -128,7 +160,7 @@ def extrude_gel(X_top: np.ndarray, top_tri: np.ndarray, thickness: float, layers
         raise ValueError(f"top_tri must have shape (T, 3) with T >= 1, got {top_tri.shape}")
     if top_tri.min() < 0 or top_tri.max() >= len(X_top):
         raise ValueError("top_tri indexes outside X_top")
-    depths = layer_depths(thickness, layers, grading)
+    depths = layer_depths(thickness, layers, grading, min_top)
     n0 = len(X_top)
     top_nodes = np.unique(top_tri)
     if np.abs(X_top[top_nodes, 2]).max() > 1e-9 * max(1.0, np.abs(X_top[top_nodes, :2]).max()):

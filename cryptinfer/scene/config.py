@@ -200,6 +200,9 @@ class SubstrateConfig:
     thickness_um : float > 0, gel thickness (um).
     layers : int >= 1, element layers through the thickness.
     grading : float >= 1, thickness ratio of consecutive layers (thin at the top).
+    isotropic_top : bool, lower the grading where it would make the top layer thinner than the
+        mean edge of the interface triangles, so that the top layer is that thick (elements
+        near the interface close to isotropic; default true; docs/benchmarks.md).
     sides : ``"rollers"`` (horizontal displacement held, vertical free) or ``"fixed"``.
     margin_um : float >= 0, width (um) of gel beyond the patch's rim, a traction-free
         surface (docs/physics.md §5); 0 ends the gel block under the rim. With a margin the
@@ -218,6 +221,7 @@ class SubstrateConfig:
     thickness_um: float = _num(30.0, _between(0.5, 1e4, unit="um"))
     layers: int = _int(4, 1)
     grading: float = _f(1.5, "float", "a number in [1, 10]", lambda v: 1.0 <= v <= 10.0)
+    isotropic_top: bool = _f(True, "bool", "a boolean (true or false)")
     sides: str = _choice("rollers", ("rollers", "fixed"))
     margin_um: float = _num(0.0, _between(0.0, 1e4, unit="um"))
     volumetric: str = _choice("nodal", ("nodal", "element"))

@@ -305,7 +305,7 @@ def solve(built: Built, callback=None, rigid_start=None) -> Solved:
                         rigid.message)
     coupled = TissueOnGel(model, thickness=sub.thickness_um, layers=sub.layers, grading=sub.grading,
                           sides=sub.sides, volumetric=sub.volumetric, x_start=x_start, margin=sub.margin_um,
-                          rim=gel_rim(sub))
+                          rim=gel_rim(sub), isotropic_top=sub.isotropic_top)
     log.info("%s; gel margin %g um beyond the rim, the tissue's rim %s in the joint solve", coupled.gel.summary(),
              sub.margin_um, coupled.rim)
     gparams = coupled.params(params, sub.E_kPa, sub.nu)

@@ -70,6 +70,7 @@ def _summary(sim, wall):
         itf, gel = sim.interface, sim.coupled.gel
         uz = itf["indentation"]
         out.update({"substrate": "neo-hookean", "gel_tetrahedra": gel.n_tets, "gel_nodes": int(len(gel.gel_nodes)),
+                    "gel_top_layer_um": float(gel.depths[1]), "gel_grading": gel.grading,
                     "indentation_depth_um": float(-uz.min()), "max_uplift_um": float(uz.max()),
                     "peak_radial_traction_kPa": float(itf["radial_traction_filtered"].abs().max()),
                     "gel_min_J": float(res.quality["gel_min_J"]),
