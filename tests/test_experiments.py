@@ -213,3 +213,14 @@ def test_bench_ordering_smoke(tmp_path):
         # every ordering factorises the same matrix; none is pathological on a small pattern
         assert all(by[pattern, o]["fill_over_mmd"] < 3.0 for o in ("bfs-nd", "metis-nd"))
     assert by["free sphere n=8", "mmd"]["dense_rows"] > 0 and by["crypt n=1", "mmd"]["dense_rows"] == 0
+
+
+@pytest.mark.slow
+def test_gel_coverage_smoke(tmp_path):
+    res = _load("gel_coverage").main(tmp_path, smoke=True, workers=1)
+    data = json.loads((tmp_path / "gel_coverage.json").read_text())
+    gels = sorted((r for r in data["rows"] if r["substrate"] == "gel"), key=lambda r: r["E_kPa"])
+    assert [r["E_kPa"] for r in gels] == [1.0, 2.0] and all(r["success"] for r in gels)
+    assert gels[1]["depth_um"] < gels[0]["depth_um"]        # the stiffer gel indents less
+    assert all(r["config"]["substrate"]["E_kPa"] == r["E_kPa"] for r in gels)
+    assert res["change"] == {"patch": {}, "refinement": {}}  # one patch, one refinement: nothing to compare

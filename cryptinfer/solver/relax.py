@@ -244,10 +244,13 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
         newton_opts = replace(newton_opts, precond_blocks=_block_kind(model, dofs))
     resolved = replace(resolved, newton=newton_opts)
     # "auto" products use the exact element blocks where the preconditioner is built from
-    # them; Gauss-Newton preconditioners do not need them, so products are double backward
+    # them. A Gauss-Newton preconditioner does not need them, but the exact blocks (closed
+    # forms for the triangle and tetrahedron terms) computed at every Newton step still make
+    # cheaper products than double backward where the energy gives them all: a held tissue
+    # takes 15-25 products per Newton step (docs/solver.md, "Design choices").
     hvp_mode = newton_opts.hvp_mode
     if hvp_mode == "auto" and newton_opts.precond_blocks == "gauss-newton":
-        hvp_mode = "reverse"
+        hvp_mode = "element" if WR.hessian_from_elements else "reverse"
 
     def reduced(xc):
         if options.parametrisation == "full":
