@@ -25,7 +25,7 @@ import argparse
 import json
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -50,15 +50,19 @@ def jobs_of(grid: dict) -> list[tuple]:
 
 
 def _profile_change(a: dict, b: dict) -> dict:
-    keys = [f"t_{q}_{q + 4}_Pa" for q in ANNULI if q + 4 <= 24]
+    """Largest change from row ``a`` to row ``b`` over the annuli below 24 um that both have
+    (a small patch's outer annuli hold no weighted node), relative to ``b``'s centre."""
+    keys = [k for k in (f"t_{q}_{q + 4}_Pa" for q in ANNULI if q + 4 <= 24)
+            if a.get(k) is not None and b.get(k) is not None]
     d = max(abs(b[k] - a[k]) for k in keys)
-    return {"max_change_Pa": d, "relative_to_peak": d / abs(b[keys[0]])}
+    return {"max_change_Pa": d, "relative_to_peak": d / abs(b[keys[0]]), "annuli": keys}
 
 
 def summarise(rows: list[dict], grid: dict) -> dict:
     """The largest change of the profile for r < 24 um between the two largest patches (per
     refinement and gel) and between the two finest refinements (per patch and gel)."""
-    gel = {(r["rings"], r["refinement"], r["E_kPa"]): r for r in rows if r["substrate"] == "gel" and r["success"]}
+    gel = {(r["rings"], r["refinement"], r["E_kPa"]): r for r in rows if r["substrate"] == "gel" and r["success"]
+           and r.get("start", "rigid") == "rigid"}   # compare like starts only
     out = {"patch": {}, "refinement": {}}
     big = sorted(grid["rings"])[-2:]
     fine = sorted(grid["refinements"])[-2:]
@@ -76,15 +80,40 @@ def main(out=None, smoke: bool = False, workers: int = 2) -> dict:
     grid = SMOKE if smoke else FULL
     t0 = time.perf_counter()
     jobs = jobs_of(grid)
+    partial = None
+    if out is not None:   # rows as they arrive, so that a failed job or worker loses only its own
+        Path(out).mkdir(parents=True, exist_ok=True)
+        partial = Path(out) / "gel_coverage.partial.jsonl"
+        partial.write_text("")
+    rows = []
+
+    def keep(job, fn):
+        try:
+            got = fn()
+        except Exception as exc:   # a crashed job is a row, not a lost study
+            got = [{"substrate": "error", "rings": job[0], "refinement": job[1], "success": False,
+                    "message": f"{type(exc).__name__}: {exc}"[:300]}]
+        rows.extend(got)
+        if partial is not None:
+            with partial.open("a") as f:
+                f.writelines(json.dumps(r, default=str) + "\n" for r in got)
+
     if workers > 1:
         with ProcessPoolExecutor(workers) as ex:
-            rows = [row for f in [ex.submit(_group, *a) for a in jobs] for row in f.result()]
+            futures = {ex.submit(_group, *a): a for a in jobs}
+            for f in as_completed(futures):
+                keep(futures[f], f.result)
     else:   # in this process
-        rows = [row for a in jobs for row in _group(*a)]
-    rows.sort(key=lambda r: (r["substrate"], r.get("E_kPa", 0.0), r["refinement"], r["rings"]))
+        for a in jobs:
+            keep(a, lambda a=a: _group(*a))
+    for r in rows:   # a gel row from a collapsed rigid start started under the flat monolayer
+        if r["substrate"] == "gel":
+            r["start"] = "rigid" if any(q["substrate"] == "rigid" and q["success"] and q["rings"] == r["rings"]
+                                        and q["refinement"] == r["refinement"] for q in rows) else "flat"
+    rows.sort(key=lambda r: (r["substrate"], r.get("E_kPa") or 0.0, r["refinement"], r["rings"]))
     result = {"rows": rows, "grid": grid, "change": summarise(rows, grid), "machine": machine("float64"),
               "wall_s": time.perf_counter() - t0, "smoke": smoke}
-    cols = ["substrate", "rings", "refinement", "E_kPa", "success", "tets", "depth_um", "t_0_4_Pa", "t_12_16_Pa",
+    cols = ["substrate", "rings", "refinement", "E_kPa", "start", "success", "tets", "depth_um", "t_0_4_Pa", "t_12_16_Pa",
             "t_20_24_Pa", "apex", "outer", "newton", "wall_s"]
     table = markdown_table([{c: r.get(c) for c in cols} for r in rows], cols)
     print(table)
@@ -94,6 +123,7 @@ def main(out=None, smoke: bool = False, workers: int = 2) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         (out / "gel_coverage.json").write_text(json.dumps(result, indent=1, default=str))
         (out / "gel_coverage.md").write_text(table + "\n")
+        partial.unlink()
     return result
 
 

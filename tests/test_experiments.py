@@ -224,3 +224,16 @@ def test_gel_coverage_smoke(tmp_path):
     assert gels[1]["depth_um"] < gels[0]["depth_um"]        # the stiffer gel indents less
     assert all(r["config"]["substrate"]["E_kPa"] == r["E_kPa"] for r in gels)
     assert res["change"] == {"patch": {}, "refinement": {}}  # one patch, one refinement: nothing to compare
+
+
+def test_gel_coverage_compares_the_annuli_both_rows_have():
+    """A small patch's outer annuli hold no weighted node (None); the comparison skips them,
+    and rows from a flat start (a collapsed rigid one) are not compared."""
+    cov = _load("gel_coverage")
+    prof = dict(t_0_4_Pa=10.0, t_4_8_Pa=8.0, t_8_12_Pa=5.0, t_12_16_Pa=3.0, t_16_20_Pa=1.0, t_20_24_Pa=None)
+    row = dict(substrate="gel", rings=3, E_kPa=1.0, success=True, start="rigid")
+    rows = [dict(row, refinement=2, **prof), dict(row, refinement=3, **dict(prof, t_0_4_Pa=11.0, t_20_24_Pa=2.0)),
+            dict(row, rings=4, refinement=2, start="flat", **prof), dict(row, rings=4, refinement=3, **prof)]
+    ch = cov.summarise(rows, cov.FULL)["refinement"]
+    assert list(ch) == ["rings=3 E=1"]
+    assert ch["rings=3 E=1"]["max_change_Pa"] == pytest.approx(1.0) and "t_20_24_Pa" not in ch["rings=3 E=1"]["annuli"]
