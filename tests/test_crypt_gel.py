@@ -71,19 +71,25 @@ def test_nearly_incompressible_gels_stay_stable(nu, soft_and_rigid):
 
 def test_an_isotropic_top_layer_needs_fewer_cg_iterations_for_the_same_equilibrium(soft_and_rigid):
     """Eight layers graded by 1.5 over 20 um make a 0.4 um top layer under 3.6 um interface
-    triangles; the isotropic top (the default) grades them so that the top layer is as thick
-    as the interface edge. Same indentation within 1%, at most 0.7x the CG iterations per
-    Newton step (measured: 7.9 against 14.6)."""
+    triangles. The isotropic top (the default) would make the top layer as thick as the
+    interface edge; 8 layers of 2.5 um are already thinner, so it takes uniform layers. Same
+    indentation within 1%, at most 0.7x the CG iterations per Newton step (measured: 7.9
+    against 14.6). On 30 um and 6 layers the grading is lowered to a ratio in (1, 1.5) whose
+    top layer is exactly the interface edge."""
     rigid = soft_and_rigid[1]
     iso, flat = (_gel(rigid, E_kPa=1.0, layers=8, isotropic_top=v) for v in (True, False))
     g_iso, g_flat = iso.coupled.gel, flat.coupled.gel
     assert g_flat.grading == pytest.approx(1.5) and g_flat.depths[1] < 0.5
-    assert g_iso.depths[1] == pytest.approx(min(iso.coupled.interface_edge, 20.0 / 8)) and g_iso.grading < 1.5
+    assert iso.coupled.interface_edge > 2.5 and g_iso.grading == pytest.approx(1.0) and g_iso.depths[1] == pytest.approx(2.5)
     assert iso.result.success and flat.result.success
     d_iso, d_flat = (float(-s.interface["indentation"].min()) for s in (iso, flat))
     assert d_iso == pytest.approx(d_flat, rel=1e-2)
     cg = [s.result.ncg / s.result.nit for s in (iso, flat)]
     assert cg[0] < 0.7 * cg[1], cg
+    from cryptinfer.gel import TissueOnGel
+    c = TissueOnGel(iso.coupled.tissue, 30.0, 6, 1.5, x_start=rigid.result.x)
+    assert c.gel.depths[1] == pytest.approx(c.interface_edge, rel=1e-9) and 1.0 < c.gel.grading < 1.5
+    assert TissueOnGel(iso.coupled.tissue, 30.0, 6, 1.5, x_start=rigid.result.x, isotropic_top=False).gel.depths[1] < 1.5
 
 
 def test_start_from_the_flat_monolayer_reaches_an_equilibrium():

@@ -408,6 +408,31 @@ def test_preconditioner_blocks_auto_resolution_and_the_same_equilibrium():
         NewtonOptions(precond_blocks="exact")
 
 
+def test_gauss_newton_blocks_take_exact_element_products(monkeypatch):
+    """With Gauss-Newton preconditioner blocks, ``hvp_mode="auto"`` asks for element products
+    (exact blocks at every Newton step) where every term gives its Hessian as elements, and
+    reaches the equilibrium that double-backward products reach."""
+    import importlib
+    R = importlib.import_module("cryptinfer.solver.relax")   # the module, not the function of that name
+    seen = []
+
+    def spy(*a, hvp_mode="auto", **k):
+        seen.append(hvp_mode)
+        return Objective(*a, hvp_mode=hvp_mode, **k)
+
+    monkeypatch.setattr(R, "Objective", spy)
+    mono = hex_monolayer(1, n=2)
+    vm = VertexModel(mono, dtype=D)
+    g = radial_pattern(mono, apical=lambda r: 1 + 4 * np.exp(-r**2 / 4), basal=1.0, lateral=0.5, dtype=D)
+    p = vm.params(g, kappa=1e4)
+    auto = relax(vm, p, vm.rigid_substrate_dofs())
+    assert auto.options["newton"]["precond_blocks"] == "gauss-newton" and seen and set(seen) == {"element"}
+    seen.clear()
+    rev = relax(vm, p, vm.rigid_substrate_dofs(), options=RelaxOptions(newton=NewtonOptions(hvp_mode="reverse")))
+    assert set(seen) == {"reverse"} and auto.success and rev.success
+    assert float((auto.x - rev.x).abs().max()) < 1e-6 * mono.width
+
+
 def test_structure_cache_confirms_hits_drops_the_least_recent_and_is_thread_safe():
     import threading
     from cryptinfer.caching import StructureCache

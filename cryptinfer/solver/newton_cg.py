@@ -60,7 +60,8 @@ class NewtonOptions:
     preconditioner is rebuilt (the blocks are computed then anyway) and double backward at
     the others (``experiments/bench_relax.py``; docs/solver.md); :func:`~cryptinfer.solver.relax`
     with Gauss-Newton preconditioner blocks (which do not need the exact ones) runs "auto" as
-    "reverse". "forward" does not support the
+    "element" (exact blocks at every Newton step, for the products alone) where every term
+    gives its Hessian as elements, else as "reverse". "forward" does not support the
     slaved parametrisation (no forward-mode AD through the sparse basis product).
     max_step : largest node displacement of one step (length; None: no cap).
     c1 : Armijo constant.  max_backtrack : halvings before the line search gives up.
