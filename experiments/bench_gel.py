@@ -121,9 +121,9 @@ def main(smoke: bool = False, out: str | None = None, scene_only: bool = False,
     locking and accuracy tables; ``preconds`` and ``layers`` select its rows, ``graded`` the
     layer counts also run with the grading as given, the flat-topped peer of the isotropic top)."""
     torch.set_num_threads(1)
+    cases = ([(1, 1, 2)] if smoke else
+             [c for n in (1, 2) for k in layers for c in [(6, n, k)] + ([(6, n, k, "graded")] if k in graded else [])])
     if scene_only:
-        cases = ([(1, 1, 2)] if smoke else
-                 [c for n in (1, 2) for k in layers for c in [(6, n, k)] + ([(6, n, k, "graded")] if k in graded else [])])
         result = {"machine": machine(), "scene": scene_table(cases, tuple(preconds))}
         print("## Soft-gel crypt scene (E = 1 kPa), fresh process per row\n")
         print(markdown_table(result["scene"], SCENE_COLUMNS))
@@ -132,11 +132,11 @@ def main(smoke: bool = False, out: str | None = None, scene_only: bool = False,
     if smoke:
         lock = locking_table([4], [0.3, 0.499])
         acc = accuracy_table([4])
-        scenes = scene_table([(1, 1, 2)])
+        scenes = scene_table(cases, tuple(preconds))
     else:
         lock = locking_table([8, 16, 32], [0.3, 0.45, 0.49, 0.499])
         acc = accuracy_table([8, 16, 32, 48, 64])
-        scenes = scene_table([(6, 1, 2), (6, 1, 4), (6, 1, 8), (6, 2, 2), (6, 2, 4), (6, 2, 8)])
+        scenes = scene_table(cases, tuple(preconds))
     result = {"machine": machine(), "locking": lock, "accuracy": acc, "scene": scenes}
     print("## Locking (layer problem, relative max error of the top displacement)\n")
     print(markdown_table(lock, ["volumetric", "nu", "n", "tets", "err", "newton", "ncg", "converged"]))

@@ -247,7 +247,7 @@ _VALUES = st.one_of(st.none(), st.booleans(), st.integers(-10**6, 10**6), st.flo
                     st.text(max_size=12), st.lists(st.floats(-10, 10), max_size=3))
 _KEYS = {"tissue": ["rings", "refinement", "cell_width_um", "cell_height_um", "tessellation", "seed"],
          "tension": ["gamma_max_mN_per_m", "apical_width", "basal_peak", "lateral", "source", "profile_file"],
-         "substrate": ["kind", "rim", "E_kPa", "nu", "layers", "grading"],
+         "substrate": ["kind", "rim", "E_kPa", "nu", "layers", "grading", "isotropic_top"],
          "solver": ["preset", "traction_tol_kPa", "gtol", "xtol", "dtype", "continuation", "threads"],
          "output": ["png", "profile_bins"], "effects": ["volume", "kappa", "line_tension"],
          "cut": ["shape", "length_um", "residual"], "ensemble": ["n", "sd", "sweep_key", "sweep_values"]}

@@ -54,8 +54,9 @@ class TissueOnGel:
     thickness, layers, grading : gel block (um; see :func:`~cryptinfer.gel.mesh.layer_depths`).
     isotropic_top : where ``grading`` would make the top layer thinner than the mean edge of
         the tissue's basal triangles (``interface_edge``, um), lower the grading so that the
-        top layer is that thick (its elements then close to isotropic; flat ones need more CG
-        iterations per Newton step, docs/benchmarks.md); ``False`` keeps ``grading``.
+        top layer is that thick, or uniform layers where even they are thinner (its elements
+        then close to isotropic; flat ones need more CG iterations per Newton step,
+        docs/benchmarks.md); ``False`` keeps ``grading``.
     sides : "rollers" (default) or "fixed".
     volumetric : "nodal" (default, locking-free) or "element" (:class:`NeoHookean`).
     x_start : (N_t, 3) tissue positions whose basal nodes (on ``z = 0``) define the gel's

@@ -201,8 +201,9 @@ class SubstrateConfig:
     layers : int >= 1, element layers through the thickness.
     grading : float >= 1, thickness ratio of consecutive layers (thin at the top).
     isotropic_top : bool, lower the grading where it would make the top layer thinner than the
-        mean edge of the interface triangles, so that the top layer is that thick (elements
-        near the interface close to isotropic; default true; docs/benchmarks.md).
+        mean edge of the interface triangles, so that the top layer is that thick (uniform
+        layers where even they are thinner; elements near the interface close to isotropic;
+        default true; docs/usage.md).
     sides : ``"rollers"`` (horizontal displacement held, vertical free) or ``"fixed"``.
     margin_um : float >= 0, width (um) of gel beyond the patch's rim, a traction-free
         surface (docs/physics.md §5); 0 ends the gel block under the rim. With a margin the
