@@ -12,7 +12,7 @@ a gel") shows the result.
 
 Reproduce::
 
-    python experiments/gel_coverage.py              # 33 solves on 2 processes, about 25 min on 2 cores
+    python experiments/gel_coverage.py              # 33 solves on 2 processes, about 13 min on 2 cores
     python experiments/gel_coverage.py --smoke      # a 2-ring patch on a thin gel (tests)
 
 Writes ``experiments/results/gel_coverage/gel_coverage.json`` (rows, grid, the profile's
