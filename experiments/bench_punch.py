@@ -5,6 +5,7 @@ Reproduce (writes experiments/results/bench_punch.json and prints a markdown tab
 
     OMP_NUM_THREADS=1 python experiments/bench_punch.py            # 48 000 and 162 000 tets
     OMP_NUM_THREADS=1 python experiments/bench_punch.py --smoke    # tiny sizes (the tests run this)
+    OMP_NUM_THREADS=1 python experiments/bench_punch.py --solvers amg --out F   # multigrid and the peer only
 
 The problem (:func:`cryptinfer.gel.verify.solve_punch`): ``n^3`` hexahedra of 6 linear
 tetrahedra (n = 20: 48 000, n = 30: 162 000), bottom clamped, the central 0.4 x 0.4 patch
@@ -58,15 +59,21 @@ def run_case(n: int, method: str, precond: str = "lu", timeout: float = 1800.0) 
     return r
 
 
+SOLVERS = ("amg", "lu", "jacobi", "l-bfgs-b")   # Newton-CG with each preconditioner, and the peer
+
+
 def main(smoke: bool = False, out: str | Path | None = None,
-         sizes=None, conditions: str = "alone") -> dict:
-    """Each size's group of four solves; ``conditions`` is stamped on every row (what else ran
-    on the machine meanwhile, e.g. "beside another benchmark")."""
+         sizes=None, conditions: str = "alone", solvers=SOLVERS) -> dict:
+    """Each size's group of solves (``solvers``, a subset of :data:`SOLVERS`; the L-BFGS-B
+    peer always runs, last); ``conditions`` is stamped on every row (what else ran on the
+    machine meanwhile, e.g. "beside another benchmark")."""
+    bad = set(solvers) - set(SOLVERS)
+    if bad:
+        raise ValueError(f"unknown solvers {sorted(bad)}: expected some of {SOLVERS}")
     sizes = sizes or ((3, 4) if smoke else (20, 30))
     rows = []
     for n in sizes:
-        group = [run_case(n, "newton-cg", "amg"), run_case(n, "newton-cg", "lu"), run_case(n, "newton-cg", "jacobi"),
-                 run_case(n, "l-bfgs-b")]
+        group = [run_case(n, "newton-cg", p) for p in SOLVERS[:3] if p in solvers] + [run_case(n, "l-bfgs-b")]
         peer = group[-1].get("wall_s")   # the peer's time, whether or not it reached the tolerance
         for r in group:
             r["time_over_lbfgs"] = r["wall_s"] / peer if peer and "wall_s" in r else None
@@ -89,5 +96,8 @@ if __name__ == "__main__":
     ap.add_argument("--sizes", default=None, help="comma-separated n (default 20,30)")
     ap.add_argument("--out", default=None, help="JSON path (default experiments/results/bench_punch[_smoke].json)")
     ap.add_argument("--conditions", default="alone", help="what else ran meanwhile, stamped on every row")
+    ap.add_argument("--solvers", default=",".join(SOLVERS), help="comma-separated subset of " + ", ".join(SOLVERS)
+                    + " (the L-BFGS-B peer always runs)")
     a = ap.parse_args()
-    main(a.smoke, a.out, tuple(int(s) for s in a.sizes.split(",")) if a.sizes else None, a.conditions)
+    main(a.smoke, a.out, tuple(int(s) for s in a.sizes.split(",")) if a.sizes else None, a.conditions,
+         tuple(a.solvers.split(",")))
