@@ -67,6 +67,9 @@ def main(smoke: bool = False, out: str | Path | None = None,
     """Each size's group of solves (``solvers``, a subset of :data:`SOLVERS`; the L-BFGS-B
     peer always runs, last); ``conditions`` is stamped on every row (what else ran on the
     machine meanwhile, e.g. "beside another benchmark")."""
+    if isinstance(solvers, str):
+        solvers = solvers.split(",")
+    solvers = tuple(s.strip() for s in solvers)
     bad = set(solvers) - set(SOLVERS)
     if bad:
         raise ValueError(f"unknown solvers {sorted(bad)}: expected some of {SOLVERS}")

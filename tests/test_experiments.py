@@ -237,3 +237,11 @@ def test_gel_coverage_compares_the_annuli_both_rows_have():
     ch = cov.summarise(rows, cov.FULL)["refinement"]
     assert list(ch) == ["rings=3 E=1"]
     assert ch["rings=3 E=1"]["max_change_Pa"] == pytest.approx(1.0) and "t_20_24_Pa" not in ch["rings=3 E=1"]["annuli"]
+
+
+def test_bench_punch_selects_its_solvers(tmp_path):
+    bp = _load("bench_punch")
+    with pytest.raises(ValueError, match="unknown solvers"):
+        bp.main(smoke=True, out=tmp_path / "p.json", solvers=("amg", "cholmod"))
+    res = bp.main(smoke=True, sizes=(3,), out=tmp_path / "p.json", solvers="amg, jacobi")
+    assert [r["precond"] for r in res["rows"]] == ["amg", "jacobi", "-"] and res["rows"][-1]["time_over_lbfgs"] == 1.0
