@@ -222,6 +222,27 @@ def test_auto_hvp_on_the_tissue_on_gel_in_slaved_coordinates(dtype):
     assert float((auto.hvp(v) - hv).abs().max()) <= tol * float(hv.abs().max())
 
 
+def test_gauss_newton_blocks_reuse_the_exact_blocks_they_are_given():
+    """The Gauss-Newton path takes the gel's (exact) tetrahedron blocks from the exact blocks
+    passed to it, the very objects, and computes the triangle groups' Gauss-Newton blocks:
+    the same blocks as computed from scratch."""
+    from cryptinfer.gel import TissueOnGel
+    m = hex_monolayer(1, n=2)
+    vm = VertexModel(m, dtype=D)
+    tg = TissueOnGel(vm, thickness=10.0, layers=2)
+    g = torch.Generator().manual_seed(3)
+    p = tg.params(vm.params(0.5 + torch.rand(m.n_faces, 2, generator=g, dtype=D), kappa=10.0), 1.0, 0.45)
+    x = tg.x0() + 0.02 * torch.randn(tg.x0().shape, generator=g, dtype=D)
+    exact = element_blocks(tg.energy, x, p)
+    fresh = element_blocks(tg.energy, x, p, gauss_newton=True)
+    reused = element_blocks(tg.energy, x, p, gauss_newton=True, exact=exact)
+    assert len(fresh) == len(reused) and any(b.psd for b in reused) and not all(b.psd for b in reused)
+    for f, r in zip(fresh, reused):
+        assert f[0] is r[0] and f.psd == r.psd and torch.allclose(f[1], r[1], rtol=1e-12, atol=1e-12)
+        if not r.psd:
+            assert any(r is e for e in exact)
+
+
 def test_element_blocks_of_an_energy_independent_of_x_are_zero():
     from cryptinfer.energy.base import Elements
 

@@ -133,10 +133,13 @@ def clear_caches() -> None:
     _ORDERING.clear()
 
 
-def element_blocks(energy, x: torch.Tensor, params, gauss_newton: bool = False):
+def element_blocks(energy, x: torch.Tensor, params, gauss_newton: bool = False, exact=None):
     """List of :class:`Block` ``(dof_idx (E, 3k) int64, H (E, 3k, 3k))`` exact element Hessian
     blocks at ``x`` (``gauss_newton``: Gauss-Newton blocks, flagged ``psd``, for the groups
-    whose every term has them; exact blocks for the others).
+    whose every term has them; exact blocks for the others). ``exact``: this function's exact
+    blocks at the same ``x``, already computed; with ``gauss_newton`` a group without
+    Gauss-Newton blocks reuses its block from there (matched by its DOF tensor) instead of
+    computing it again (a gel's tetrahedra, whose products need the exact blocks anyway).
 
     Terms defined on the same elements (all per-triangle terms) are summed before
     differentiation, so each element gets one block. The local energies are evaluated for
@@ -153,8 +156,12 @@ def element_blocks(energy, x: torch.Tensor, params, gauss_newton: bool = False):
     and sums those instead.
     """
     out = []
+    reuse = {id(b[0]): b for b in exact} if (gauss_newton and exact is not None) else {}
     for idx, fn, args, ti, hess, psd in _merged(energy.elements(x, params), gauss_newton):
         E, k = idx.shape
+        if not psd and id(element_dofs(idx)) in reuse:
+            out.append(reuse[id(element_dofs(idx))])
+            continue
         if hess is not None:  # a closed form for every member of the group: no autograd
             with torch.no_grad():
                 H = hess(x.detach()[idx], *(a.detach() if torch.is_tensor(a) else a for a in args))
@@ -432,8 +439,8 @@ def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift
 
     ``block_kind``: "projected" (exact element blocks, each projected onto the PSD cone) or
     "gauss-newton" (the closed-form Gauss-Newton blocks of the vertex model's triangle terms,
-    PSD by construction, so no eigendecomposition; other groups stay projected exact blocks;
-    passed ``blocks`` are not used). Gauss-Newton blocks need fewer products on a held tissue
+    PSD by construction, so no eigendecomposition; other groups stay projected exact blocks,
+    taken from the passed ``blocks`` where given). Gauss-Newton blocks need fewer products on a held tissue
     and more on a free cell (docs/solver.md, "Design choices").
     """
     if kind == "none":
@@ -443,7 +450,7 @@ def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift
     if block_kind not in BLOCK_KINDS:
         raise ValueError(f"block_kind must be one of {BLOCK_KINDS}, got {block_kind!r}")
     if block_kind == "gauss-newton":
-        blocks = element_blocks(energy, x, params, gauss_newton=True)
+        blocks = element_blocks(energy, x, params, gauss_newton=True, exact=blocks)
     elif blocks is None:
         blocks = element_blocks(energy, x, params)
     lowrank = energy.low_rank(x, params) if lowrank is None else lowrank
