@@ -21,7 +21,6 @@ change between the two largest patches and between refinements 2 and 3, machine)
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -29,7 +28,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from gel_margin import ANNULI, _group  # noqa: E402  (one row format for both studies)
+from gel_margin import ANNULI, _group, command_line, write_results  # noqa: E402  (one row format for both)
 
 FULL = {"rings": (3, 4, 6, 8, 10), "refinements": (1, 2, 3), "E_kPa": 1.0, "stiff_E_kPa": 2.0,
         "stiff_refinement": 2, "stiff_min_rings": 6, "base": {}}
@@ -119,19 +118,10 @@ def main(out=None, smoke: bool = False, workers: int = 2) -> dict:
     print(table)
     print(json.dumps(result["change"], indent=1))
     if out is not None:
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "gel_coverage.json").write_text(json.dumps(result, indent=1, default=str))
-        (out / "gel_coverage.md").write_text(table + "\n")
+        write_results(out, "gel_coverage", result, table)
         partial.unlink()
     return result
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default=None, help="directory (default experiments/results/gel_coverage; "
-                                                "with --smoke nothing is written unless given)")
-    ap.add_argument("--smoke", action="store_true")
-    ap.add_argument("--workers", type=int, default=2)
-    a = ap.parse_args()
-    main(a.out if a.out or a.smoke else "experiments/results/gel_coverage", smoke=a.smoke, workers=a.workers)
+    command_line(main, __doc__, "gel_coverage")

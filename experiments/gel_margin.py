@@ -144,18 +144,29 @@ def main(out=None, smoke: bool = False, workers: int = 2) -> dict:
     print(table)
     print(json.dumps(result["patch_change"], indent=1))
     if out is not None:
-        out = Path(out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "gel_margin.json").write_text(json.dumps(result, indent=1, default=str))
-        (out / "gel_margin.md").write_text(table + "\n")
+        write_results(out, "gel_margin", result, table)
     return result
 
 
-if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default=None, help="directory (default experiments/results/gel_margin; "
+def write_results(out, stem: str, result: dict, table: str) -> None:
+    """``out/stem.json`` (the result) and ``out/stem.md`` (its table), ``out`` created."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{stem}.json").write_text(json.dumps(result, indent=1, default=str))
+    (out / f"{stem}.md").write_text(table + "\n")
+
+
+def command_line(main, doc: str, stem: str) -> None:
+    """The command line of a gel study: ``--out`` (default ``experiments/results/<stem>``;
+    with ``--smoke`` nothing is written unless given), ``--smoke``, ``--workers``."""
+    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default=None, help=f"directory (default experiments/results/{stem}; "
                                                 "with --smoke nothing is written unless given)")
     ap.add_argument("--smoke", action="store_true")
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args()
-    main(a.out if a.out or a.smoke else "experiments/results/gel_margin", smoke=a.smoke, workers=a.workers)
+    main(a.out if a.out or a.smoke else f"experiments/results/{stem}", smoke=a.smoke, workers=a.workers)
+
+
+if __name__ == "__main__":
+    command_line(main, __doc__, "gel_margin")
