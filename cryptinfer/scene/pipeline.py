@@ -26,7 +26,7 @@ import torch
 from ..gel import TissueOnGel
 from ..gel.interface import gel_force_balance, interface_tractions
 from ..mesh import hex_monolayer, voronoi_monolayer
-from ..model import VertexModel
+from ..model import CONSTRICTED_FACE, VertexModel
 from ..solver import RelaxOptions, dof_areas, relax, relax_coarse_to_fine
 from ..solver.newton_cg import NewtonOptions
 from ..traction import force_balance, normal_traction, radial_profile
@@ -320,7 +320,6 @@ def warn_constricted(quality: dict) -> bool:
     """Log a warning naming the apical and basal faces of an equilibrium that are below
     :data:`~cryptinfer.model.CONSTRICTED_FACE` of their reference area (``quality`` as
     :func:`~cryptinfer.model.mesh_quality` returns it); True if there are any."""
-    from ..model import CONSTRICTED_FACE
     q = quality
     if not q.get("constricted_faces"):
         return False
