@@ -12,6 +12,8 @@ second's result is kept.
 The caches the package keeps, each owned by the module that uses it:
 
 - :func:`cryptinfer.energy.base.element_dofs`: flat DOF indices per element index tensor;
+- :meth:`cryptinfer.energy.base.LowRank.coalesced`: the sort that merges repeated entries of a
+  low-rank part, per COO pattern;
 - :mod:`cryptinfer.solver.precond`: the block-to-CSR assembly map per tuple of DOF index
   tensors, and the fill-reducing ordering per sparsity pattern (``clear_caches()`` forgets
   both);

@@ -157,6 +157,32 @@ def test_step_limit_is_the_first_inversion_along_the_ray():
     assert float(v(0.999 * t).min()) > 0 and float(v(1.001 * t).min()) < 0
 
 
+def test_step_limit_screen_gives_the_limit_of_solving_every_tet():
+    """The screened limit equals the first inversion over the eigenvalues of every tet, on
+    rays that invert many tets, one tet, or none (an expansion: inf)."""
+    g, term, p = _box(n=4)
+    X = torch.as_tensor(np.asarray(g.X))
+    tets = torch.as_tensor(np.asarray(g.tets))
+
+    def brute(dx):
+        x0, x1, x2, x3 = (X[tets[:, k]] for k in range(4))
+        d0, d1, d2, d3 = (dx[tets[:, k]] for k in range(4))
+        D = torch.stack([x1 - x0, x2 - x0, x3 - x0], -1)
+        dD = torch.stack([d1 - d0, d2 - d0, d3 - d0], -1)
+        lam = torch.linalg.eigvals(torch.linalg.solve(D, dD))
+        neg = (lam.imag.abs() <= 1e-9 * lam.abs()) & (lam.real < 0)
+        return float((-1.0 / lam.real[neg]).min()) if bool(neg.any()) else math.inf
+
+    gen = torch.Generator().manual_seed(11)
+    rays = [torch.randn(X.shape, generator=gen, dtype=D) * s for s in (0.05, 1.0, 20.0)]
+    one = torch.zeros_like(X)
+    one[int(tets[7, 0])] = X[tets[7, 1:]].mean(0) - X[tets[7, 0]]   # moves one node towards its opposite face
+    rays += [one, 0.3 * X]                                           # ... and a uniform expansion
+    for dx in rays:
+        assert tet_step_limit(X, dx, tets) == pytest.approx(brute(dx), rel=1e-12)
+    assert tet_step_limit(X, 0.3 * X, tets) == math.inf
+
+
 @pytest.mark.parametrize("volumetric", ["nodal", "element"])
 def test_homogeneous_stretch_reproduces_the_analytic_stress(volumetric):
     """x = F X on a cube: energy = V psi(F); the force on the face x = 1 is P_xx times its area,

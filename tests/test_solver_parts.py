@@ -502,3 +502,32 @@ def test_relaxes_in_threads_match_the_serial_ones():
     for a, b in zip(serial, threaded):   # to the solver's tolerance (a cache hit changes the path)
         assert float((a.x - b.x).abs().max()) < 1e-6
     assert float((serial[0].x - serial[1].x).abs().max()) > 1e-3
+
+
+def test_low_rank_coalesced_sums_repeats_and_keeps_its_pattern_apart():
+    """``LowRank.coalesced`` sums repeated (row, dof) entries like a dense scatter, at the
+    first call on a pattern and on a kept one with new values; a pattern that differs from
+    a kept one only where the cache's fingerprint does not look gets its own merge."""
+    from cryptinfer.energy.base import _COALESCE, LowRank
+    g = torch.Generator().manual_seed(3)
+    n_full, C = 30, 4
+    rows = torch.randint(0, C, (400,), generator=g)
+    dofs = torch.randint(0, n_full, (400,), generator=g)
+
+    def dense(r, d, v):
+        return torch.zeros(C, n_full, dtype=torch.float64).index_put_((r, d), v, accumulate=True)
+
+    _COALESCE.clear()
+    for seed in (0, 1):   # the first call builds the pattern, the second reuses it
+        vals = torch.randn(400, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+        lr = LowRank(rows, dofs, vals, torch.ones(C, dtype=torch.float64), C)
+        r, d, v = lr.coalesced(n_full)
+        key = r * n_full + d
+        assert bool((key[1:] > key[:-1]).all())          # each pair once, sorted
+        assert torch.allclose(dense(r, d, v), dense(rows, dofs, vals), rtol=0, atol=1e-13)
+        assert len(_COALESCE) == 1
+    dofs2 = dofs.clone()
+    dofs2[1] = (dofs2[1] + 1) % n_full                   # not among the fingerprint's samples
+    lr2 = LowRank(rows, dofs2, vals, torch.ones(C, dtype=torch.float64), C)
+    r, d, v = lr2.coalesced(n_full)
+    assert torch.allclose(dense(r, d, v), dense(rows, dofs2, vals), rtol=0, atol=1e-13)

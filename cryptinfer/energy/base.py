@@ -89,6 +89,25 @@ class LowRank:
     #: corrects its trial points with them (:mod:`cryptinfer.solver.correction`). None: not offered.
     values: torch.Tensor | None = None
 
+    def coalesced(self, n_full: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(rows, dofs, vals)`` with repeated ``(row, dof)`` entries summed: each pair once,
+        sorted by ``row * n_full + dof`` (``n_full``: the number of coordinates, ``3 N``).
+
+        Which entries repeat depends only on the pattern ``(rows, dofs)``, which a term
+        gives again at every point: the sort that finds them is kept per pattern
+        (:data:`_COALESCE`) and only the values are summed anew."""
+        key = self.rows * n_full + self.dofs
+        n = key.numel()
+        probe = key[:: max(1, n // 64)]
+        tag = (n_full, n, str(key.device), int(probe.sum()), int((probe * probe).sum()))
+        uk, inv = _COALESCE.get_or_build(tag, lambda ref: torch.equal(ref, key), key,
+                                         lambda: torch.unique(key, return_inverse=True))
+        vals = torch.zeros(len(uk), dtype=self.vals.dtype, device=self.vals.device).index_add_(0, inv, self.vals)
+        return uk // n_full, uk % n_full, vals
+
+
+_COALESCE = StructureCache(4)   # low-rank COO pattern ``row * n_full + dof`` -> (unique keys, inverse)
+
 
 class EnergyTerm(ABC):
     """Base class: subclasses set ``name`` and implement :meth:`energy`."""

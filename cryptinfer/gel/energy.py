@@ -81,18 +81,53 @@ def tet_step_limit(x: torch.Tensor, dx: torch.Tensor, tets: torch.Tensor) -> flo
     """Largest ``t`` in (0, inf] with ``det(D + s dD) > 0`` for all ``s < t`` and every tet.
 
     ``D`` and ``dD`` are the edge matrices of ``x`` and ``dx`` (N, 3). ``det(D + t dD) = 0``
-    iff ``-1/t`` is an eigenvalue of ``D^-1 dD``, so the first inversion along the ray is
+    iff ``-1/t`` is an eigenvalue of ``D^-1 dD``, so a tet's first inversion along the ray is
     ``t = -1 / lambda`` for the most negative real eigenvalue ``lambda``.
+
+    Only the tets that can invert first pay for an eigenvalue problem. With
+    ``det(D + t dD) = c0 + c1 t + c2 t^2 + c3 t^3`` (triple products of the edge columns,
+    ``c0 > 0`` for a positive tet), a tet with ``c1, c2, c3 >= 0`` never inverts, and no tet
+    inverts before ``L = min(c0 / 3|c1|, (c0 / 3|c2|)^(1/2), (c0 / 3|c3|)^(1/3))``, where
+    each term of the polynomial is below ``c0 / 3``. The tets of smallest ``L`` give a first
+    bound ``U`` on the answer; every tet with ``L < U`` is then solved, which is the same
+    result as solving them all.
     """
     with torch.no_grad():
         D, dD = _edges(x, tets), _edges(dx, tets)
-        M = torch.linalg.solve(D, dD)
-        lam = torch.linalg.eigvals(M)
-        real = lam.imag.abs() <= 1e-9 * lam.abs().clamp_min(1e-300)
-        neg = real & (lam.real < 0)
-        if not bool(neg.any()):
+        a, b, c = D.unbind(-1)
+        p, q, r = dD.unbind(-1)
+
+        bc, qc, br, qr = (torch.linalg.cross(*uv, dim=-1) for uv in ((b, c), (q, c), (b, r), (q, r)))
+        c0 = (a * bc).sum(-1)
+        c1 = (p * bc).sum(-1) + (a * qc).sum(-1) + (a * br).sum(-1)
+        c2 = (p * qc).sum(-1) + (p * br).sum(-1) + (a * qr).sum(-1)
+        c3 = (p * qr).sum(-1)
+        inf = torch.full_like(c0, math.inf)
+
+        def bound(ck, k):
+            return torch.where(ck != 0, (c0 / (3.0 * ck.abs())) ** (1.0 / k), inf)
+
+        L = torch.minimum(torch.minimum(bound(c1, 1), bound(c2, 2)), bound(c3, 3)) * (1.0 - 1e-9)
+        # a tet already flat or inverted (c0 <= 0) is always solved
+        L = torch.where(c0 > 0, L, torch.zeros_like(L))
+        can = (c1 < 0) | (c2 < 0) | (c3 < 0) | (c0 <= 0)
+        L = torch.where(can, L, inf)
+
+        def first(sel):
+            if not len(sel):
+                return math.inf
+            lam = torch.linalg.eigvals(torch.linalg.solve(D[sel], dD[sel]))
+            real = lam.imag.abs() <= 1e-9 * lam.abs().clamp_min(1e-300)
+            neg = real & (lam.real < 0)
+            return float((-1.0 / lam.real[neg]).min()) if bool(neg.any()) else math.inf
+
+        cand = torch.nonzero(can).reshape(-1)
+        if not len(cand):
             return math.inf
-        return float((-1.0 / lam.real[neg]).min())
+        seed = cand[torch.argsort(L[cand])[:32]]
+        U = first(seed)
+        rest = cand[L[cand] < U]
+        return min(U, first(rest[~torch.isin(rest, seed)]))
 
 
 def strain_measures(H: torch.Tensor):
@@ -254,6 +289,11 @@ class NeoHookean(EnergyTerm):
             ge = g.reshape(K, 12)
             sub = (dof, w_e[:, None, None] * ge[:, :, None] * ge[:, None, :])  # w_e g_e g_e^T, PSD
         return [LowRank(rows, dofs, vals, c, len(self.nodes), substitute=(sub,))]
+
+    def low_rank_values(self, x, params):
+        """None offered: the nodal part has an element substitute (:meth:`low_rank`), and
+        Newton-CG's line search corrects only parts without one."""
+        return []
 
     def _volume_gradients(self, x):
         e = _edges(x, self.tets)

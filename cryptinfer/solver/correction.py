@@ -41,10 +41,8 @@ class _Part:
         self.phi0 = lr.values.detach()
         self.n = int(lr.n_rows)
         # coalesce (cell, dof) duplicates once: the entries of a cell's gradient cancel in sums
-        key = lr.rows * n_full + lr.dofs
-        uniq, inv = torch.unique(key, return_inverse=True)
-        vals = torch.zeros(len(uniq), dtype=lr.vals.dtype, device=lr.vals.device).index_add_(0, inv, lr.vals.detach())
-        self.rows, self.dofs, self.vals = uniq // n_full, uniq % n_full, vals
+        self.rows, self.dofs, vals = lr.coalesced(n_full)
+        vals = self.vals = vals.detach()
         # the diagonal of G^T G over the coordinates that move (exact for a DofMap, the
         # full-coordinate one for a slaved basis): CG's Jacobi preconditioner
         w = vals * vals if free_mask is None else torch.where(free_mask[self.dofs], vals * vals, torch.zeros_like(vals))

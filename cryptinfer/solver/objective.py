@@ -119,9 +119,13 @@ class Objective:
         low_rank = getattr(self.energy, "low_rank", None)
         if low_rank is None or not hasattr(self.energy, "low_rank_values"):
             return None
+        x = self.x(z.detach())
         with torch.no_grad():
-            parts = [lr for lr in low_rank(self.x(z.detach()), self.params)
-                     if lr.values is not None and lr.substitute is None]
+            if hasattr(self.energy, "terms"):   # only terms offering values describe their parts (a gel's is costly)
+                lrs = [lr for t in self.energy.terms if t.low_rank_values(x, self.params) for lr in t.low_rank(x, self.params)]
+            else:
+                lrs = low_rank(x, self.params)
+            parts = [lr for lr in lrs if lr.values is not None and lr.substitute is None]
         return StiffCorrection(self, z, parts) if parts else None
 
     def release(self) -> None:

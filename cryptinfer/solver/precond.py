@@ -211,10 +211,7 @@ class ElementHessian:
         self.blocks = blocks
         self.lowrank = []
         for lr in lowrank:
-            key = lr.rows * n3 + lr.dofs
-            uk, inv = torch.unique(key, return_inverse=True)
-            vals = torch.zeros(len(uk), dtype=dtype, device=device).index_add_(0, inv, lr.vals)
-            self.lowrank.append((uk // n3, uk % n3, vals, lr.weights, lr.n_rows))
+            self.lowrank.append((*lr.coalesced(n3), lr.weights, lr.n_rows))
 
     def __call__(self, v: torch.Tensor) -> torch.Tensor:
         full = self.dofs.lift(v)
@@ -475,10 +472,8 @@ def build_preconditioner(kind: str, energy, x: torch.Tensor, params, dofs, shift
             diag.index_add_(0, dof.reshape(-1), torch.diagonal(H, dim1=-2, dim2=-1).reshape(-1))
         for lr in lowrank:
             # sum_c w_c g_c,i^2 (COO entries of one (cell, dof) may repeat: sum them first)
-            key = lr.rows * (3 * dofs.n_nodes) + lr.dofs
-            uk, inv = torch.unique(key, return_inverse=True)
-            gsum = torch.zeros(len(uk), dtype=x.dtype, device=x.device).index_add_(0, inv, lr.vals)
-            diag.index_add_(0, uk % (3 * dofs.n_nodes), lr.weights[uk // (3 * dofs.n_nodes)] * gsum**2)
+            rows, cols, gsum = lr.coalesced(3 * dofs.n_nodes)
+            diag.index_add_(0, cols, lr.weights[rows] * gsum**2)
         d = diag[dofs.free]
         d = d + shift_rel * d.mean() + torch.finfo(x.dtype).tiny
         return _Jacobi(1.0 / d)
