@@ -67,6 +67,22 @@ def test_block_sweep_is_symmetric_positive_definite():
     assert min(float(u @ M(u)) for u in (v, w, v - w)) > 0
 
 
+def test_amg_hierarchy_does_not_depend_on_numpy_random_state():
+    """Two builds on the same matrix, with numpy's global random state set differently
+    before each, apply the same operator bit for bit (a spectral-radius estimate from a
+    random start would make each process's iterates differ)."""
+    coupled, params, x, dk = _joint(layers=8)   # enough gel for a coarse level
+    g = torch.Generator().manual_seed(1)
+    v = torch.randn(dk.n_free, generator=g, dtype=torch.float64)
+    out = []
+    for seed in (1, 2):
+        np.random.seed(seed)
+        M = build_preconditioner("amg", coupled.energy, x, params, dk, block_kind="gauss-newton")
+        assert len(M.amg.ml.levels) >= 2
+        out.append(M(v))
+    assert torch.equal(out[0], out[1])
+
+
 def test_without_a_solid_amg_is_the_sparse_lu():
     """On the rigid substrate there is no gel: "amg" builds the same factorisation as "lu"."""
     b = build(default_scene().updated(SMALL))

@@ -75,8 +75,12 @@ class ElasticAMG:
     :meth:`solve` applies it to a float64 numpy vector (m,) on the host.
     """
 
-    #: keyword arguments of ``pyamg.smoothed_aggregation_solver`` (docs/solver.md)
-    OPTIONS = dict(max_coarse=100, coarse_solver="splu")
+    #: keyword arguments of ``pyamg.smoothed_aggregation_solver`` (docs/solver.md). The
+    #: prolongation smoother's Jacobi weights are local (row-wise Gershgorin) rather than
+    #: scaled by a spectral radius, which pyamg estimates from a random start vector: the
+    #: hierarchy, and so every iterate, is then the same in every process.
+    OPTIONS = dict(max_coarse=100, coarse_solver="splu",
+                   smooth=("jacobi", {"omega": 4.0 / 3.0, "weighting": "local"}))
     CYCLE = "V"
 
     def __init__(self, A: sp.spmatrix, rows: np.ndarray, x: torch.Tensor):
