@@ -95,17 +95,33 @@ SCENE_COLUMNS = ["rings", "n", "layers", "top", "top_layer_um", "grading", "prec
                  "s_per_newton", "us_per_newton_per_tet", "time_over_lu", "indentation_um", "peak_rss_MB"]
 
 
-def scene_table(cases, preconds=("amg", "lu")):
+def scene_table(cases, preconds=("amg", "lu"), reps: int = 1):
     """Each case ``(rings, n, layers)`` or ``(rings, n, layers, top)`` with each preconditioner
     in a fresh process. ``top``: ``"isotropic"`` (the default, ``[substrate] isotropic_top``:
     the grading lowered where the top layer would be thinner than the interface triangles) or
     ``"graded"`` (the grading 1.5 as given). ``time_over_lu``: the wall time over the
     sparse-LU run's of the same case; ``us_per_newton_per_tet``: the time per Newton step per
-    gel tetrahedron (flat = linear in the size)."""
+    gel tetrahedron (flat = linear in the size).
+
+    ``reps``: every row is run that many times, in rounds over all rows (so that a change in
+    the machine's speed during the table falls on every row alike), and the fastest run
+    counts; ``wall_s_runs`` lists them all. A solve gives the same iterates in every process,
+    so the runs' counts agree (``same_counts``)."""
+    specs = [(*case, "isotropic")[:4] + (p,) for case in cases for p in preconds]
+    runs = {spec: [] for spec in specs}
+    for _ in range(reps):
+        for rings, n, layers, top, p in specs:
+            runs[(rings, n, layers, top, p)].append(run_fresh(_SCENE_CHILD, rings, n, layers, p, top, timeout=3600.0))
     rows = []
-    for case in cases:
-        rings, n, layers, top = (*case, "isotropic")[:4]
-        group = [run_fresh(_SCENE_CHILD, rings, n, layers, p, top, timeout=3600.0) for p in preconds]
+    for rings, n, layers, top, _ in specs[::len(preconds)]:
+        group = []
+        for p in preconds:
+            rs = runs[(rings, n, layers, top, p)]
+            r = dict(min(rs, key=lambda q: q["wall_s"]))
+            r["wall_s_runs"] = [q["wall_s"] for q in rs]
+            r["same_counts"] = len({(q["newton"], q["hvp"]) for q in rs}) == 1
+            r["s_per_newton"] = r["wall_s"] / max(r["newton"], 1)
+            group.append(r)
         lu = next((r["wall_s"] for r in group if r["precond"] == "lu"), None)
         for r in group:
             r["time_over_lu"] = r["wall_s"] / lu if lu else None
@@ -114,30 +130,48 @@ def scene_table(cases, preconds=("amg", "lu")):
     return rows
 
 
+def per_newton_over_linear(rows, precond="amg"):
+    """The time per Newton step from the fewest to the most tetrahedra of the isotropic-top
+    ``precond`` rows, over the growth of the tetrahedra (1 = linear), or None."""
+    rs = sorted((r for r in rows if r["precond"] == precond and r.get("top", "isotropic") == "isotropic"
+                 and r["success"]), key=lambda r: r["gel_tets"])
+    if len(rs) < 2 or rs[-1]["gel_tets"] == rs[0]["gel_tets"]:
+        return None
+    a, b = rs[0], rs[-1]
+    return {"from": {k: a[k] for k in ("n", "layers", "gel_tets", "s_per_newton")},
+            "to": {k: b[k] for k in ("n", "layers", "gel_tets", "s_per_newton")},
+            "ratio": (b["s_per_newton"] / a["s_per_newton"]) / (b["gel_tets"] / a["gel_tets"])}
+
+
 def main(smoke: bool = False, out: str | None = None, scene_only: bool = False,
-         preconds=("amg", "lu"), layers=(2, 4, 8), graded=()) -> dict:
+         preconds=("amg", "lu"), layers=(2, 4, 8), graded=(), reps: int = 1) -> dict:
     """Every table (``scene_only``: the crypt scene's alone, written to
     ``results/bench_gel_scene.json``, so the scene's cost can be remeasured without the
     locking and accuracy tables; ``preconds`` and ``layers`` select its rows, ``graded`` the
-    layer counts also run with the grading as given, the flat-topped peer of the isotropic top)."""
+    layer counts also run with the grading as given, the flat-topped peer of the isotropic top;
+    ``reps`` the runs per scene row, the fastest counting: :func:`scene_table`)."""
     torch.set_num_threads(1)
     cases = ([(1, 1, 2)] if smoke else
              [c for n in (1, 2) for k in layers for c in [(6, n, k)] + ([(6, n, k, "graded")] if k in graded else [])])
     if scene_only:
-        result = {"machine": machine(), "scene": scene_table(cases, tuple(preconds))}
+        result = {"machine": machine(), "reps": reps, "scene": scene_table(cases, tuple(preconds), reps)}
+        result["per_newton_over_linear"] = per_newton_over_linear(result["scene"])
         print("## Soft-gel crypt scene (E = 1 kPa), fresh process per row\n")
         print(markdown_table(result["scene"], SCENE_COLUMNS))
+        if result["per_newton_over_linear"] is not None:
+            print(f"\ntime per Newton step over linear in the tetrahedra: {result['per_newton_over_linear']['ratio']:.2f}")
         write_json(result, out, __file__, "bench_gel_scene", smoke)
         return result
     if smoke:
         lock = locking_table([4], [0.3, 0.499])
         acc = accuracy_table([4])
-        scenes = scene_table(cases, tuple(preconds))
+        scenes = scene_table(cases, tuple(preconds), reps)
     else:
         lock = locking_table([8, 16, 32], [0.3, 0.45, 0.49, 0.499])
         acc = accuracy_table([8, 16, 32, 48, 64])
-        scenes = scene_table(cases, tuple(preconds))
-    result = {"machine": machine(), "locking": lock, "accuracy": acc, "scene": scenes}
+        scenes = scene_table(cases, tuple(preconds), reps)
+    result = {"machine": machine(), "locking": lock, "accuracy": acc, "scene": scenes, "reps": reps,
+              "per_newton_over_linear": per_newton_over_linear(scenes)}
     print("## Locking (layer problem, relative max error of the top displacement)\n")
     print(markdown_table(lock, ["volumetric", "nu", "n", "tets", "err", "newton", "ncg", "converged"]))
     print("\n## Accuracy against time (nodal, nu = 0.45): Newton-CG vs scipy L-BFGS-B, same energy and tolerance\n")
@@ -158,6 +192,7 @@ if __name__ == "__main__":
     ap.add_argument("--layers", default="2,4,8", help="gel layers of the scene table, comma-separated")
     ap.add_argument("--graded", default="", help="layer counts of the scene table also run with the grading as "
                     "given (isotropic_top = false), comma-separated")
+    ap.add_argument("--reps", type=int, default=1, help="runs per scene row, in rounds; the fastest counts")
     a = ap.parse_args()
     main(a.smoke, a.out, a.scene_only, tuple(a.preconds.split(",")), tuple(int(k) for k in a.layers.split(",")),
-         tuple(int(k) for k in a.graded.split(",") if k))
+         tuple(int(k) for k in a.graded.split(",") if k), a.reps)

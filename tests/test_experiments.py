@@ -57,10 +57,15 @@ def test_bench_gel_smoke(tmp_path):
 
 
 def test_bench_gel_scene_table_alone(tmp_path):
-    res = _load("bench_gel").main(smoke=True, out=tmp_path / "s.json", scene_only=True, preconds=("amg",))
-    assert (tmp_path / "s.json").exists() and set(res) == {"machine", "scene"} and "date" in res["machine"]
+    """Two runs of the row, each in its own process: the same iterates (the counts agree), the
+    fastest counting."""
+    res = _load("bench_gel").main(smoke=True, out=tmp_path / "s.json", scene_only=True, preconds=("amg",), reps=2)
+    assert (tmp_path / "s.json").exists() and "date" in res["machine"]
+    assert set(res) == {"machine", "reps", "scene", "per_newton_over_linear"} and res["reps"] == 2
     (row,) = res["scene"]
     assert row["precond"] == "amg" and row["success"] and row["time_over_lu"] is None
+    assert len(row["wall_s_runs"]) == 2 and row["wall_s"] == min(row["wall_s_runs"]) and row["same_counts"]
+    assert res["per_newton_over_linear"] is None   # one size only
 
 
 @pytest.mark.slow
@@ -245,3 +250,12 @@ def test_bench_punch_selects_its_solvers(tmp_path):
         bp.main(smoke=True, out=tmp_path / "p.json", solvers=("amg", "cholmod"))
     res = bp.main(smoke=True, sizes=(3,), out=tmp_path / "p.json", solvers="amg, jacobi")
     assert [r["precond"] for r in res["rows"]] == ["amg", "jacobi", "-"] and res["rows"][-1]["time_over_lbfgs"] == 1.0
+
+
+def test_bench_gel_per_newton_over_linear():
+    mod = _load("bench_gel")
+    rows = [{"precond": "amg", "top": "isotropic", "success": True, "n": n, "layers": k, "gel_tets": t, "s_per_newton": s}
+            for n, k, t, s in [(1, 4, 100, 0.5), (2, 8, 800, 6.0), (1, 8, 200, 0.9)]]
+    rows.append({"precond": "amg", "top": "graded", "success": True, "n": 2, "layers": 8, "gel_tets": 800, "s_per_newton": 9.0})
+    out = mod.per_newton_over_linear(rows)
+    assert out["ratio"] == pytest.approx((6.0 / 0.5) / 8.0) and out["to"]["layers"] == 8 and out["from"]["gel_tets"] == 100
