@@ -122,3 +122,33 @@ def test_a_constricted_apex_is_named_against_the_reference(caplog):
     cb = X[nb].mean(0)
     y[nb] = cb + 0.05 * (X[nb] - cb)
     assert constricted_faces(mono, y)[1].tolist() == [g]
+
+
+def test_a_constricted_rigid_start_is_warned_about_before_a_gel_solve_at_refinement_1(caplog):
+    """A rigid start whose central apex keeps 2.25% of its area (below 3%) is named before
+    the gel solve at refinement 1, and not at refinement 2 or when the apex is open."""
+    import torch
+    from types import SimpleNamespace
+    from cryptinfer.scene.pipeline import build, warn_constricted_start
+    scene = default_scene().updated({"tissue.rings": 2, "tissue.refinement": 1, "substrate.kind": "neo-hookean",
+                                     "substrate.rim": "rollers", "substrate.layers": 2, "solver.max_outer": 1,
+                                     "output.png": False, "output.vtu": False})
+    b = build(scene)
+    mono = b.mono
+    X = torch.tensor(mono.X)
+    f = int(np.nonzero((mono.face_kind == APICAL) & (mono.face_cells[:, 0] == 0))[0][0])
+    nodes = np.unique(mono.tri[mono.tri_face == f])
+    x = X.clone()
+    c = X[nodes].mean(0)
+    x[nodes] = c + 0.15 * (X[nodes] - c)
+    with caplog.at_level(logging.WARNING, logger="cryptinfer.scene.run"):
+        assert warn_constricted_start(mono, x, 1)
+        assert not warn_constricted_start(mono, x, 2) and not warn_constricted_start(mono, X, 1)
+    assert "apical face of cell 0 at 2.2%" in caplog.text and caplog.text.count("already below 3%") == 1
+    caplog.clear()
+    start = SimpleNamespace(success=True, x=x, params=b.params, message="")
+    with caplog.at_level(logging.INFO, logger="cryptinfer.scene.run"):
+        simulate(scene, rigid_start=start)
+    msgs = [r.getMessage() for r in caplog.records]
+    warned = next(i for i, m in enumerate(msgs) if "already below 3%" in m)
+    assert warned < next(i for i, m in enumerate(msgs) if m.startswith("relaxing the tissue on the gel"))

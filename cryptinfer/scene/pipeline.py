@@ -25,8 +25,8 @@ import torch
 
 from ..gel import TissueOnGel
 from ..gel.interface import gel_force_balance, interface_tractions
-from ..mesh import hex_monolayer, voronoi_monolayer
-from ..model import CONSTRICTED_FACE, VertexModel
+from ..mesh import FACE_KIND_NAMES, hex_monolayer, voronoi_monolayer
+from ..model import CONSTRICTED_FACE, VertexModel, constricted_faces
 from ..solver import RelaxOptions, dof_areas, relax, relax_coarse_to_fine
 from ..solver.newton_cg import NewtonOptions
 from ..traction import force_balance, normal_traction, radial_profile
@@ -300,6 +300,7 @@ def solve(built: Built, callback=None, rigid_start=None) -> Solved:
     if rigid is not None:
         if rigid.success:
             x_start, params = rigid.x, rigid.params  # (with converged volume multipliers, if any)
+            warn_constricted_start(mono, rigid.x, scene.tissue.refinement)
         else:
             log.warning("the rigid-substrate start did not converge (%s): the gel starts under the flat monolayer",
                         rigid.message)
@@ -314,6 +315,33 @@ def solve(built: Built, callback=None, rigid_start=None) -> Solved:
     jdofs = coupled.dofs()
     res = relax(coupled, gparams, jdofs, x0=x0, options=opts, callback=callback)
     return Solved(built=built, result=res, coupled=coupled, gel_params=gparams, rigid_start=rigid, dofs=jdofs)
+
+
+#: at refinement 1, an apical or basal face of the rigid-substrate start below this fraction
+#: of its reference area is warned about before a gel solve: the default crypt's apex at
+#: 2.8%, 2.1% and 1.9% on the rigid substrate (6, 8, 10 rings) kept 0.37% and 0.03% of its
+#: area on a 1 kPa gel, and collapsed on 10 rings; at refinement 2 all three converge
+#: (docs/robustness.md, "On a gel")
+START_CONSTRICTED_FACE = 0.03
+
+
+def warn_constricted_start(mono, x: torch.Tensor, refinement: int) -> bool:
+    """Before a gel solve at refinement 1, log a warning naming the faces of the rigid start
+    ``x`` (N, 3) below :data:`START_CONSTRICTED_FACE` of their reference area; True if any.
+    A soft gel lets the crypt indent deeper and constricts them further, and one triangle
+    row per face does not resolve a face that small."""
+    if refinement != 1:
+        return False
+    kinds, faces, ratios = constricted_faces(mono, x, below=START_CONSTRICTED_FACE)
+    if not len(faces):
+        return False
+    log.warning("on the rigid substrate faces are already below %g%% of their reference area (%s): on a soft gel "
+                "the crypt indents deeper and constricts them further, and refinement 1 under-resolves them (the "
+                "default crypt's apex at 1.9-2.8%% kept at most 0.37%% of its area on 1 kPa, or collapsed); "
+                "refinement 2 resolves it (docs/robustness.md)", 100 * START_CONSTRICTED_FACE,
+                ", ".join(f"{FACE_KIND_NAMES[k]} face of cell {c} at {100 * r:.2g}%" for k, c, r in
+                          zip(kinds, mono.face_cells[faces, 0], ratios)))
+    return True
 
 
 def warn_constricted(quality: dict) -> bool:
