@@ -90,6 +90,19 @@ def test_a_junction_heading_for_a_t1_is_named():
     assert len(q["shrunk_junctions"]) == 1 and not q["collapsed"]
 
 
+def _shrunk_apex(mono, scale):
+    """``(face, x)``: the central cell's apical face and the undeformed positions (N, 3) with
+    that face's nodes moved towards its centre by ``scale`` (its area by ``scale**2``)."""
+    import torch
+    X = torch.tensor(mono.X)
+    f = int(np.nonzero((mono.face_kind == APICAL) & (mono.face_cells[:, 0] == 0))[0][0])
+    nodes = np.unique(mono.tri[mono.tri_face == f])
+    x = X.clone()
+    c = X[nodes].mean(0)
+    x[nodes] = c + scale * (X[nodes] - c)
+    return f, x
+
+
 def test_a_constricted_apex_is_named_against_the_reference(caplog):
     """The central cell's apical face shrunk about its centre to 5% of its size (0.25% of
     its area) is reported against the undeformed monolayer, whatever the start the collapse
@@ -100,11 +113,7 @@ def test_a_constricted_apex_is_named_against_the_reference(caplog):
     from cryptinfer.scene.pipeline import warn_constricted
     mono = hex_monolayer(2, width=6.0, height=18.0, n=2)
     X = torch.tensor(mono.X)
-    f = int(np.nonzero((mono.face_kind == APICAL) & (mono.face_cells[:, 0] == 0))[0][0])
-    nodes = np.unique(mono.tri[mono.tri_face == f])
-    x = X.clone()
-    c = X[nodes].mean(0)
-    x[nodes] = c + 0.05 * (X[nodes] - c)
+    f, x = _shrunk_apex(mono, 0.05)
     kinds, faces, ratios = constricted_faces(mono, x)
     assert faces.tolist() == [f] and kinds.tolist() == [APICAL]
     assert ratios[0] == pytest.approx(0.0025, rel=1e-9) and ratios[1] > 0.5
@@ -136,11 +145,7 @@ def test_a_constricted_rigid_start_is_warned_about_before_a_gel_solve_at_refinem
     b = build(scene)
     mono = b.mono
     X = torch.tensor(mono.X)
-    f = int(np.nonzero((mono.face_kind == APICAL) & (mono.face_cells[:, 0] == 0))[0][0])
-    nodes = np.unique(mono.tri[mono.tri_face == f])
-    x = X.clone()
-    c = X[nodes].mean(0)
-    x[nodes] = c + 0.15 * (X[nodes] - c)
+    _, x = _shrunk_apex(mono, 0.15)
     with caplog.at_level(logging.WARNING, logger="cryptinfer.scene.run"):
         assert warn_constricted_start(mono, x, 1)
         assert not warn_constricted_start(mono, x, 2) and not warn_constricted_start(mono, X, 1)
