@@ -182,10 +182,12 @@ def _autograd12(fn, xe, *args):
 
 
 def test_tetrahedron_hessians_equal_autograd():
-    """The gel's closed forms (shear part, whole neo-Hookean, weighted current volume)
-    against autograd, including nearly flat tetrahedra."""
-    from cryptinfer.gel.energy import _nh_dev_local, _nh_full_local, _wvol_local
-    from cryptinfer.gel.tet_hessians import nh_full_hessian, nh_shear_hessian, weighted_volume_hessian
+    """The gel's closed forms (shear part, whole neo-Hookean, weighted current volume, and the
+    nodal formulation's shear-plus-volume element) against autograd, including nearly flat
+    tetrahedra."""
+    from cryptinfer.gel.energy import _nh_dev_local, _nh_dev_wvol_local, _nh_full_local, _wvol_local
+    from cryptinfer.gel.tet_hessians import (nh_full_hessian, nh_shear_hessian, nh_shear_wvol_hessian,
+                                             weighted_volume_hessian)
     xe, Xe, Dinv, V, g = _tetrahedra()
     mu = 1.0 + torch.rand(len(xe), generator=g, dtype=D)
     lam = 10.0 * mu
@@ -193,6 +195,9 @@ def test_tetrahedron_hessians_equal_autograd():
     assert _close(nh_shear_hessian(xe, Xe, Dinv, V, mu), _autograd12(_nh_dev_local, xe, Xe, Dinv, V, mu)) < 1e-11
     assert _close(nh_full_hessian(xe, Xe, Dinv, V, lam, mu), _autograd12(_nh_full_local, xe, Xe, Dinv, V, lam, mu)) < 1e-11
     assert _close(weighted_volume_hessian(xe, w), _autograd12(_wvol_local, xe, w)) < 1e-11
+    both = nh_shear_wvol_hessian(xe, Xe, Dinv, V, mu, w)
+    assert _close(both, _autograd12(_nh_dev_wvol_local, xe, Xe, Dinv, V, mu, w)) < 1e-11
+    assert _close(both, nh_shear_hessian(xe, Xe, Dinv, V, mu) + weighted_volume_hessian(xe, w)) < 1e-11
 
 
 @pytest.mark.parametrize("volumetric", ["nodal", "element"])

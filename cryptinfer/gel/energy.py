@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from ..energy.base import Elements, EnergyTerm, LowRank, element_dofs
-from .tet_hessians import nh_full_hessian, nh_shear_hessian, weighted_volume_hessian
+from .tet_hessians import nh_full_hessian, nh_shear_wvol_hessian
 
 __all__ = ["NeoHookean", "NodalForces", "det3", "strain_measures", "lame", "neo_hookean_psi", "tet_volumes", "tet_step_limit"]
 
@@ -163,6 +163,11 @@ def _wvol_local(xe, w):
     return w * det3(torch.stack([x1 - x0, x2 - x0, x3 - x0], dim=-1)) / 6.0
 
 
+def _nh_dev_wvol_local(xe, Xe, Dinv, V, mu, w):
+    # the nodal formulation's element: the shear part plus the weighted current volume
+    return _nh_dev_local(xe, Xe, Dinv, V, mu) + _wvol_local(xe, w)
+
+
 class NeoHookean(EnergyTerm):
     """Neo-Hookean gel on tetrahedra ``tets`` (K, 4) with reference positions ``X_ref``.
 
@@ -258,9 +263,8 @@ class NeoHookean(EnergyTerm):
             lam_a = self._nodal(lam).expand_as(Ja)
             dU = lam_a * torch.log1p(Jm1a) / Ja  # U'(J_a), U = lam/2 (ln J)^2
             w = dU[self._slot].sum(1) / 4.0  # weight of each tet volume in sum_a U'(J_a) v_a
-        return [Elements(self.tets, _nh_dev_local, (self.X[self.tets], self.Dinv, self.V, mu),
-                         translation_invariant=True, hessian=nh_shear_hessian),
-                Elements(self.tets, _wvol_local, (w,), translation_invariant=True, hessian=weighted_volume_hessian)]
+        return [Elements(self.tets, _nh_dev_wvol_local, (self.X[self.tets], self.Dinv, self.V, mu, w),
+                         translation_invariant=True, hessian=nh_shear_wvol_hessian)]
 
     def _nodal_curvature(self, x, params):
         with torch.no_grad():

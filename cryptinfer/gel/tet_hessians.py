@@ -19,7 +19,11 @@ and ``d2 lnJ / dF_ij dF_kl = -F^-1_jk F^-1_li``, the 3 x 3 block ``(a, b)`` of e
   ``V (mu (b_a . b_b) I + (mu - lam ln J) c_b c_a^T + lam c_a c_b^T)``;
 * weighted current volume ``w v`` (the nodal volumetric term's element part), with the
   reference taken at the current shape (``F = I``, ``c_a`` the current shape gradients):
-  ``w v (c_a c_b^T - c_b c_a^T)``.
+  ``w v (c_a c_b^T - c_b c_a^T)``;
+* the shear part and the weighted volume together (the nodal formulation's element on each
+  tetrahedron; ``c_a`` are the current shape gradients in both, ``v = J V``):
+  ``V mu (b_a . b_b) I + (V mu - w v) c_b c_a^T + w v c_a c_b^T``, one set of products
+  for the two.
 
 Units: Hessians of an energy in nN um per um^2 (moduli in kPa, lengths in um).
 """
@@ -27,7 +31,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["nh_shear_hessian", "nh_full_hessian", "weighted_volume_hessian"]
+__all__ = ["nh_shear_hessian", "nh_full_hessian", "weighted_volume_hessian", "nh_shear_wvol_hessian"]
 
 
 def _shape_gradients(Dinv: torch.Tensor) -> torch.Tensor:
@@ -71,6 +75,15 @@ def nh_full_hessian(xe, Xe, Dinv, V, lam, mu):
     b, c, J = _current(xe, Xe, Dinv)
     lnJ = torch.log(J)
     return _blocks(c, V * (mu - lam * lnJ), b @ b.transpose(-1, -2), V * mu, V * lam)
+
+
+def nh_shear_wvol_hessian(xe, Xe, Dinv, V, mu, w):
+    """(E, 12, 12) Hessian of ``V (mu/2 (tr C - 3) - mu ln J) + w v``: :func:`nh_shear_hessian`
+    plus :func:`weighted_volume_hessian` from one set of products; arguments as
+    :func:`nh_shear_hessian`, ``w`` (E,) weights of the current volumes ``v``."""
+    b, c, J = _current(xe, Xe, Dinv)
+    Vmu, wv = V * mu, w * J * V
+    return _blocks(c, Vmu - wv, b @ b.transpose(-1, -2), Vmu, wv)
 
 
 def weighted_volume_hessian(xe, w):
