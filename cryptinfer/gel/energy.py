@@ -96,7 +96,6 @@ def tet_step_limit(x: torch.Tensor, dx: torch.Tensor, tets: torch.Tensor) -> flo
         D, dD = _edges(x, tets), _edges(dx, tets)
         a, b, c = D.unbind(-1)
         p, q, r = dD.unbind(-1)
-
         bc, qc, br, qr = (torch.linalg.cross(*uv, dim=-1) for uv in ((b, c), (q, c), (b, r), (q, r)))
         c0 = (a * bc).sum(-1)
         c1 = (p * bc).sum(-1) + (a * qc).sum(-1) + (a * br).sum(-1)
