@@ -16,7 +16,7 @@ The caches the package keeps, each owned by the module that uses it:
   low-rank part, per COO pattern;
 - :mod:`cryptinfer.solver.precond`: the block-to-CSR assembly map per tuple of DOF index
   tensors, and the fill-reducing ordering per sparsity pattern (``clear_caches()`` forgets
-  both);
+  both, and the low-rank merges);
 - :mod:`cryptinfer.solver.slaved`: the slaved parametrisation's template per monolayer and
   constraint set (held weakly by the monolayer: it goes with it).
 """

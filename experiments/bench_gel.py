@@ -105,8 +105,10 @@ def scene_table(cases, preconds=("amg", "lu"), reps: int = 1):
 
     ``reps``: every row is run that many times, in rounds over all rows (so that a change in
     the machine's speed during the table falls on every row alike), and the fastest run
-    counts; ``wall_s_runs`` lists them all. A solve gives the same iterates in every process,
-    so the runs' counts agree (``same_counts``)."""
+    counts; ``wall_s_runs`` lists them all, and ``peak_rss_MB`` is the largest of the runs'. A
+    solve gives the same iterates in every process, so the runs' counts agree (``same_counts``)."""
+    if reps < 1:
+        raise ValueError(f"reps must be >= 1, got {reps}")
     specs = [(*case, "isotropic")[:4] + (p,) for case in cases for p in preconds]
     runs = {spec: [] for spec in specs}
     for _ in range(reps):
@@ -119,6 +121,7 @@ def scene_table(cases, preconds=("amg", "lu"), reps: int = 1):
             rs = runs[(rings, n, layers, top, p)]
             r = dict(min(rs, key=lambda q: q["wall_s"]))
             r["wall_s_runs"] = [q["wall_s"] for q in rs]
+            r["peak_rss_MB"] = max(q["peak_rss_MB"] for q in rs)
             r["same_counts"] = len({(q["newton"], q["hvp"]) for q in rs}) == 1
             r["s_per_newton"] = r["wall_s"] / max(r["newton"], 1)
             group.append(r)

@@ -134,7 +134,7 @@ def test_a_constricted_apex_is_named_against_the_reference(caplog):
 
 
 def test_a_constricted_rigid_start_is_warned_about_before_a_gel_solve_at_refinement_1(caplog):
-    """A rigid start whose central apex keeps 2.25% of its area (below 3%) is named before
+    """A rigid start whose central apex keeps 2.56% of its area (below 3%) is named before
     the gel solve at refinement 1, and not at refinement 2 or when the apex is open."""
     import torch
     from types import SimpleNamespace
@@ -145,11 +145,11 @@ def test_a_constricted_rigid_start_is_warned_about_before_a_gel_solve_at_refinem
     b = build(scene)
     mono = b.mono
     X = torch.tensor(mono.X)
-    _, x = _shrunk_apex(mono, 0.15)
+    _, x = _shrunk_apex(mono, 0.16)
     with caplog.at_level(logging.WARNING, logger="cryptinfer.scene.run"):
         assert warn_constricted_start(mono, x, 1)
         assert not warn_constricted_start(mono, x, 2) and not warn_constricted_start(mono, X, 1)
-    assert "apical face of cell 0 at 2.2%" in caplog.text and caplog.text.count("already below 3%") == 1
+    assert "apical face of cell 0 at 2.6%" in caplog.text and caplog.text.count("already below 3%") == 1
     caplog.clear()
     start = SimpleNamespace(success=True, x=x, params=b.params, message="")
     with caplog.at_level(logging.INFO, logger="cryptinfer.scene.run"):

@@ -518,6 +518,7 @@ def test_low_rank_coalesced_sums_repeats_and_keeps_its_pattern_apart():
         return torch.zeros(C, n_full, dtype=torch.float64).index_put_((r, d), v, accumulate=True)
 
     _COALESCE.clear()
+    kept = []
     for seed in (0, 1):   # the first call builds the pattern, the second reuses it
         vals = torch.randn(400, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
         lr = LowRank(rows, dofs, vals, torch.ones(C, dtype=torch.float64), C)
@@ -526,6 +527,8 @@ def test_low_rank_coalesced_sums_repeats_and_keeps_its_pattern_apart():
         assert bool((key[1:] > key[:-1]).all())          # each pair once, sorted
         assert torch.allclose(dense(r, d, v), dense(rows, dofs, vals), rtol=0, atol=1e-13)
         assert len(_COALESCE) == 1
+        kept.append(next(iter(_COALESCE._items.values()))[1])
+    assert kept[0] is kept[1]                             # the same merge, not built again
     dofs2 = dofs.clone()
     dofs2[1] = (dofs2[1] + 1) % n_full                   # not among the fingerprint's samples
     lr2 = LowRank(rows, dofs2, vals, torch.ones(C, dtype=torch.float64), C)

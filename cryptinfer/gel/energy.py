@@ -106,7 +106,9 @@ def tet_step_limit(x: torch.Tensor, dx: torch.Tensor, tets: torch.Tensor) -> flo
         def bound(ck, k):
             return torch.where(ck != 0, (c0 / (3.0 * ck.abs())) ** (1.0 / k), inf)
 
-        L = torch.minimum(torch.minimum(bound(c1, 1), bound(c2, 2)), bound(c3, 3)) * (1.0 - 1e-9)
+        # a margin for the coefficients' round-off (float32 too)
+        L = torch.minimum(torch.minimum(bound(c1, 1), bound(c2, 2)), bound(c3, 3)) * \
+            (1.0 - max(1e-9, 64 * torch.finfo(c0.dtype).eps))
         # a tet already flat or inverted (c0 <= 0) is always solved
         L = torch.where(c0 > 0, L, torch.zeros_like(L))
         can = (c1 < 0) | (c2 < 0) | (c3 < 0) | (c0 <= 0)

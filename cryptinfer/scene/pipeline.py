@@ -328,14 +328,14 @@ START_CONSTRICTED_FACE = 0.03
 def warn_constricted_start(mono, x: torch.Tensor, refinement: int) -> bool:
     """Before a gel solve at refinement 1, log a warning naming the faces of the rigid start
     ``x`` (N, 3) below :data:`START_CONSTRICTED_FACE` of their reference area; True if any.
-    A soft gel lets the crypt indent deeper and constricts them further, and one triangle
+    A gel lets the crypt indent deeper and constricts them further, and one triangle
     row per face does not resolve a face that small."""
     if refinement != 1:
         return False
     kinds, faces, ratios = constricted_faces(mono, x, below=START_CONSTRICTED_FACE)
     if not len(faces):
         return False
-    log.warning("on the rigid substrate faces are already below %g%% of their reference area (%s): on a soft gel "
+    log.warning("on the rigid substrate faces are already below %g%% of their reference area (%s): on a gel "
                 "the crypt indents deeper and constricts them further, and refinement 1 under-resolves them (the "
                 "default crypt's apex at 1.9-2.8%% kept at most 0.37%% of its area on 1 kPa, or collapsed); "
                 "refinement 2 resolves it (docs/robustness.md)", 100 * START_CONSTRICTED_FACE,

@@ -119,8 +119,8 @@ class Objective:
         low_rank = getattr(self.energy, "low_rank", None)
         if low_rank is None or not hasattr(self.energy, "low_rank_values"):
             return None
-        x = self.x(z.detach())
         with torch.no_grad():
+            x = self.x(z.detach())
             if hasattr(self.energy, "terms"):   # only terms offering values describe their parts (a gel's is costly)
                 lrs = [lr for t in self.energy.terms if t.low_rank_values(x, self.params) for lr in t.low_rank(x, self.params)]
             else:

@@ -128,9 +128,12 @@ _ORDERING = StructureCache(4)      # CSC pattern of the reduced A -> fill-reduci
 
 
 def clear_caches() -> None:
-    """Forget the kept assembly maps and orderings (they hold arrays the size of the blocks)."""
+    """Forget the kept assembly maps, orderings and low-rank merges
+    (:meth:`~cryptinfer.energy.base.LowRank.coalesced`; they hold arrays the size of the blocks)."""
+    from ..energy.base import _COALESCE
     _ASSEMBLY.clear()
     _ORDERING.clear()
+    _COALESCE.clear()
 
 
 def element_blocks(energy, x: torch.Tensor, params, gauss_newton: bool = False, exact=None):
