@@ -28,7 +28,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from gel_margin import ANNULI, _group, command_line, write_results  # noqa: E402  (one row format for both)
+from gel_margin import _group, command_line, profile_change, write_results  # noqa: E402  (one row format for both)
 
 FULL = {"rings": (3, 4, 6, 8, 10), "refinements": (1, 2, 3), "E_kPa": 1.0, "stiff_E_kPa": 2.0,
         "stiff_refinement": 2, "stiff_min_rings": 6, "base": {}}
@@ -48,15 +48,6 @@ def jobs_of(grid: dict) -> list[tuple]:
     return sorted(jobs, key=lambda j: -(j[0] * (j[0] + 1) * j[1] ** 2 * len(j[2])))
 
 
-def _profile_change(a: dict, b: dict) -> dict:
-    """Largest change from row ``a`` to row ``b`` over the annuli below 24 um that both have
-    (a small patch's outer annuli hold no weighted node), relative to ``b``'s centre."""
-    keys = [k for k in (f"t_{q}_{q + 4}_Pa" for q in ANNULI if q + 4 <= 24)
-            if a.get(k) is not None and b.get(k) is not None]
-    d = max(abs(b[k] - a[k]) for k in keys)
-    return {"max_change_Pa": d, "relative_to_peak": d / abs(b[keys[0]]), "annuli": keys}
-
-
 def summarise(rows: list[dict], grid: dict) -> dict:
     """The largest change of the profile for r < 24 um between the two largest patches (per
     refinement and gel) and between the two finest refinements (per patch and gel)."""
@@ -67,10 +58,10 @@ def summarise(rows: list[dict], grid: dict) -> dict:
     fine = sorted(grid["refinements"])[-2:]
     for (rings, n, E), row in gel.items():
         if len(big) == 2 and rings == big[1] and (big[0], n, E) in gel:
-            out["patch"][f"refinement={n} E={E:g}"] = dict(rings=big, **_profile_change(gel[big[0], n, E], row))
+            out["patch"][f"refinement={n} E={E:g}"] = dict(rings=big, **profile_change(gel[big[0], n, E], row))
         if len(fine) == 2 and n == fine[1] and (rings, fine[0], E) in gel:
             out["refinement"][f"rings={rings} E={E:g}"] = dict(refinements=fine,
-                                                                **_profile_change(gel[rings, fine[0], E], row))
+                                                                **profile_change(gel[rings, fine[0], E], row))
     return out
 
 

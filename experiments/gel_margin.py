@@ -107,22 +107,28 @@ def jobs_of(grid: dict, smoke: bool) -> list[tuple]:
     return jobs
 
 
+def profile_change(a: dict, b: dict) -> dict:
+    """Largest change from row ``a`` to row ``b`` over the annuli below 24 um that both have
+    (a small patch's outer annuli hold no weighted node), relative to ``b``'s centre."""
+    keys = [k for k in (f"t_{q}_{q + 4}_Pa" for q in ANNULI if q + 4 <= 24)
+            if a.get(k) is not None and b.get(k) is not None]
+    d = max(abs(b[k] - a[k]) for k in keys)
+    return {"max_change_Pa": d, "relative_to_peak": d / abs(b[keys[0]]), "annuli": keys}
+
+
 def summarise(rows: list[dict], grid: dict) -> dict:
     """Largest change of the profile for r < 24 um between the two largest patches, per gel."""
     out = {}
     big = sorted(grid["rings"])[-2:]
     if len(big) < 2:
         return out
-    keys = [f"t_{a}_{a + 4}_Pa" for a in ANNULI if a + 4 <= 24]
     for E in grid["E_kPa"]:
         for m in (0.0, grid["margin_um"]):
             pick = [r for r in rows if r["substrate"] == "gel" and r["E_kPa"] == E and r["margin_um"] == m
                     and r["refinement"] == grid["refinement"] and r["rings"] in big and r.get("rim") != "clamped"]
             pick.sort(key=lambda r: r["rings"])
             if len(pick) == 2 and all(r["success"] for r in pick):
-                d = max(abs(pick[1][k] - pick[0][k]) for k in keys)
-                out[f"E={E:g} margin={m:g}"] = {"rings": big, "max_change_Pa": d,
-                                                "relative_to_peak": d / abs(pick[1][keys[0]])}
+                out[f"E={E:g} margin={m:g}"] = dict(rings=big, **profile_change(*pick))
     return out
 
 

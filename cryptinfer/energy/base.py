@@ -200,6 +200,14 @@ class Energy:
         """:meth:`EnergyTerm.low_rank_values` of every term, in term order."""
         return [v for t in self.terms for v in t.low_rank_values(x, params)]
 
+    def corrected_low_rank(self, x, params) -> list[LowRank]:
+        """The low-rank parts whose values :meth:`low_rank_values` gives, in the same order
+        (with ``values`` and without an element substitute): what Newton-CG's line search
+        corrects. Only the terms that offer values describe their parts (a gel's nodal part
+        is costly and has a substitute)."""
+        return [lr for t in self.terms if t.low_rank_values(x, params) for lr in t.low_rank(x, params)
+                if lr.values is not None and lr.substitute is None]
+
     def step_limit(self, x, dx, params) -> float:
         """Smallest :meth:`EnergyTerm.step_limit` of the terms."""
         return min([t.step_limit(x, dx, params) for t in self.terms] + [float("inf")])

@@ -339,9 +339,13 @@ def warn_constricted_start(mono, x: torch.Tensor, refinement: int) -> bool:
                 "the crypt indents deeper and constricts them further, and refinement 1 under-resolves them (the "
                 "default crypt's apex at 1.9-2.8%% kept at most 0.37%% of its area on 1 kPa, or collapsed); "
                 "refinement 2 resolves it (docs/robustness.md)", 100 * START_CONSTRICTED_FACE,
-                ", ".join(f"{FACE_KIND_NAMES[k]} face of cell {c} at {100 * r:.2g}%" for k, c, r in
-                          zip(kinds, mono.face_cells[faces, 0], ratios)))
+                _faces_text([FACE_KIND_NAMES[k] for k in kinds], mono.face_cells[faces, 0], ratios))
     return True
+
+
+def _faces_text(kinds, cells, ratios) -> str:
+    """"apical face of cell 0 at 0.25%, ..." for face kind names, owning cells and area ratios."""
+    return ", ".join(f"{k} face of cell {c} at {100 * r:.2g}%" for k, c, r in zip(kinds, cells, ratios))
 
 
 def warn_constricted(quality: dict) -> bool:
@@ -354,8 +358,7 @@ def warn_constricted(quality: dict) -> bool:
     log.warning("at the equilibrium faces are below %g%% of their reference area (%s): those cells are close to "
                 "leaving that surface, an extrusion the fixed topology cannot make, and the tractions around them "
                 "are those of a nearly point-like face (docs/robustness.md)", 100 * CONSTRICTED_FACE,
-                ", ".join(f"{k} face of cell {c} at {100 * r:.2g}%" for k, c, r in
-                          zip(q["constricted_face_kinds"], q["constricted_cells"], q["constricted_face_ratios"])))
+                _faces_text(q["constricted_face_kinds"], q["constricted_cells"], q["constricted_face_ratios"]))
     return True
 
 

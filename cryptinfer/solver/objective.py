@@ -76,7 +76,7 @@ class Objective:
             x = self.x(self._z)
             self.blocks = element_blocks(self.energy, x, self.params)
             self.lowrank = self.energy.low_rank(x, self.params)
-            self._op = ElementHessian(self.blocks, self.lowrank, self.dofs, x.dtype, x.device)
+            self._op = ElementHessian(self.blocks, self.lowrank, self.dofs)
         elif self.hvp_mode in ("reverse", "auto"):
             zz = self._z.clone().requires_grad_(True)
             e = self.energy(self.x(zz), self.params)
@@ -116,16 +116,11 @@ class Objective:
         """The second-order correction of the energy's stiff penalties at ``z``
         (:class:`~cryptinfer.solver.correction.StiffCorrection`), or None when no term offers
         its function values."""
-        low_rank = getattr(self.energy, "low_rank", None)
-        if low_rank is None or not hasattr(self.energy, "low_rank_values"):
+        corrected = getattr(self.energy, "corrected_low_rank", None)
+        if corrected is None:
             return None
         with torch.no_grad():
-            x = self.x(z.detach())
-            if hasattr(self.energy, "terms"):   # only terms offering values describe their parts (a gel's is costly)
-                lrs = [lr for t in self.energy.terms if t.low_rank_values(x, self.params) for lr in t.low_rank(x, self.params)]
-            else:
-                lrs = low_rank(x, self.params)
-            parts = [lr for lr in lrs if lr.values is not None and lr.substitute is None]
+            parts = corrected(self.x(z.detach()), self.params)
         return StiffCorrection(self, z, parts) if parts else None
 
     def release(self) -> None:

@@ -163,7 +163,7 @@ def element_blocks(energy, x: torch.Tensor, params, gauss_newton: bool = False, 
     for idx, fn, args, ti, hess, psd in _merged(energy.elements(x, params), gauss_newton):
         E, k = idx.shape
         if not psd and id(element_dofs(idx)) in reuse:
-            out.append(reuse[id(element_dofs(idx))])
+            out.append(reuse[id(element_dofs(idx))])   # element_dofs: the same object per idx, kept
             continue
         if hess is not None:  # a closed form for every member of the group: no autograd
             with torch.no_grad():
@@ -208,7 +208,7 @@ class ElementHessian:
     operator as a double-backward HVP of the whole energy, at a fraction of the cost.
     """
 
-    def __init__(self, blocks, lowrank, dofs, dtype, device):
+    def __init__(self, blocks, lowrank, dofs):
         n3 = 3 * dofs.n_nodes
         self.n3, self.dofs = n3, dofs
         self.blocks = blocks
