@@ -10,11 +10,11 @@ import torch
 
 from .energy import Energy, LineTension, MembraneRegulariser, SurfaceTension, Topology, VolumePenalty
 from .geometry import cell_volumes, edge_lengths, triangle_areas, triangle_normals
-from .mesh import APICAL, BASAL, FACE_KIND_NAMES, Monolayer
+from .mesh import APICAL, BASAL, BOUNDARY, FACE_KIND_NAMES, Monolayer
 from .solver.dofs import DofMap
 from .solver.slaved import slaved_dofs
 
-__all__ = ["VertexModel", "mesh_quality", "RIMS"]
+__all__ = ["VertexModel", "mesh_quality", "collapse_mechanism", "RIMS"]
 
 #: boundary conditions of the patch's outer rim on a rigid substrate
 RIMS = ("clamped", "rollers", "elastic", "sliding", "free")
@@ -184,7 +184,9 @@ def mesh_quality(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor, area_to
     against the undeformed monolayer, the smallest apical or basal face area ratio
     (``min_face_area_ratio``) and the faces below :data:`CONSTRICTED_FACE`
     (``constricted_faces``, ``constricted_cells``, ``constricted_face_kinds``,
-    ``constricted_face_ratios``; :func:`constricted_faces`).
+    ``constricted_face_ratios``; :func:`constricted_faces`); and, where something collapsed,
+    what the cells were doing (``collapse_mechanism``, ``collapse_at_rim``, ``collapse_reason``;
+    :func:`collapse_mechanism`; ``""`` and False otherwise).
     """
     tri = torch.tensor(np.array(mono.tri), device=x.device)
     with torch.no_grad():
@@ -203,7 +205,7 @@ def mesh_quality(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor, area_to
     short = np.argsort(jr)[:6]
     short = short[jr[short] < SHRUNK_JUNCTION]
     fk, ff, fr = constricted_faces(mono, x, tri_areas=a)
-    return {
+    q = {
         "min_area_ratio": float(ar.min()), "min_edge_ratio": float(er.min()), "n_flipped": int(flip.sum()),
         "collapsed": bool(bad.any()), "collapsed_faces": faces.tolist(), "collapsed_cells": cells.tolist(),
         "collapsed_face_kinds": sorted({FACE_KIND_NAMES[k] for k in mono.face_kind[faces]}),
@@ -215,6 +217,58 @@ def mesh_quality(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor, area_to
         "constricted_faces": ff.tolist(), "constricted_cells": mono.face_cells[ff, 0].tolist(),
         "constricted_face_kinds": [FACE_KIND_NAMES[k] for k in fk], "constricted_face_ratios": fr[:len(ff)].tolist(),
     }
+    kind, at_rim, reason = collapse_mechanism(mono, q) if q["collapsed"] else ("", False, "")
+    q.update(collapse_mechanism=kind, collapse_at_rim=at_rim, collapse_reason=reason)
+    return q
+
+
+#: the collapse mechanisms :func:`collapse_mechanism` tells apart
+COLLAPSE_MECHANISMS = ("extrusion", "intercalation", "mesh")
+
+
+def collapse_mechanism(mono: Monolayer, quality: dict) -> tuple[str, bool, str]:
+    """What the cells of a collapsed mesh were doing, from a :func:`mesh_quality` report.
+
+    Returns ``(kind, at_rim, reason)``; ``kind`` is one of :data:`COLLAPSE_MECHANISMS`, in
+    this order of precedence (docs/robustness.md, "The failures and their mechanisms"):
+
+    * ``"extrusion"``: an apical or basal face is below :data:`CONSTRICTED_FACE` of its area
+      in the undeformed monolayer, its junctions shrinking together: the cell is being
+      squeezed out of that surface, which the fixed topology cannot follow;
+    * ``"intercalation"``: a cell junction is below :data:`SHRUNK_JUNCTION` of its length
+      while the faces keep their area: the cells are heading for a T1, which the fixed
+      topology cannot make;
+    * ``"mesh"``: neither: the cells keep their shape and only triangles inside faces
+      degenerated, an artefact of the discretisation, not of the tissue.
+
+    ``at_rim``: every collapsed cell is on the patch's outermost ring (a boundary face), where
+    the pattern or the load reaches the rim. ``reason`` says all that in a sentence naming the
+    cells, the surface and the fraction left.
+    """
+    if quality["constricted_faces"]:
+        kind = "extrusion"
+        items = ", ".join(f"cell {c}'s {k} face at {100 * r:.2g}% of its area" for c, k, r in
+                          zip(quality["constricted_cells"], quality["constricted_face_kinds"],
+                              quality["constricted_face_ratios"]))
+        reason = f"extrusion ({items}): the cell leaves that surface, which the fixed topology cannot follow"
+    elif quality["shrunk_junctions"]:
+        kind = "intercalation"
+        items = ", ".join(f"{k} {tuple(p)} at {100 * r:.2g}%" for p, k, r in
+                          zip(quality["shrunk_junctions"], quality["shrunk_junction_kinds"],
+                              quality["shrunk_junction_ratios"]))
+        reason = ("intercalation: cell junctions head for a T1, which the fixed topology cannot make "
+                  f"(cells, length left: {items})")
+    else:
+        kind = "mesh"
+        reason = (f"a mesh artefact: no cell junction below {100 * SHRUNK_JUNCTION:g}% of its length and no "
+                  f"apical or basal face below {100 * CONSTRICTED_FACE:g}% of its area, only triangles "
+                  "inside faces degenerated (a finer refinement or the slaved parametrisation)")
+    rim = set(np.unique(mono.face_cells[mono.face_kind == BOUNDARY, 0]).tolist())
+    cells = set(quality["collapsed_cells"])
+    at_rim = bool(cells) and cells <= rim
+    if at_rim:
+        reason += "; every collapsed cell is on the rim: the pattern or the load reaches it (a larger patch)"
+    return kind, at_rim, reason
 
 
 #: a cell junction shorter than this fraction of its initial length is reported as shrunk

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cryptinfer.inference import unit_profile
-from cryptinfer.mesh import APICAL, hex_monolayer
+from cryptinfer.mesh import APICAL, BASAL, hex_monolayer
 from cryptinfer.model import junction_ratios, mesh_quality
 from cryptinfer.scene import default_scene
 from cryptinfer.scene.profiles import margin_tension
@@ -157,3 +157,71 @@ def test_a_constricted_rigid_start_is_warned_about_before_a_gel_solve_at_refinem
     msgs = [r.getMessage() for r in caplog.records]
     warned = next(i for i, m in enumerate(msgs) if "already below 3%" in m)
     assert warned < next(i for i, m in enumerate(msgs) if m.startswith("relaxing the tissue on the gel"))
+
+
+def _squeezed_junction(mono, j, factor):
+    """The undeformed positions (N, 3) with junction edge ``j``'s two end nodes moved
+    towards their midpoint, to ``factor`` of their distance apart."""
+    import torch
+    X = torch.tensor(mono.X)
+    a, b = mono.edges[j]
+    x = X.clone()
+    mid = 0.5 * (X[a] + X[b])
+    x[a], x[b] = mid + 0.5 * factor * (X[a] - X[b]), mid - 0.5 * factor * (X[a] - X[b])
+    return X, x
+
+
+def test_a_collapse_is_told_apart_as_extrusion_intercalation_or_mesh_artefact():
+    """The collapse report says what the cells were doing (docs/robustness.md): the central
+    apex shrunk to 2% of its size (0.04% of its area) is an extrusion of cell 0; an apical
+    junction squeezed to 0.4% of its length an intercalation of its two cells, at the rim
+    only when both are rim cells; a node inside a lateral face moved onto its neighbour, the
+    cells keeping their shape, a mesh artefact; and the solver's collapse message carries it."""
+    import torch
+    from cryptinfer.mesh import BOUNDARY, LATERAL
+    from cryptinfer.solver.relax import _collapse_account
+    mono = hex_monolayer(2, width=6.0, height=18.0, n=2)
+    X = torch.tensor(mono.X)
+    _, x = _shrunk_apex(mono, 0.02)
+    q = mesh_quality(mono, x, X)
+    assert q["collapsed"] and q["collapse_mechanism"] == "extrusion" and not q["collapse_at_rim"]
+    assert "cell 0's apical face at 0.04% of its area" in q["collapse_reason"]
+    assert "extrusion" in _collapse_account(q) and "junctions shrunk with it" in _collapse_account(q)
+
+    coarse = hex_monolayer(2, width=6.0, height=18.0, n=1)   # an edge is a whole junction
+    rim = set(np.unique(coarse.face_cells[coarse.face_kind == BOUNDARY, 0]).tolist())
+    both = coarse.edge_cells.min(1) >= 0
+    apical = np.nonzero((coarse.edge_kind == APICAL) & both)[0]
+    inner = next(j for j in apical if not set(coarse.edge_cells[j].tolist()) & rim)
+    outer = next(j for j in apical if set(coarse.edge_cells[j].tolist()) <= rim)
+    for j, at_rim in ((inner, False), (outer, True)):
+        X, x = _squeezed_junction(coarse, j, 0.004)
+        q = mesh_quality(coarse, x, X)
+        cells = tuple(sorted(coarse.edge_cells[j].tolist()))
+        assert q["collapsed"] and q["collapse_mechanism"] == "intercalation", q["collapse_reason"]
+        assert q["collapse_at_rim"] is at_rim
+        assert f"apical {cells} at 0.4%" in q["collapse_reason"]
+        assert ("on the rim" in q["collapse_reason"]) is at_rim
+        assert "towards a T1 (cells" not in _collapse_account(q)   # named once, in the reason
+
+    X = torch.tensor(mono.X)
+    # a node inside one lateral face (on no junction) moved to 0.5% of its distance to a neighbour
+    lat = np.nonzero(mono.face_kind[mono.tri_face] == LATERAL)[0]
+    owner = {}
+    for t in range(mono.n_tri):
+        for v in mono.tri[t]:
+            owner.setdefault(int(v), set()).add(int(mono.tri_face[t]))
+    on_junction = set(np.asarray(mono.edges)[(mono.edge_kind == APICAL) | (mono.edge_kind == BASAL)].ravel().tolist())
+    v = next(int(v) for v in np.unique(mono.tri[lat]) if len(owner[int(v)]) == 1 and int(v) not in on_junction
+             and mono.face_kind[next(iter(owner[int(v)]))] == LATERAL)
+    t = next(t for t in lat if v in mono.tri[t])
+    w = int(next(u for u in mono.tri[t] if u != v))
+    X = torch.tensor(mono.X)
+    x = X.clone()
+    x[v] = X[w] + 0.005 * (X[v] - X[w])
+    q = mesh_quality(mono, x, X)
+    assert q["collapsed"] and q["collapse_mechanism"] == "mesh" and "mesh artefact" in q["collapse_reason"]
+    assert q["min_junction_ratio"] > 0.1
+    # nothing collapsed: no mechanism
+    q = mesh_quality(mono, X, X)
+    assert not q["collapsed"] and q["collapse_mechanism"] == "" and q["collapse_reason"] == ""

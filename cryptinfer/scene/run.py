@@ -62,6 +62,7 @@ def _summary(sim, wall):
         "force_balance_relative_residual": float(bal["relative"]),
         "neumann_margin": float(sim.neumann["min_margin"]),
         "min_face_area_ratio": float(res.quality.get("min_face_area_ratio", 1.0)),
+        "collapse_mechanism": str(res.quality.get("collapse_mechanism", "")),
         "margin_tension": float(sim.margin_tension["tension"]),
         "energy_terms": list(res.breakdown),
         "profile_max_sector_spread_kPa": float(np.nanmax(np.asarray(prof["sector_spread"]))),

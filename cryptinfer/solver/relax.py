@@ -175,7 +175,18 @@ def _scipy_inner(method: str, obj: Objective, z0: torch.Tensor, gtol: float, max
                           nfev=obj.nfev, ngev=obj.ngev)
 
 
-def _shrunk(quality: dict) -> str:
+def _collapse_account(quality: dict) -> str:
+    """The collapse message's tail: the mechanism (``quality["collapse_reason"]``,
+    :func:`~cryptinfer.model.collapse_mechanism`, which names the shrunk junctions of an
+    intercalation itself) and, otherwise, the shrunk junctions (:func:`_shrunk`)."""
+    reason = quality.get("collapse_reason") or ""
+    kind = quality.get("collapse_mechanism")
+    tail = ("" if kind == "intercalation" else
+            _shrunk(quality, "junctions shrunk with it" if kind == "extrusion" else "junctions shrunk towards a T1"))
+    return tail + (f"; {reason}" if reason else "")
+
+
+def _shrunk(quality: dict, heading: str = "junctions shrunk towards a T1") -> str:
     """The collapse message's account of the (up to six shortest) cell junctions shrunk below
     10% of their length (heading for a T1, which the fixed topology cannot make), if the
     model reports them."""
@@ -184,7 +195,7 @@ def _shrunk(quality: dict) -> str:
         return ""
     items = ", ".join(f"{k} {tuple(p)} at {100 * r:.2g}%" for p, k, r in
                       zip(pairs, quality["shrunk_junction_kinds"], quality["shrunk_junction_ratios"]))
-    return f"; junctions shrunk towards a T1 (cells, length left): {items}"
+    return f"; {heading} (cells, length left): {items}"
 
 
 def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
@@ -340,7 +351,7 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
             message = (f"mesh collapsed at outer step {k}: cells {quality['collapsed_cells']}, faces "
                        f"{quality['collapsed_faces']} ({', '.join(quality['collapsed_face_kinds'])}); "
                        f"min area ratio {quality['min_area_ratio']:.2e}, min edge ratio {quality['min_edge_ratio']:.2e}"
-                       + _shrunk(quality))
+                       + _collapse_account(quality))
             break
         if not math.isfinite(fW) or not math.isfinite(gmax):
             message = f"non-finite energy or gradient at outer step {k}"
