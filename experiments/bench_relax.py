@@ -247,8 +247,9 @@ SURFACE_EVOLVER_CAPS = [
 
 
 # continuation protocols of the cap table: converged tightly, and the loose protocol that
-# is read off the error (coarse and fine levels to 1e-3, the fine level with its LU)
-_CAP_PROTOCOLS = ((1e-4, 1e-8, "lu"), (1e-3, 1e-3, "lu"))
+# is read off the error (coarse and fine levels to 1e-3), the fine level with its LU or
+# without a preconditioner (CG on the assembled element products)
+_CAP_PROTOCOLS = ((1e-4, 1e-8, "lu"), (1e-3, 1e-3, "lu"), (1e-3, 1e-3, "none"))
 
 
 # continuation protocols of the sphere table: (coarse_tol, gtol, fine preconditioner); the

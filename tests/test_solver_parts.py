@@ -401,6 +401,41 @@ def test_assembly_map_equals_dense_sum_for_mixed_element_sizes():
     assert indptr[3 * 22 + 3] == indptr[3 * 22]  # the isolated node has no entries
 
 
+@pytest.mark.parametrize("case", ["vertex", "gel-nodal"])
+def test_assembled_element_products_are_the_block_products(case):
+    """The element HVP with the blocks summed into one sparse matrix (the default) against
+    the batched block products and double backward, on the vertex model's mixed element
+    sizes (triangles, edges, the regulariser) and the gel's tets; in float32 the CSR keeps
+    the blocks' dtype. Element DOFs that are not whole nodes fall back to block products."""
+    from cryptinfer.solver.precond import ElementHessian, _assembled_csr
+    energy, x, params = _vertex_setup(seed=5) if case == "vertex" else _gel_setup("nodal")
+    dofs = DofMap.from_masks(len(x))
+    z = dofs.gather(x)
+    v = torch.randn(dofs.n_free, generator=torch.Generator().manual_seed(6), dtype=D)
+    ops = {}
+    for mode, asm in (("element", True), ("element", False), ("reverse", True)):
+        ob = Objective(energy, params, dofs, x, hvp_mode=mode, assembled=asm)
+        ob.set_point(z)
+        ops[(mode, asm)] = ob
+    assert ops[("element", True)]._op.A is not None and ops[("element", False)]._op.A is None
+    hv = ops[("element", False)].hvp(v)
+    assert torch.allclose(ops[("element", True)].hvp(v), hv, rtol=1e-13, atol=1e-13)
+    assert torch.allclose(ops[("reverse", True)].hvp(v), hv, rtol=1e-10, atol=1e-12)
+    blocks = element_blocks(energy, x, params)
+    A32 = _assembled_csr([(d, H.float()) for d, H in blocks], 3 * len(x))
+    A64 = ops[("element", True)]._op.A      # every DOF free: v is the full vector
+    assert A32.dtype == torch.float32 and A64.dtype == D
+    assert torch.allclose(torch.mv(A32, v.float()).double(), torch.mv(A64, v), rtol=1e-5, atol=1e-5)
+    # a block over single coordinates (not node-major xyz triples): block products
+    odd = [(torch.tensor([[0, 4, 8]]), torch.eye(3, dtype=D)[None])]
+    assert _assembled_csr(odd, 3 * len(x)) is None
+    op = ElementHessian(odd, [], dofs, assembled=True)
+    assert op.A is None
+    w = torch.zeros(dofs.n_free, dtype=D)
+    w[[0, 4, 8]] = torch.tensor([1.0, 2.0, 3.0], dtype=D)
+    assert torch.equal(op(w), w)
+
+
 def test_preconditioner_blocks_auto_resolution_and_the_same_equilibrium():
     """``precond_blocks="auto"`` resolves to Gauss-Newton blocks for a tissue on a substrate
     and to projected exact blocks for a free cell (recorded in the result's options); the

@@ -26,9 +26,10 @@ class Objective:
       recomputed per product.
     * ``"element"``: per-element Hessian blocks (reverse-over-reverse autograd,
       :func:`~cryptinfer.solver.precond.element_blocks`) computed once per Newton step, then
-      each product is a batched small mat-vec plus a scatter
-      (:class:`~cryptinfer.solver.precond.ElementHessian`); needs an energy whose terms all
-      describe themselves as elements (every vertex-model and gel term does).
+      the blocks are summed into a sparse matrix and each product is one sparse mat-vec
+      (:class:`~cryptinfer.solver.precond.ElementHessian`; ``assembled=False``: a batched
+      small mat-vec plus a scatter per product); needs an energy whose terms all describe
+      themselves as elements (every vertex-model and gel term does).
     * ``"auto"``: element products at the Newton steps whose preconditioner is rebuilt (the
       blocks are computed then anyway, and shared with the preconditioner), double backward
       at the others; :meth:`set_point` is told which (``blocks=True``). Element products
@@ -37,11 +38,11 @@ class Objective:
     """
 
     def __init__(self, energy: Callable, params: Mapping, dofs: DofMap, x_base: torch.Tensor,
-                 hvp_mode: str = "auto"):
+                 hvp_mode: str = "auto", assembled: bool = True):
         if hvp_mode not in HVP_MODES:
             raise ValueError(f"hvp_mode must be one of {HVP_MODES}, got {hvp_mode!r}")
         self.energy, self.params, self.dofs, self.x_base = energy, params, dofs, x_base
-        self.hvp_mode = hvp_mode
+        self.hvp_mode, self.assembled = hvp_mode, assembled
         self._elements_exact = bool(getattr(energy, "hessian_from_elements", False))
         if hvp_mode == "element" and not self._elements_exact:
             raise ValueError("hvp_mode='element' needs an energy whose terms all give their Hessian "
@@ -76,7 +77,7 @@ class Objective:
             x = self.x(self._z)
             self.blocks = element_blocks(self.energy, x, self.params)
             self.lowrank = self.energy.low_rank(x, self.params)
-            self._op = ElementHessian(self.blocks, self.lowrank, self.dofs)
+            self._op = ElementHessian(self.blocks, self.lowrank, self.dofs, assembled=self.assembled)
         elif self.hvp_mode in ("reverse", "auto"):
             zz = self._z.clone().requires_grad_(True)
             e = self.energy(self.x(zz), self.params)

@@ -39,6 +39,7 @@ Woodbury identity -- never assembled dense.
 from __future__ import annotations
 
 import functools
+import warnings
 
 import numpy as np
 import scipy.sparse as sp
@@ -202,25 +203,38 @@ def element_blocks(energy, x: torch.Tensor, params, gauss_newton: bool = False, 
 class ElementHessian:
     """Exact Hessian operator from element blocks plus the low-rank volume part.
 
-    ``H v = sum_e P_e^T H_e P_e v + sum_c w_c g_c (g_c . v)`` on the free DOFs: one batched
-    small mat-vec and a scatter per product (docs/solver.md, "element-by-element" HVP).
-    The blocks are exact autograd Hessians of the element energies, so this is the same
-    operator as a double-backward HVP of the whole energy, at a fraction of the cost.
+    ``H v = sum_e P_e^T H_e P_e v + sum_c w_c g_c (g_c . v)`` on the free DOFs
+    (docs/solver.md, "element-by-element" HVP). The blocks are exact Hessians of the element
+    energies, so this is the same operator as a double-backward HVP of the whole energy, at a
+    fraction of the cost.
+
+    ``assembled=True`` sums the blocks once into a sparse CSR matrix (3N, 3N) on the blocks'
+    device (the assembly map is kept per DOF pattern, shared with the preconditioner's
+    assembly), and each product is one sparse mat-vec: a node's entries are stored once
+    instead of once per element that holds it (a triangle mesh's 81 entries per triangle
+    against about 30 per node row, a tetrahedral mesh's 144 per tet against about 45), so a
+    product reads several times less memory. The sum costs about one product. Without it (or
+    where the DOFs are not whole nodes), one batched small mat-vec and a scatter per product.
+    The two give the same operator up to the order of summation (round-off).
     """
 
-    def __init__(self, blocks, lowrank, dofs):
+    def __init__(self, blocks, lowrank, dofs, assembled: bool = False):
         n3 = 3 * dofs.n_nodes
         self.n3, self.dofs = n3, dofs
         self.blocks = blocks
         self.lowrank = []
         for lr in lowrank:
             self.lowrank.append((*lr.coalesced(n3), lr.weights, lr.n_rows))
+        self.A = _assembled_csr(blocks, n3) if (assembled and blocks) else None
 
     def __call__(self, v: torch.Tensor) -> torch.Tensor:
         full = self.dofs.lift(v)
-        out = torch.zeros_like(full)
-        for dof, H in self.blocks:
-            out.index_add_(0, dof.reshape(-1), torch.bmm(H, full[dof].unsqueeze(-1)).reshape(-1))
+        if self.A is not None:
+            out = torch.mv(self.A, full)
+        else:
+            out = torch.zeros_like(full)
+            for dof, H in self.blocks:
+                out.index_add_(0, dof.reshape(-1), torch.bmm(H, full[dof].unsqueeze(-1)).reshape(-1))
         for rows, cols, vals, w, nr in self.lowrank:
             gv = torch.zeros(nr, dtype=v.dtype, device=v.device).index_add_(0, rows, vals * full[cols])
             out.index_add_(0, cols, vals * (w * gv)[rows])
@@ -361,20 +375,43 @@ def _assembly_map(blocks, n3):
     return np.concatenate([p_.reshape(-1) for p_ in pos]), indptr, indices
 
 
-def _assemble(blocks, dofs):
-    """``B^T (sum_e P_e^T H_e P_e) B`` as a scipy CSC matrix over the reduced DOFs.
-
-    The block-to-CSR map is kept per tuple of DOF index tensors (the same objects at every
-    build for a given topology, see :func:`~cryptinfer.energy.base.element_dofs`); blocks
-    with fresh index tensors just recompute it.
-    """
-    n3 = 3 * dofs.n_nodes
+def _cached_assembly_map(blocks, n3):
+    """:func:`_assembly_map` of ``blocks``, kept per tuple of DOF index tensors (the same
+    objects at every build for a given topology, see
+    :func:`~cryptinfer.energy.base.element_dofs`); blocks with fresh index tensors just
+    recompute it. Returns the cache entry: ``[pos, indptr, indices, {device: torch copies}]``."""
     dof_ids = tuple(dof for dof, _ in blocks)
     key = (n3,) + tuple(id(d) for d in dof_ids)
     amap = _ASSEMBLY.get(key, lambda ref: len(ref) == len(dof_ids) and all(a is b for a, b in zip(ref, dof_ids)))
     if amap is None:
-        amap = _ASSEMBLY.put(key, dof_ids, _assembly_map(blocks, n3))
-    pos, indptr, indices = amap
+        amap = _ASSEMBLY.put(key, dof_ids, [*_assembly_map(blocks, n3), {}])
+    return amap
+
+
+def _assembled_csr(blocks, n3):
+    """``sum_e P_e^T H_e P_e`` (3N, 3N) as a torch sparse CSR tensor on the blocks' device
+    and dtype; ``None`` when a group's DOFs are not whole nodes (node-major xyz)."""
+    H0 = blocks[0][1]
+    try:
+        amap = _cached_assembly_map(blocks, n3)
+    except ValueError:
+        return None
+    on = amap[3].get(H0.device)
+    if on is None:
+        on = amap[3][H0.device] = tuple(torch.as_tensor(a, dtype=torch.int64, device=H0.device) for a in amap[:3])
+    pos, indptr, indices = on
+    vals = torch.cat([H.detach().reshape(-1) for _, H in blocks])
+    data = torch.zeros(len(indices), dtype=H0.dtype, device=H0.device).index_add_(0, pos, vals)
+    with warnings.catch_warnings():   # "sparse CSR support is in beta": mv is all that is used
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(indptr, indices, data, (n3, n3))
+
+
+def _assemble(blocks, dofs):
+    """``B^T (sum_e P_e^T H_e P_e) B`` as a scipy CSC matrix over the reduced DOFs (the
+    block-to-CSR map from :func:`_cached_assembly_map`)."""
+    n3 = 3 * dofs.n_nodes
+    pos, indptr, indices, _ = _cached_assembly_map(blocks, n3)
     vals = np.concatenate([H.detach().cpu().numpy().reshape(-1) for _, H in blocks])
     data = np.bincount(pos, weights=vals, minlength=len(indices))
     A = sp.csr_matrix((data, indices, indptr), shape=(n3, n3))

@@ -258,9 +258,10 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
     # them. A Gauss-Newton preconditioner does not need them, but the exact blocks (closed
     # forms for the triangle and tetrahedron terms) computed at every Newton step still make
     # cheaper products than double backward where the energy gives them all: a held tissue
-    # takes 15-25 products per Newton step (docs/solver.md, "Design choices").
+    # takes 15-25 products per Newton step (docs/solver.md, "Design choices"). So does CG
+    # without a preconditioner (tens of products per Newton step).
     hvp_mode = newton_opts.hvp_mode
-    if hvp_mode == "auto" and newton_opts.precond_blocks == "gauss-newton":
+    if hvp_mode == "auto" and (newton_opts.precond_blocks == "gauss-newton" or newton_opts.precond == "none"):
         hvp_mode = "element" if WR.hessian_from_elements else "reverse"
 
     def reduced(xc):
