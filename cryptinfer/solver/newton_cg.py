@@ -66,7 +66,8 @@ class NewtonOptions:
     max_step : largest node displacement of one step (length; None: no cap).
     c1 : Armijo constant.  max_backtrack : halvings before the line search gives up.
     cg_rtol : largest relative CG residual (forcing term).
-    max_stall : consecutive accepted steps shorter than 1e-6 that do not lower ``max|grad|``
+    max_stall : consecutive accepted steps that do not lower ``max|grad|`` (by 0.1%) and are
+        shorter than 1e-6 or change the energy only in its round-off (100 eps relative),
         after which the solve stops (status 4): the energy can no longer resolve progress.
     precond_blocks : "auto" (default) | "projected" | "gauss-newton": the element blocks of
         an "lu" or "jacobi" preconditioner built by :func:`~cryptinfer.solver.relax`
@@ -233,15 +234,20 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
                                   f"gtol = {gtol:.3e}, CG: {cg_status})")
             break
         z = zt
+        f_old = f
         f, g = obj.f_and_grad(z)
         if not math.isfinite(f) or not torch.isfinite(g).all():
             status, message = 3, f"non-finite energy or gradient after Newton step {k}"
             break
         gnew = measure(g)
-        stall = stall + 1 if (t < 1e-6 and gnew >= 0.999 * gmax) else 0
+        # no progress: max|grad| not lowered by 0.1%, with a step too short to matter or an
+        # energy that changed only in its round-off
+        idle = t < 1e-6 or abs(f - f_old) <= 100 * eps * max(abs(f_old), 1e-300)
+        stall = stall + 1 if (idle and gnew >= 0.999 * gmax) else 0
         if stall >= options.max_stall:
-            status, message = 4, (f"stalled at Newton step {k + 1}: {stall} steps shorter than 1e-6 without lowering "
-                                  f"max|grad| = {gnew:.3e} (gtol = {gtol:.3e}); round-off floor above the tolerance?")
+            status, message = 4, (f"stalled at Newton step {k + 1}: {stall} steps without lowering max|grad| = "
+                                  f"{gnew:.3e} (gtol = {gtol:.3e}), each shorter than 1e-6 or changing the energy "
+                                  "only in its round-off; round-off floor above the tolerance?")
             break
         if callback is not None:
             callback({"nit": k + 1, "fun": f, "gmax": gnew, "step": t, "cg": it,
