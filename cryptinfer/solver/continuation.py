@@ -14,13 +14,15 @@ one, so the result is an equilibrium to the same tolerance as a direct :func:`re
 
 What is left to do on the fine level after prolongation is mostly local: the new midpoint
 nodes lie on the coarse chords and move out by the sagitta, while the smooth shape is
-already right. Unpreconditioned CG resolves such local errors in a few products, so with a
-loose fine tolerance ``fine_precond="none"`` spares the fine level its preconditioner build,
-the first on that sparsity pattern (ordering, assembly map, PSD projection, factorisation) and
-most of what a fine Newton step costs. With a tight tolerance the smooth error matters again
-and CG without a preconditioner needs many times more products, so the default keeps
-``options.newton.precond``. The sphere table of ``experiments/bench_relax.py`` measures both
-against time (docs/solver.md, "Design choices").
+already right. Unpreconditioned CG resolves such local errors in a few dozen products (element
+products on the summed sparse matrix, a mat-vec each), so with a loose fine tolerance
+``fine_precond="none"`` spares the fine level its preconditioner build, the first on that
+sparsity pattern (ordering, PSD projection, factorisation) and most of what a fine Newton
+step costs. With a tight tolerance the smooth error matters again and CG without a
+preconditioner needs many times more products, so the default keeps
+``options.newton.precond``; the intermediate levels keep it too (their LU removes the smooth
+error the finer levels inherit). The sphere and cap tables of ``experiments/bench_relax.py``
+measure both against time (docs/solver.md, "Design choices").
 """
 from __future__ import annotations
 
