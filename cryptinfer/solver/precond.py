@@ -337,7 +337,8 @@ class _SparseLU:
 
 def _assembly_map(blocks, n3):
     """CSR structure of ``sum_e P_e^T H_e P_e`` (3N, 3N) and the position of every block
-    entry (row-major, blocks in order) in its data array.
+    entry (row-major, blocks in order) in its data array: ``(pos, indptr, indices)``, pos
+    int32 where the entries fit, the CSR arrays int64.
 
     Built from the node pairs that share an element (``sum_e k_e^2`` of them) rather than
     from every DOF entry (9x as many): the unique, sorted node pairs ``(I, J)`` give each
@@ -372,7 +373,9 @@ def _assembly_map(blocks, n3):
         base = 3 * (P - start[Ip])                                 # offset of J's columns in the row
         rows = indptr[3 * Ip[:, :, None, :] + np.arange(3)[:, None]]   # (E, k, 3, k): row starts
         pos.append((rows + base[:, :, None, :])[..., None] + np.arange(3))  # (E, k, 3, k, 3)
-    return np.concatenate([p_.reshape(-1) for p_ in pos]), indptr, indices
+    pos = np.concatenate([p_.reshape(-1) for p_ in pos])
+    # the map is kept per pattern: int32 halves it where the entries fit (they do below 2^31)
+    return (pos.astype(np.int32) if len(indices) < 2**31 else pos), indptr, indices
 
 
 def _cached_assembly_map(blocks, n3):
@@ -398,7 +401,7 @@ def _assembled_csr(blocks, n3):
         return None
     on = amap[3].get(H0.device)
     if on is None:
-        on = amap[3][H0.device] = tuple(torch.as_tensor(a, dtype=torch.int64, device=H0.device) for a in amap[:3])
+        on = amap[3][H0.device] = tuple(torch.as_tensor(a, device=H0.device) for a in amap[:3])
     pos, indptr, indices = on
     vals = torch.cat([H.detach().reshape(-1) for _, H in blocks])
     data = torch.zeros(len(indices), dtype=H0.dtype, device=H0.device).index_add_(0, pos, vals)
