@@ -59,9 +59,9 @@ class NewtonOptions:
     (several gradients' worth); "auto" uses element products at the Newton steps whose
     preconditioner is rebuilt (the blocks are computed then anyway) and double backward at
     the others (``experiments/bench_relax.py``; docs/solver.md); :func:`~cryptinfer.solver.relax`
-    with Gauss-Newton preconditioner blocks (which do not need the exact ones) runs "auto" as
-    "element" (exact blocks at every Newton step, for the products alone) where every term
-    gives its Hessian as elements, else as "reverse". "forward" does not support the
+    with Gauss-Newton preconditioner blocks (which do not need the exact ones) or without a
+    preconditioner runs "auto" as "element" (exact blocks at every Newton step, for the
+    products alone) where every term gives its Hessian as elements, else as "reverse". "forward" does not support the
     slaved parametrisation (no forward-mode AD through the sparse basis product).
     max_step : largest node displacement of one step (length; None: no cap).
     c1 : Armijo constant.  max_backtrack : halvings before the line search gives up.
