@@ -3,7 +3,8 @@ height and tessellation, on the rigid substrate with the default (elastic) rim, 
 (``--rim rollers``).
 
 Each case is the default scene with overrides, relaxed in this process; it is classified as
-``converged``, ``collapse`` (with the mechanism: the kinds of the faces that collapsed and
+``converged``, ``collapse`` (with the mechanism, :func:`cryptinfer.model.collapse_mechanism`:
+extrusion, intercalation or a mesh artefact; the kinds of the faces that collapsed and
 whether the collapsed cells are rim cells), ``failed`` (another solver failure) or
 ``refused`` (the scene was refused before the run, with the reason), and
 records whether a pre-run check warned (the Neumann margin is negative, or the pattern
@@ -65,7 +66,8 @@ def classify(sim) -> tuple[str, str]:
         rim = set(np.unique(mono.face_cells[mono.face_kind == BOUNDARY, 0]).tolist())
         cells = set(q["collapsed_cells"])
         where = "rim cells" if cells <= rim else ("rim and inner cells" if cells & rim else "inner cells")
-        return "collapse", f"{'/'.join(q['collapsed_face_kinds'])} faces, {where}"
+        # the mechanism (cryptinfer.model.collapse_mechanism): extrusion, intercalation or mesh
+        return "collapse", f"{q['collapse_mechanism']}: {'/'.join(q['collapsed_face_kinds'])} faces, {where}"
     return "failed", res.message[:80]
 
 

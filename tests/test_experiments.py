@@ -140,6 +140,7 @@ def test_robustness_map_smoke(tmp_path):
     assert res["rim"] == "elastic"
     assert rows[5]["outcome"] == "converged" and not rows[5]["warned"]
     assert rows[4]["warned"] and rows[4]["outcome"] == "collapse" and "rim cells" in rows[4]["mechanism"]
+    assert rows[4]["mechanism"].startswith("intercalation: ")   # basal junctions against the rim
 
 
 @pytest.mark.slow
