@@ -15,7 +15,7 @@ marker per refinement). docs/robustness.md shows the result.
 
 Reproduce::
 
-    python experiments/robustness_map.py --out experiments/results/robustness_map     # 60 cases, about 15 min
+    python experiments/robustness_map.py --out experiments/results/robustness_map     # 60 cases, about 5 min
     python experiments/robustness_map.py --tessellation hexagonal                   # 48 cases
     python experiments/robustness_map.py --rim rollers --out DIR                     # the held rim
     python experiments/robustness_map.py --smoke                                       # tests
