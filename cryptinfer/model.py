@@ -232,12 +232,13 @@ def collapse_mechanism(mono: Monolayer, quality: dict) -> tuple[str, bool, str]:
     Returns ``(kind, at_rim, reason)``; ``kind`` is one of :data:`COLLAPSE_MECHANISMS`, in
     this order of precedence (docs/robustness.md, "The failures and their mechanisms"):
 
-    * ``"extrusion"``: an apical or basal face is below :data:`CONSTRICTED_FACE` of its area
-      in the undeformed monolayer, its junctions shrinking together: the cell is being
-      squeezed out of that surface, which the fixed topology cannot follow;
-    * ``"intercalation"``: a cell junction is below :data:`SHRUNK_JUNCTION` of its length
-      while the faces keep their area: the cells are heading for a T1, which the fixed
-      topology cannot make;
+    * ``"extrusion"``: an apical or basal face of a collapsed cell is below
+      :data:`CONSTRICTED_FACE` of its area in the undeformed monolayer, its junctions
+      shrinking together: the cell is being squeezed out of that surface, which the fixed
+      topology cannot follow;
+    * ``"intercalation"``: a junction of a collapsed cell is below :data:`SHRUNK_JUNCTION` of
+      its length while the faces keep their area: the cells are heading for a T1, which the
+      fixed topology cannot make;
     * ``"mesh"``: neither: the cells keep their shape and only triangles inside faces
       degenerated, an artefact of the discretisation, not of the tissue.
 
@@ -245,17 +246,18 @@ def collapse_mechanism(mono: Monolayer, quality: dict) -> tuple[str, bool, str]:
     the pattern or the load reaches the rim. ``reason`` says all that in a sentence naming the
     cells, the surface and the fraction left.
     """
-    if quality["constricted_faces"]:
+    cells = set(quality["collapsed_cells"])
+    faces = [(c, k, r) for c, k, r in zip(quality["constricted_cells"], quality["constricted_face_kinds"],
+                                           quality["constricted_face_ratios"]) if c in cells]
+    junctions = [(p, k, r) for p, k, r in zip(quality["shrunk_junctions"], quality["shrunk_junction_kinds"],
+                                              quality["shrunk_junction_ratios"]) if set(p) & cells]
+    if faces:
         kind = "extrusion"
-        items = ", ".join(f"cell {c}'s {k} face at {100 * r:.2g}% of its area" for c, k, r in
-                          zip(quality["constricted_cells"], quality["constricted_face_kinds"],
-                              quality["constricted_face_ratios"]))
+        items = ", ".join(f"cell {c}'s {k} face at {100 * r:.2g}% of its area" for c, k, r in faces)
         reason = f"extrusion ({items}): the cell leaves that surface, which the fixed topology cannot follow"
-    elif quality["shrunk_junctions"]:
+    elif junctions:
         kind = "intercalation"
-        items = ", ".join(f"{k} {tuple(p)} at {100 * r:.2g}%" for p, k, r in
-                          zip(quality["shrunk_junctions"], quality["shrunk_junction_kinds"],
-                              quality["shrunk_junction_ratios"]))
+        items = ", ".join(f"{k} {tuple(p)} at {100 * r:.2g}%" for p, k, r in junctions)
         reason = ("intercalation: cell junctions head for a T1, which the fixed topology cannot make "
                   f"(cells, length left: {items})")
     else:
@@ -264,7 +266,6 @@ def collapse_mechanism(mono: Monolayer, quality: dict) -> tuple[str, bool, str]:
                   f"apical or basal face below {100 * CONSTRICTED_FACE:g}% of its area, only triangles "
                   "inside faces degenerated (a finer refinement or the slaved parametrisation)")
     rim = set(np.unique(mono.face_cells[mono.face_kind == BOUNDARY, 0]).tolist())
-    cells = set(quality["collapsed_cells"])
     at_rim = bool(cells) and cells <= rim
     if at_rim:
         reason += "; every collapsed cell is on the rim: the pattern or the load reaches it (a larger patch)"

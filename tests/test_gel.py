@@ -227,14 +227,14 @@ def test_standard_tetrahedra_lock_and_the_nodal_formulation_does_not():
 
 def test_a_tolerance_below_round_off_ends_as_a_reported_stall():
     """Asking for a gradient below the round-off floor is not 'converged' and does not spin
-    until max_iter (50 in ``solve_layer``): the solver stops after a few non-progressing
-    steps and says why. Below the floor the line search still finds steps that lower the
-    gradient in its last digits now and then, so how many steps that takes depends on the
-    round-off of the products."""
+    until max_iter (50 in ``solve_layer``): the solver stops well before it and says why.
+    Below the floor the line search still finds steps that lower the gradient in its last
+    digits now and then, so how many steps that takes depends on the round-off of the
+    products (15-31 measured)."""
     r = solve_layer(4, 0.499, gtol_rel=1e-12)
     res = r["res"]
     assert not res.success and res.status == 4 and "stalled" in res.message
-    assert res.nit < 50
+    assert res.nit < 40
 
 
 def test_punch_benchmark_solvers_agree():

@@ -222,6 +222,12 @@ def test_a_collapse_is_told_apart_as_extrusion_intercalation_or_mesh_artefact():
     q = mesh_quality(mono, x, X)
     assert q["collapsed"] and q["collapse_mechanism"] == "mesh" and "mesh artefact" in q["collapse_reason"]
     assert q["min_junction_ratio"] > 0.1
+    # a constricted apex elsewhere (already there at the start) does not make this an extrusion
+    _, y = _shrunk_apex(mono, 0.05)
+    y[v] = y[w] + 0.005 * (X[v] - X[w])
+    q = mesh_quality(mono, y, _shrunk_apex(mono, 0.05)[1])
+    assert q["constricted_cells"] == [0] and 0 not in q["collapsed_cells"]
+    assert q["collapsed"] and q["collapse_mechanism"] == "mesh", q["collapse_reason"]
     # nothing collapsed: no mechanism
     q = mesh_quality(mono, X, X)
     assert not q["collapsed"] and q["collapse_mechanism"] == "" and q["collapse_reason"] == ""

@@ -409,18 +409,25 @@ def test_assembled_element_products_are_the_block_products(case):
     the blocks' dtype. Element DOFs that are not whole nodes fall back to block products."""
     from cryptinfer.solver.precond import ElementHessian, _assembled_csr
     energy, x, params = _vertex_setup(seed=5) if case == "vertex" else _gel_setup("nodal")
+    held = np.zeros((len(x), 3), bool)
+    held[::3, 2] = held[1::5] = True                 # some coordinates and whole nodes fixed
+    for dofs in (DofMap.from_masks(len(x)), DofMap.from_masks(len(x), held=held)):
+        z = dofs.gather(x)
+        v = torch.randn(dofs.n_free, generator=torch.Generator().manual_seed(6), dtype=D)
+        ops = {}
+        for mode, asm in (("element", True), ("element", False), ("reverse", True)):
+            ob = Objective(energy, params, dofs, x, hvp_mode=mode, assembled=asm)
+            ob.set_point(z)
+            ops[(mode, asm)] = ob
+        assert ops[("element", True)]._op.A is not None and ops[("element", False)]._op.A is None
+        hv = ops[("element", False)].hvp(v)
+        assert torch.allclose(ops[("element", True)].hvp(v), hv, rtol=1e-13, atol=1e-13)
+        assert torch.allclose(ops[("reverse", True)].hvp(v), hv, rtol=1e-10, atol=1e-12)
     dofs = DofMap.from_masks(len(x))
-    z = dofs.gather(x)
     v = torch.randn(dofs.n_free, generator=torch.Generator().manual_seed(6), dtype=D)
-    ops = {}
-    for mode, asm in (("element", True), ("element", False), ("reverse", True)):
-        ob = Objective(energy, params, dofs, x, hvp_mode=mode, assembled=asm)
-        ob.set_point(z)
-        ops[(mode, asm)] = ob
-    assert ops[("element", True)]._op.A is not None and ops[("element", False)]._op.A is None
-    hv = ops[("element", False)].hvp(v)
-    assert torch.allclose(ops[("element", True)].hvp(v), hv, rtol=1e-13, atol=1e-13)
-    assert torch.allclose(ops[("reverse", True)].hvp(v), hv, rtol=1e-10, atol=1e-12)
+    ops[("element", True)] = ob = Objective(energy, params, dofs, x, hvp_mode="element")
+    ob.set_point(dofs.gather(x))
+    hv = ops[("element", True)].hvp(v)
     blocks = element_blocks(energy, x, params)
     A32 = _assembled_csr([(d, H.float()) for d, H in blocks], 3 * len(x))
     A64 = ops[("element", True)]._op.A      # every DOF free: v is the full vector

@@ -243,7 +243,7 @@ def newton_cg(obj: Objective, z0: torch.Tensor, gtol: float, options: NewtonOpti
         # no progress: max|grad| not lowered by 0.1%, with a step too short to matter or an
         # energy that changed only in its round-off
         idle = t < 1e-6 or abs(f - f_old) <= 100 * eps * max(abs(f_old), 1e-300)
-        stall = stall + 1 if (idle and gnew >= 0.999 * gmax) else 0
+        stall = stall + 1 if (idle and gnew >= 0.999 * gmax and gnew > gtol) else 0
         if stall >= options.max_stall:
             status, message = 4, (f"stalled at Newton step {k + 1}: {stall} steps without lowering max|grad| = "
                                   f"{gnew:.3e} (gtol = {gtol:.3e}), each shorter than 1e-6 or changing the energy "

@@ -129,7 +129,8 @@ _ORDERING = StructureCache(4)      # CSC pattern of the reduced A -> fill-reduci
 
 
 def clear_caches() -> None:
-    """Forget the kept assembly maps, orderings and low-rank merges
+    """Forget the kept assembly maps (with their index tensors on each device the element
+    products used), orderings and low-rank merges
     (:meth:`~cryptinfer.energy.base.LowRank.coalesced`; they hold arrays the size of the blocks)."""
     from ..energy.base import _COALESCE
     _ASSEMBLY.clear()
@@ -209,8 +210,8 @@ class ElementHessian:
     fraction of the cost.
 
     ``assembled=True`` sums the blocks once into a sparse CSR matrix (3N, 3N) on the blocks'
-    device (the assembly map is kept per DOF pattern, shared with the preconditioner's
-    assembly), and each product is one sparse mat-vec: a node's entries are stored once
+    device (the assembly map is kept per tuple of DOF index tensors, shared with the
+    preconditioner's assembly where it sums the same blocks), and each product is one sparse mat-vec: a node's entries are stored once
     instead of once per element that holds it (a triangle mesh's 81 entries per triangle
     against about 30 per node row, a tetrahedral mesh's 144 per tet against about 45), so a
     product reads several times less memory. The sum costs about one product. Without it (or
@@ -382,22 +383,36 @@ def _cached_assembly_map(blocks, n3):
     """:func:`_assembly_map` of ``blocks``, kept per tuple of DOF index tensors (the same
     objects at every build for a given topology, see
     :func:`~cryptinfer.energy.base.element_dofs`); blocks with fresh index tensors just
-    recompute it. Returns the cache entry: ``[pos, indptr, indices, {device: torch copies}]``."""
+    recompute it. Returns the cache entry: ``[pos, indptr, indices, {device: torch copies}]``,
+    or ``[None]`` where the DOFs are not whole nodes."""
     dof_ids = tuple(dof for dof, _ in blocks)
     key = (n3,) + tuple(id(d) for d in dof_ids)
     amap = _ASSEMBLY.get(key, lambda ref: len(ref) == len(dof_ids) and all(a is b for a, b in zip(ref, dof_ids)))
     if amap is None:
-        amap = _ASSEMBLY.put(key, dof_ids, [*_assembly_map(blocks, n3), {}])
+        amap = _ASSEMBLY.put(key, dof_ids, [*_assembly_map(blocks, n3), {}] if _node_major(blocks) else [None])
     return amap
+
+
+def _node_major(blocks) -> bool:
+    """Whether every block's DOFs are whole nodes, node-major xyz (what :func:`_assembly_map`
+    maps)."""
+    for dof, _ in blocks:
+        d = dof.cpu().numpy()
+        nodes = d[:, 0::3] // 3
+        if d.shape[1] != 3 * nodes.shape[1] or not np.array_equal(
+                d, (3 * nodes[:, :, None] + np.arange(3)).reshape(d.shape)):
+            return False
+    return True
 
 
 def _assembled_csr(blocks, n3):
     """``sum_e P_e^T H_e P_e`` (3N, 3N) as a torch sparse CSR tensor on the blocks' device
-    and dtype; ``None`` when a group's DOFs are not whole nodes (node-major xyz)."""
+    and dtype; ``None`` when a group's DOFs are not whole nodes (node-major xyz; kept as such
+    per pattern, so that it is found out once). The index tensors are kept with the map, per
+    device, until :func:`clear_caches`."""
     H0 = blocks[0][1]
-    try:
-        amap = _cached_assembly_map(blocks, n3)
-    except ValueError:
+    amap = _cached_assembly_map(blocks, n3)
+    if amap[0] is None:
         return None
     on = amap[3].get(H0.device)
     if on is None:
@@ -414,7 +429,10 @@ def _assemble(blocks, dofs):
     """``B^T (sum_e P_e^T H_e P_e) B`` as a scipy CSC matrix over the reduced DOFs (the
     block-to-CSR map from :func:`_cached_assembly_map`)."""
     n3 = 3 * dofs.n_nodes
-    pos, indptr, indices, _ = _cached_assembly_map(blocks, n3)
+    amap = _cached_assembly_map(blocks, n3)
+    if amap[0] is None:
+        raise ValueError("element DOFs must be the three coordinates of each node, node-major")
+    pos, indptr, indices, _ = amap
     vals = np.concatenate([H.detach().cpu().numpy().reshape(-1) for _, H in blocks])
     data = np.bincount(pos, weights=vals, minlength=len(indices))
     A = sp.csr_matrix((data, indices, indptr), shape=(n3, n3))
