@@ -10,7 +10,7 @@ import torch
 
 from .energy import Energy, LineTension, MembraneRegulariser, SurfaceTension, Topology, VolumePenalty
 from .geometry import cell_volumes, edge_lengths, triangle_areas, triangle_normals
-from .mesh import APICAL, BASAL, BOUNDARY, FACE_KIND_NAMES, Monolayer
+from .mesh import APICAL, BASAL, FACE_KIND_NAMES, Monolayer
 from .solver.dofs import DofMap
 from .solver.slaved import slaved_dofs
 
@@ -265,8 +265,7 @@ def collapse_mechanism(mono: Monolayer, quality: dict) -> tuple[str, bool, str]:
         reason = (f"a mesh artefact: no cell junction below {100 * SHRUNK_JUNCTION:g}% of its length and no "
                   f"apical or basal face below {100 * CONSTRICTED_FACE:g}% of its area, only triangles "
                   "inside faces degenerated (a finer refinement or the slaved parametrisation)")
-    rim = set(np.unique(mono.face_cells[mono.face_kind == BOUNDARY, 0]).tolist())
-    at_rim = bool(cells) and cells <= rim
+    at_rim = bool(cells) and cells <= set(mono.rim_cells.tolist())
     if at_rim:
         reason += "; every collapsed cell is on the rim: the pattern or the load reaches it (a larger patch)"
     return kind, at_rim, reason

@@ -31,11 +31,9 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from cryptinfer.benchmark import markdown_table
-from cryptinfer.mesh import BOUNDARY
 from cryptinfer.scene import SceneError, default_scene
 from cryptinfer.scene.profiles import neumann_margin, pattern_clearance, tension_pattern
 from cryptinfer.scene.run import build_monolayer_from_scene, simulate
@@ -63,7 +61,7 @@ def classify(sim) -> tuple[str, str]:
         return "converged", ""
     q = res.quality
     if q.get("collapsed"):
-        rim = set(np.unique(mono.face_cells[mono.face_kind == BOUNDARY, 0]).tolist())
+        rim = set(mono.rim_cells.tolist())
         cells = set(q["collapsed_cells"])
         where = "rim cells" if cells <= rim else ("rim and inner cells" if cells & rim else "inner cells")
         # the mechanism (cryptinfer.model.collapse_mechanism): extrusion, intercalation or mesh

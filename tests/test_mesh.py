@@ -41,6 +41,7 @@ def test_faces_and_masks():
     assert r.min() > 1.1  # outer rim only (central-cell vertices sit at 0.577)
     assert (m.face_cells[m.face_kind == LATERAL] >= 0).all()
     assert (m.face_cells[m.face_kind == BOUNDARY, 1] == -1).all()
+    assert m.rim_cells.tolist() == list(range(1, 7))   # ring 1 of a 7-cell patch
 
 
 def test_neighbouring_faces_share_edge_nodes():

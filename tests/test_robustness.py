@@ -178,7 +178,7 @@ def test_a_collapse_is_told_apart_as_extrusion_intercalation_or_mesh_artefact():
     only when both are rim cells; a node inside a lateral face moved onto its neighbour, the
     cells keeping their shape, a mesh artefact; and the solver's collapse message carries it."""
     import torch
-    from cryptinfer.mesh import BOUNDARY, LATERAL
+    from cryptinfer.mesh import LATERAL
     from cryptinfer.solver.relax import _collapse_account
     mono = hex_monolayer(2, width=6.0, height=18.0, n=2)
     X = torch.tensor(mono.X)
@@ -189,7 +189,7 @@ def test_a_collapse_is_told_apart_as_extrusion_intercalation_or_mesh_artefact():
     assert "extrusion" in _collapse_account(q) and "junctions shrunk with it" in _collapse_account(q)
 
     coarse = hex_monolayer(2, width=6.0, height=18.0, n=1)   # an edge is a whole junction
-    rim = set(np.unique(coarse.face_cells[coarse.face_kind == BOUNDARY, 0]).tolist())
+    rim = set(coarse.rim_cells.tolist())
     both = coarse.edge_cells.min(1) >= 0
     apical = np.nonzero((coarse.edge_kind == APICAL) & both)[0]
     inner = next(j for j in apical if not set(coarse.edge_cells[j].tolist()) & rim)

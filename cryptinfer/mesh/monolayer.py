@@ -121,6 +121,12 @@ class Monolayer:
         return np.bincount(self.tri_face, weights=t, minlength=self.n_faces)
 
     @property
+    def rim_cells(self) -> np.ndarray:
+        """(R,) int64 sorted cells on the patch's outermost ring: the owners of a boundary
+        (outer lateral) face."""
+        return np.unique(self.face_cells[self.face_kind == BOUNDARY, 0]).astype(np.int64)
+
+    @property
     def tri_cells(self) -> np.ndarray:
         """(T, 2) owning cells of each triangle (``-1`` where none)."""
         return self.face_cells[self.tri_face]

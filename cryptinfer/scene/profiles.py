@@ -405,7 +405,6 @@ def pattern_clearance(scene: Scene, mono: Monolayer, rows: float | None = None) 
         feats.pop("apical peak")
     feature = max(feats, key=feats.get) if feats else None
     reach = feats.get(feature, 0.0)
-    from ..mesh import BOUNDARY
-    rim = np.unique(mono.face_cells[mono.face_kind == BOUNDARY, 0])
+    rim = mono.rim_cells
     return {"ok": reach <= patch - rows or feature is None, "reach": float(reach), "patch": patch,
             "feature": feature, "rim_cells": rim.tolist(), "rows": float(rows)}
