@@ -407,7 +407,7 @@ def test_assembled_element_products_are_the_block_products(case):
     the batched block products and double backward, on the vertex model's mixed element
     sizes (triangles, edges, the regulariser) and the gel's tets; in float32 the CSR keeps
     the blocks' dtype. Element DOFs that are not whole nodes fall back to block products."""
-    from cryptinfer.solver.precond import ElementHessian, _assembled_csr
+    from cryptinfer.solver.precond import ElementHessian, _assemble, _assembled_csr
     energy, x, params = _vertex_setup(seed=5) if case == "vertex" else _gel_setup("nodal")
     held = np.zeros((len(x), 3), bool)
     held[::3, 2] = held[1::5] = True                 # some coordinates and whole nodes fixed
@@ -441,6 +441,8 @@ def test_assembled_element_products_are_the_block_products(case):
     w = torch.zeros(dofs.n_free, dtype=D)
     w[[0, 4, 8]] = torch.tensor([1.0, 2.0, 3.0], dtype=D)
     assert torch.equal(op(w), w)
+    with pytest.raises(ValueError, match="node-major"):     # the preconditioner's assembly needs nodes
+        _assemble(odd, dofs)
 
 
 def test_preconditioner_blocks_auto_resolution_and_the_same_equilibrium():

@@ -211,10 +211,10 @@ class ElementHessian:
 
     ``assembled=True`` sums the blocks once into a sparse CSR matrix (3N, 3N) on the blocks'
     device (the assembly map is kept per tuple of DOF index tensors, shared with the
-    preconditioner's assembly where it sums the same blocks), and each product is one sparse mat-vec: a node's entries are stored once
-    instead of once per element that holds it (a triangle mesh's 81 entries per triangle
-    against about 30 per node row, a tetrahedral mesh's 144 per tet against about 45), so a
-    product reads several times less memory. The sum costs about one product. Without it (or
+    preconditioner's assembly where it sums the same blocks), and each product is one sparse
+    mat-vec: a node's entries are stored once instead of once per element that holds it (a
+    triangle mesh's 81 entries per triangle against about 30 per node row, a tetrahedral
+    mesh's 144 per tet against about 45), so a product reads several times less memory. The sum costs about one product. Without it (or
     where the DOFs are not whole nodes), one batched small mat-vec and a scatter per product.
     The two give the same operator up to the order of summation (round-off).
     """
@@ -339,7 +339,8 @@ class _SparseLU:
 def _assembly_map(blocks, n3):
     """CSR structure of ``sum_e P_e^T H_e P_e`` (3N, 3N) and the position of every block
     entry (row-major, blocks in order) in its data array: ``(pos, indptr, indices)``, pos
-    int32 where the entries fit, the CSR arrays int64.
+    int32 where the entries fit, the CSR arrays int64; ``None`` where a block's DOFs are not
+    the three coordinates of each of its nodes, node-major.
 
     Built from the node pairs that share an element (``sum_e k_e^2`` of them) rather than
     from every DOF entry (9x as many): the unique, sorted node pairs ``(I, J)`` give each
@@ -353,7 +354,7 @@ def _assembly_map(blocks, n3):
         nodes = d[:, 0::3] // 3                                    # (E, k)
         k = nodes.shape[1]
         if m != 3 * k or not np.array_equal(d, (3 * nodes[:, :, None] + np.arange(3)).reshape(E, m)):
-            raise ValueError("element DOFs must be the three coordinates of each node, node-major")
+            return None                                            # not whole nodes, node-major xyz
         groups.append((E, k))
         keys.append((nodes[:, :, None] * N + nodes[:, None, :]).reshape(-1))
     pairs, inv = np.unique(np.concatenate(keys), return_inverse=True)
@@ -389,20 +390,9 @@ def _cached_assembly_map(blocks, n3):
     key = (n3,) + tuple(id(d) for d in dof_ids)
     amap = _ASSEMBLY.get(key, lambda ref: len(ref) == len(dof_ids) and all(a is b for a, b in zip(ref, dof_ids)))
     if amap is None:
-        amap = _ASSEMBLY.put(key, dof_ids, [*_assembly_map(blocks, n3), {}] if _node_major(blocks) else [None])
+        m = _assembly_map(blocks, n3)
+        amap = _ASSEMBLY.put(key, dof_ids, [None] if m is None else [*m, {}])
     return amap
-
-
-def _node_major(blocks) -> bool:
-    """Whether every block's DOFs are whole nodes, node-major xyz (what :func:`_assembly_map`
-    maps)."""
-    for dof, _ in blocks:
-        d = dof.cpu().numpy()
-        nodes = d[:, 0::3] // 3
-        if d.shape[1] != 3 * nodes.shape[1] or not np.array_equal(
-                d, (3 * nodes[:, :, None] + np.arange(3)).reshape(d.shape)):
-            return False
-    return True
 
 
 def _assembled_csr(blocks, n3):
