@@ -408,8 +408,11 @@ def _assembled_csr(blocks, n3):
     if on is None:
         on = amap[3][H0.device] = tuple(torch.as_tensor(a, device=H0.device) for a in amap[:3])
     pos, indptr, indices = on
-    vals = torch.cat([H.detach().reshape(-1) for _, H in blocks])
-    data = torch.zeros(len(indices), dtype=H0.dtype, device=H0.device).index_add_(0, pos, vals)
+    data = torch.zeros(len(indices), dtype=H0.dtype, device=H0.device)
+    o = 0
+    for _, H in blocks:   # group by group: no concatenated copy of every block
+        data.index_add_(0, pos[o:o + H.numel()], H.detach().reshape(-1))
+        o += H.numel()
     with warnings.catch_warnings():   # "sparse CSR support is in beta": mv is all that is used
         warnings.simplefilter("ignore", UserWarning)
         return torch.sparse_csr_tensor(indptr, indices, data, (n3, n3))
