@@ -133,6 +133,15 @@ def test_gel_margin_smoke(tmp_path):
     assert res["rows"][0]["substrate"] == "rigid"
 
 
+def test_collapse_paths_smoke(tmp_path):
+    res = _load("collapse_paths").main(tmp_path, smoke=True)
+    assert all((tmp_path / f"collapse_paths.{e}").exists() for e in ("json", "md", "png"))
+    (run,) = res["runs"]
+    assert run["mechanism"] == "intercalation" and run["item"]["what"].startswith("basal junction")
+    assert run["steps"][-1]["ratio"] < 0.01 and run["energy_falls"]
+    assert run["scene"]["tissue"]["rings"] == 3 and run["scene"]["solver"]["continuation"] == 0
+
+
 def test_robustness_map_smoke(tmp_path):
     res = _load("robustness_map").main(tmp_path, smoke=True)
     assert (tmp_path / "robustness_map.json").exists() and (tmp_path / "robustness_map.png").exists()

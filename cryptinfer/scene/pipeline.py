@@ -274,7 +274,8 @@ def build(scene: Scene, device=None, profile=None, allow_large: bool = False) ->
 def solve(built: Built, callback=None, rigid_start=None) -> Solved:
     """Relax a built scene to its equilibrium.
 
-    ``callback``: called with a dict after every outer step. ``rigid_start``: for a gel scene
+    ``callback``: called after every outer step with :func:`~cryptinfer.solver.relax`'s dict
+    (the step's history entry and ``x``). ``rigid_start``: for a gel scene
     with ``start = "rigid"``, an already converged rigid-substrate result of the same tissue
     and tensions, used instead of relaxing it again.
     """

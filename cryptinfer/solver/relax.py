@@ -210,7 +210,9 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
     params : parameter mapping from ``model.params(...)`` (copied; multipliers updated in the copy).
     dofs : the constraints (``model.free_dofs()`` or ``model.rigid_substrate_dofs()``).
     x0 : (N, 3) start positions (default: the reference monolayer). Fixed DOFs keep x0.
-    callback : called with a dict after every outer step.
+    callback : called after every outer step with that step's ``history`` entry (outer step,
+        energy ``W``, residuals, step, Newton steps, regulariser modulus, smallest area ratio)
+        and ``x``, the (N, 3) positions after the step (the run's own tensor: copy it to keep it).
 
     Returns
     -------
@@ -347,7 +349,7 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
                   k, fW, "residual traction" if traction else "max|grad W|", gmax, step, res.nit,
                   quality["min_area_ratio"])
         if callback is not None:
-            callback(info)
+            callback({**info, "x": x})
         if quality["collapsed"]:
             message = (f"mesh collapsed at outer step {k}: cells {quality['collapsed_cells']}, faces "
                        f"{quality['collapsed_faces']} ({', '.join(quality['collapsed_face_kinds'])}); "

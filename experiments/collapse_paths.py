@@ -1,0 +1,204 @@
+"""The path to each collapse of docs/robustness.md: physical instability or discretisation?
+
+For each scene that collapses (the default pattern on 3 rings; a 0.6 basal ring on 6 rings;
+the Voronoi crypt of seed 0 on 6 rings) and each refinement, the crypt is relaxed on the
+rigid substrate with the default (elastic) rim, without coarse-to-fine continuation, so that
+every refinement follows its own path from the same undeformed monolayer. After every outer
+step the script records the energy ``W`` (nN um), the residual traction (kPa), every cell
+junction's summed length (um; :func:`cryptinfer.model.junction_ratios`) and every apical
+and basal face's area (um^2). The item that collapses is the one the collapse report names
+first: the shortest junction for an intercalation, the smallest face for an extrusion
+(:func:`cryptinfer.model.collapse_mechanism`).
+
+What separates a physical instability of the fixed-topology model from an artefact:
+
+* the same junction or face shrinks at every refinement, to the same fraction at the same
+  outer step (an artefact depends on the mesh);
+* the energy falls at every outer step while it shrinks, and the energy released per unit of
+  shrinkage, ``f = dW/dl`` (nN, an effective tension of the junction: positive when
+  shortening it lowers the energy) or ``dW/dA`` (nN/um = mN/m, of the face), between the last
+  outer steps stays positive and does not fall
+  towards zero: the shrinkage is downhill all the way to zero length, so no equilibrium of
+  the fixed topology exists on that path (an equilibrium would need ``f -> 0`` before
+  ``l -> 0``);
+* the residual stays far above the tolerance (no stationary point is passed).
+
+``f`` also counts the relaxation of everything else in the step, so it bounds the
+junction's own tension from above; in the last steps the shrinking item dominates what
+moves. Writes ``collapse_paths.json`` (every step of every run, with the resolved scene)
+and ``collapse_paths.md``; docs/robustness.md shows the table.
+
+Reproduce::
+
+    python experiments/collapse_paths.py --out experiments/results/collapse_paths     # about 4 min on 2 cores
+    python experiments/collapse_paths.py --smoke                                     # 3 rings, refinement 1
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cryptinfer.benchmark import machine, markdown_table
+from cryptinfer.mesh.monolayer import APICAL, BASAL
+from cryptinfer.model import junction_ratios
+from cryptinfer.scene import default_scene
+from cryptinfer.scene.run import simulate
+
+#: (name, scene overrides, refinements)
+CASES = (
+    ("default pattern, 3 rings", {"tissue.rings": 3}, (1, 2, 3)),
+    ("basal ring 0.6, 6 rings", {"tissue.rings": 6, "tension.basal_peak": 0.6}, (1, 2)),
+    ("Voronoi seed 0, 6 rings", {"tissue.rings": 6, "tissue.tessellation": "voronoi", "tissue.seed": 0}, (1, 2)),
+)
+SMOKE = (("default pattern, 3 rings", {"tissue.rings": 3}, (1,)),)
+
+
+def _face_areas(mono, x):
+    """(F,) area of every face at ``x`` (um^2)."""
+    tri = np.asarray(mono.tri)
+    p = x.detach().double().cpu().numpy()
+    a = 0.5 * np.linalg.norm(np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]]), axis=1)
+    return np.bincount(mono.tri_face, weights=a, minlength=mono.n_faces)
+
+
+def run_case(name: str, overrides: dict, n: int) -> dict:
+    scene = default_scene().updated({**overrides, "tissue.refinement": n, "solver.continuation": 0,
+                                     "output.vtu": False, "output.png": False})
+    steps, xs = [], []
+
+    def record(info):
+        steps.append({k: info[k] for k in ("outer", "energy", "traction_residual", "step_max", "newton")})
+        xs.append(info["x"].detach().clone())
+
+    t0 = time.perf_counter()
+    sim = simulate(scene, callback=record)
+    wall = time.perf_counter() - t0
+    res, mono = sim.result, sim.mono
+    X0 = torch.tensor(np.array(mono.X), dtype=xs[0].dtype)
+    q = res.quality
+    out = {"case": name, "refinement": n, "success": bool(res.success), "message": res.message,
+           "wall_s": wall, "mechanism": q.get("collapse_mechanism", ""), "scene": scene.to_dict(),
+           "end": {k: q.get(k) for k in ("min_face_area_ratio", "constricted_cells", "constricted_face_kinds",
+                                         "min_junction_ratio", "shrunk_junctions", "shrunk_junction_kinds")}}
+    # the item that collapses: the report's first face (extrusion) or junction (intercalation)
+    if q.get("collapse_mechanism") == "extrusion":
+        cells = set(q["collapsed_cells"])
+        face = next(f for f, c in zip(q["constricted_faces"], q["constricted_cells"]) if c in cells)
+        size0 = float(mono.face_areas_reference[face])
+        sizes = [float(_face_areas(mono, x)[face]) for x in xs]
+        kind = ("apical" if mono.face_kind[face] == APICAL else "basal")
+        cell = int(mono.face_cells[face, 0])
+        out["item"] = {"what": f"cell {cell}'s {kind} face", "face": int(face), "cells": [cell],
+                       "unit": "um^2", "reference": size0}
+    else:
+        pairs0, kinds0, _ = junction_ratios(mono, X0, X0)
+        target = tuple(sorted(q["shrunk_junctions"][0])) if q.get("shrunk_junctions") else None
+        if target is None:   # converged or no shrunk junction: follow the shortest one at the end
+            _, _, r = junction_ratios(mono, xs[-1], X0)
+            j = int(np.argmin(r))
+        else:
+            kind_id = APICAL if q["shrunk_junction_kinds"][0] == "apical" else BASAL
+            j = int(np.nonzero((pairs0[:, 0] == target[0]) & (pairs0[:, 1] == target[1]) & (kinds0 == kind_id))[0][0])
+        l0 = _summed_lengths(mono, X0)[j]
+        sizes = [float(_summed_lengths(mono, x)[j]) for x in xs]
+        cells = [int(c) for c in pairs0[j]]
+        out["item"] = {"what": f"{'apical' if kinds0[j] == APICAL else 'basal'} junction {tuple(cells)}",
+                       "cells": cells, "unit": "um", "reference": float(l0)}
+    # where the item sits: its cells' distance from the axis (cell widths)
+    r = np.linalg.norm(np.asarray(mono.cell_centres), axis=1) / mono.width
+    out["item"]["cell_radius"] = [float(r[c]) for c in out["item"]["cells"]]
+    for s, size in zip(steps, sizes):
+        s["size"] = size
+        s["ratio"] = size / out["item"]["reference"]
+    # energy released per unit of shrinkage between successive outer steps (dW/dl > 0: downhill)
+    for a, b in zip(steps[:-1], steps[1:]):
+        ds = b["size"] - a["size"]
+        b["release"] = (b["energy"] - a["energy"]) / ds if ds < 0 else None
+    out["steps"] = steps
+    out["energy_falls"] = bool(all(b["energy"] <= a["energy"] for a, b in zip(steps[:-1], steps[1:])))
+    return out
+
+
+def _summed_lengths(mono, x):
+    """(J,) every cell junction's summed sub-edge length at ``x`` (um), in the order of
+    :func:`~cryptinfer.model.junction_ratios`."""
+    X0 = torch.tensor(np.array(mono.X), dtype=x.dtype)
+    _, _, r = junction_ratios(mono, x, X0)
+    e = np.asarray(mono.edges)
+    p0 = np.asarray(mono.X)
+    l0 = np.linalg.norm(p0[e[:, 0]] - p0[e[:, 1]], axis=1)
+    cells = np.sort(np.asarray(mono.edge_cells), axis=1)
+    key = np.column_stack([np.asarray(mono.edge_kind), cells])
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    return r * np.bincount(inv.reshape(-1), weights=l0)
+
+
+def _row(r: dict) -> dict:
+    st = r["steps"]
+    rel = [s["release"] for s in st if s.get("release") is not None]
+    mid = st[len(st) // 2]
+    item = r["item"]
+    where = " / ".join(f"{v:.2g}" for v in item["cell_radius"])
+    return {"case": r["case"], "n": r["refinement"], "outcome": r["mechanism"] or ("converged" if r["success"] else "failed"),
+            "item (cells at r, cell widths)": f"{item['what']} ({where})", "outer steps": len(st),
+            "left: step 1 / middle / last": f"{st[0]['ratio']:.3g} / {mid['ratio']:.3g} / {st[-1]['ratio']:.3g}",
+            "W falls": "yes" if r["energy_falls"] else "no",
+            "dW/d(length or area): step 2; last 3": (f"{rel[0]:.3g}; " + " / ".join(f"{v:.3g}" for v in rel[-3:])
+                                                      + (" nN" if item["unit"] == "um" else " mN/m")) if rel else "",
+            "residual (kPa)": f"{st[-1]['traction_residual']:.2e}", "wall (s)": round(r["wall_s"], 1)}
+
+
+def main(out=None, smoke: bool = False) -> dict:
+    torch.set_num_threads(1)
+    runs = []
+    for name, ov, refs in (SMOKE if smoke else CASES):
+        for n in refs:
+            r = run_case(name, ov, n)
+            runs.append(r)
+            print(json.dumps(_row(r)), flush=True)
+    rows = [_row(r) for r in runs]
+    table = markdown_table(rows, list(rows[0]))
+    result = {"machine": machine("float64"), "runs": runs, "table": rows}
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "collapse_paths.json").write_text(json.dumps(result, indent=1, default=str))
+        (out / "collapse_paths.md").write_text(table + "\n")
+        _figure(out / "collapse_paths.png", runs)
+    print(table)
+    return result
+
+
+def _figure(path, runs):
+    """One panel per case: the collapsing item's fraction left (log) against the outer step,
+    one line per refinement."""
+    from cryptinfer.plots import _figure as figure
+    cases = list(dict.fromkeys(r["case"] for r in runs))
+    fig = figure(figsize=(3.2 * len(cases), 3.2))
+    for k, case in enumerate(cases):
+        ax = fig.add_subplot(1, len(cases), k + 1)
+        for r in runs:
+            if r["case"] == case:
+                st = r["steps"]
+                ax.semilogy([s["outer"] for s in st], [s["ratio"] for s in st], marker="o", ms=3,
+                            label=f"n = {r['refinement']}: {r['item']['what']}")
+        ax.set_title(case, fontsize=9)
+        ax.set_xlabel("outer step")
+        if k == 0:
+            ax.set_ylabel("fraction left (length or area)")
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", default=None, help="folder for collapse_paths.json and .md")
+    ap.add_argument("--smoke", action="store_true", help="3 rings at refinement 1 only")
+    a = ap.parse_args()
+    main(a.out, a.smoke)
