@@ -15,7 +15,8 @@ the start. Each solver runs in a fresh process: the package's Newton-CG with its
 preconditioner (``amg``: one smoothed-aggregation V-cycle, the projected-Newton step where CG
 meets negative curvature), its sparse-LU one and a Jacobi one, and its L-BFGS-B peer (scipy on the same torch energy
 and gradient, to the same tolerance). Columns: wall time (mesh to answer), Newton steps (or
-L-BFGS iterations), CG iterations per Newton step, the punch force (units of ``E`` times the
+L-BFGS iterations), CG iterations per Newton step, the peer's restarts (from where its line
+search stopped without a decrease, with an empty memory: :func:`cryptinfer.gel.verify._lbfgs`), the punch force (units of ``E`` times the
 unit area; every solver must give the same), peak memory, and each run's time over the
 L-BFGS-B peer's at the same size (``success`` says whether a run reached the tolerance; the
 peer's ratio is given where it stopped short of it too).
@@ -30,7 +31,7 @@ from pathlib import Path
 from cryptinfer.benchmark import machine, markdown_table, run_fresh, write_json
 
 COLUMNS = ["n", "tets", "free_dofs", "method", "precond", "success", "wall_s", "newton", "cg_per_newton", "nproj_cg",
-           "force", "peak_rss_MB", "time_over_lbfgs", "conditions"]
+           "restarts", "force", "peak_rss_MB", "time_over_lbfgs", "conditions"]
 
 _CHILD = """
 import json, sys, torch

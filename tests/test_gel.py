@@ -240,13 +240,12 @@ def test_a_tolerance_below_round_off_ends_as_a_reported_stall():
 def test_punch_benchmark_solvers_agree():
     """The frictionless punch (docs/benchmarks.md): Newton-CG with the LU and the Jacobi
     preconditioner and the L-BFGS-B peer end at the same equilibrium (the same punch force and
-    energy), the gel pushes back, and stiffening the gel raises the force. On this small cube
-    the benchmark's tolerance (1e-8 of the start's gradient) is at the round-off floor of the
-    energy values that L-BFGS-B's line search compares, which it reaches or not depending
-    on the machine's floating-point kernels; the peer is asked for 1e-7."""
+    energy), the gel pushes back, and stiffening the gel raises the force; all reach the
+    benchmark's tolerance (1e-8 of the start's gradient), the peer restarting where its line
+    search stops without a decrease."""
     from cryptinfer.gel.verify import solve_punch
     rs = [solve_punch(4, method="newton-cg", precond="lu"), solve_punch(4, method="newton-cg", precond="jacobi"),
-          solve_punch(4, method="l-bfgs-b", gtol_rel=1e-7)]
+          solve_punch(4, method="l-bfgs-b")]
     assert all(r["success"] for r in rs) and rs[0]["tets"] == 6 * 4**3
     f = [r["force"] for r in rs]
     assert f[0] > 0 and max(abs(v - f[0]) for v in f) < 1e-6 * f[0]

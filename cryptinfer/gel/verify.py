@@ -27,11 +27,18 @@ from .mesh import extrude_gel, rectangle_triangulation
 __all__ = ["solve_layer", "solve_punch"]
 
 
-def _lbfgs(obj, z0, gtol, u_scale, f_scale):
+def _lbfgs(obj, z0, gtol, u_scale, f_scale, restarts: int = 20):
     """scipy L-BFGS-B on ``(f(z0 + u_scale y) - f0) / f_scale`` (a well-scaled problem: its
     first trial step has the size of the expected displacement, not of the gradient's
     inverse, which would invert the mesh); a trial point with an inverted element gets a huge
-    finite value, from which scipy's line search backs off (at ``+inf`` it stops)."""
+    finite value, from which scipy's line search backs off (at ``+inf`` it stops).
+
+    scipy stops when a line search returns no decrease (``ftol = 0``: "relative reduction
+    of f <= factr * epsmch") or fails ("abnormal termination"), which a stale curvature
+    memory can cause far above the tolerance; the peer then restarts from where it
+    stopped with an empty memory, at most ``restarts`` times, until the gradient is at
+    ``gtol`` or a restart makes no progress. ``nit`` counts every iteration, ``restarts``
+    the restarts taken."""
     import scipy.optimize as so
     from scipy.optimize import OptimizeResult
     T = lambda a: torch.as_tensor(a, dtype=z0.dtype, device=z0.device)
@@ -44,14 +51,23 @@ def _lbfgs(obj, z0, gtol, u_scale, f_scale):
             return 1e10, np.zeros_like(y)
         return (f - f0) / f_scale, g.cpu().numpy().astype(np.float64) * (u_scale / f_scale)
 
-    r = so.minimize(fun, np.zeros_like(zb), jac=True, method="L-BFGS-B",
-                    options={"maxiter": 20000, "maxfun": 40000, "gtol": gtol * u_scale / f_scale, "ftol": 0.0,
-                             "maxcor": 20})
-    r.x = zb + u_scale * r.x
-    f, g = obj.f_and_grad(T(r.x))
+    opts = {"maxiter": 20000, "maxfun": 40000, "gtol": gtol * u_scale / f_scale, "ftol": 0.0, "maxcor": 20}
+    y, nit, taken, fy = np.zeros_like(zb), 0, 0, 0.0
+    for attempt in range(restarts + 1):
+        r = so.minimize(fun, y, jac=True, method="L-BFGS-B", options=opts)
+        nit += int(r.nit)
+        progress = float(r.fun) < fy
+        y, fy = r.x, float(r.fun)
+        stuck = any(w in str(r.message).upper() for w in ("FACTR", "ABNORMAL"))   # not the pgtol stop
+        if stuck and progress and attempt < restarts and float(np.abs(r.jac).max()) > opts["gtol"]:
+            taken += 1
+            continue
+        break
+    x = zb + u_scale * y
+    f, g = obj.f_and_grad(T(x))
     ok = bool(float(g.abs().max()) <= gtol * 1.0000001)
-    return OptimizeResult(x=T(r.x), fun=f, success=ok, message=str(r.message), nit=int(r.nit), nhvp=0, ncg=0,
-                          nfev=obj.nfev, ngev=obj.ngev)
+    return OptimizeResult(x=T(x), fun=f, success=ok, message=str(r.message), nit=nit, nhvp=0, ncg=0,
+                          nfev=obj.nfev, ngev=obj.ngev, restarts=taken)
 
 
 def _minimise(method, obj, energy, params, dofs, x0, gtol, precond, options, u_scale, f_scale):
@@ -188,6 +204,6 @@ def solve_punch(n: int, nu: float = 0.49, E: float = 1.0, depth: float = 0.2, pa
     return {"n": n, "nu": nu, "method": method, "precond": precond if method == "newton-cg" else "-",
             "tets": gel.n_tets, "nodes": len(X), "free_dofs": int(z0.numel()), "success": bool(res.success),
             "force": force, "energy": float(W.detach()), "newton": int(res.nit), "ncg": int(res.get("ncg", 0)),
-            "nproj_cg": int(res.get("nproj_cg", 0)),
+            "nproj_cg": int(res.get("nproj_cg", 0)), "restarts": int(res.get("restarts", 0)),
             "nhvp": int(res.get("nhvp", 0)), "wall_time": time.perf_counter() - t0, "res": res,
             "dtype": str(dtype).replace("torch.", "")}
