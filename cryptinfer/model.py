@@ -303,26 +303,41 @@ def constricted_faces(mono: Monolayer, x: torch.Tensor, below: float = CONSTRICT
     return mono.face_kind[ab[low]], ab[low], r[order]
 
 
-def junction_ratios(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor):
-    """Cell-level junctions and their length relative to ``x_init``.
+def _junctions(mono: Monolayer):
+    """The junction of every edge: ``(keys (J, 3)`` (kind, cell, cell), ``of_edge (E,))``."""
+    cells = np.sort(np.asarray(mono.edge_cells), axis=1)
+    keys, of_edge = np.unique(np.column_stack([np.asarray(mono.edge_kind), cells]), axis=0, return_inverse=True)
+    return keys, of_edge.reshape(-1)
+
+
+def _summed_lengths(mono: Monolayer, x: torch.Tensor, of_edge: np.ndarray, n: int) -> np.ndarray:
+    e = torch.tensor(np.array(mono.edges), device=x.device)
+    with torch.no_grad():
+        le = edge_lengths(x, e).double().cpu().numpy()
+    return np.bincount(of_edge, weights=le, minlength=n)
+
+
+def junction_lengths(mono: Monolayer, x: torch.Tensor):
+    """Cell-level junctions and their length at ``x`` (N, 3).
 
     A junction is the apical or basal polygon edge between two cells: the chain of its ``n``
     sub-edges, whose summed length is measured (a rim cell's edges to the outside, cell
-    ``-1``, are grouped into one junction per cell and kind), so
-    that a junction heading for a T1 (cell intercalation, which the fixed topology cannot
-    make) shows as a whole, whatever its nodes inside do. Returns ``(pairs (J, 2) int64``
-    (the two cells, ascending), ``kinds (J,)`` (APICAL or BASAL), ``ratio (J,))`` float64
-    (current / initial summed length)."""
-    e = torch.tensor(np.array(mono.edges), device=x.device)
-    with torch.no_grad():
-        l1 = edge_lengths(x, e).cpu().numpy()
-        l0 = edge_lengths(x_init, e).cpu().numpy()
-    cells = np.sort(np.asarray(mono.edge_cells), axis=1)
-    key = np.column_stack([np.asarray(mono.edge_kind), cells])
-    uk, inv = np.unique(key, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    s1 = np.bincount(inv, weights=l1, minlength=len(uk))
-    s0 = np.bincount(inv, weights=l0, minlength=len(uk))
+    ``-1``, are grouped into one junction per cell and kind), so that a junction heading for
+    a T1 (cell intercalation, which the fixed topology cannot make) shows as a whole,
+    whatever its nodes inside do. Returns ``(pairs (J, 2) int64`` (the two cells,
+    ascending), ``kinds (J,)`` (APICAL or BASAL), ``lengths (J,))`` float64 (the unit of
+    ``x``), in an order fixed by the topology."""
+    keys, of_edge = _junctions(mono)
+    return keys[:, 1:].astype(np.int64), keys[:, 0].astype(np.int64), _summed_lengths(mono, x, of_edge, len(keys))
+
+
+def junction_ratios(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor):
+    """Cell-level junctions (:func:`junction_lengths`, in its order) and their length
+    relative to ``x_init``. Returns ``(pairs (J, 2) int64, kinds (J,), ratio (J,))`` float64
+    (current / initial summed length; 0 where not finite)."""
+    keys, of_edge = _junctions(mono)
+    s1 = _summed_lengths(mono, x, of_edge, len(keys))
+    s0 = _summed_lengths(mono, x_init, of_edge, len(keys))
     ratio = np.where(s0 > 0, s1 / np.where(s0 > 0, s0, 1.0), 1.0)
     ratio = np.where(np.isfinite(ratio), ratio, 0.0)
-    return uk[:, 1:].astype(np.int64), uk[:, 0].astype(np.int64), ratio
+    return keys[:, 1:].astype(np.int64), keys[:, 0].astype(np.int64), ratio

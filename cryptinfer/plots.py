@@ -22,12 +22,9 @@ _MISSING = "matplotlib is not installed: pip install cryptinfer[plot]"
 
 
 def have_matplotlib() -> bool:
-    """True if matplotlib can be imported."""
-    try:
-        import matplotlib  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    """True if matplotlib is installed (found on the import path)."""
+    import importlib.util
+    return importlib.util.find_spec("matplotlib") is not None
 
 
 def _figure(**kw):

@@ -5,7 +5,7 @@ the Voronoi crypt of seed 0 on 6 rings) and each refinement, the crypt is relaxe
 rigid substrate with the default (elastic) rim, without coarse-to-fine continuation, so that
 every refinement follows its own path from the same undeformed monolayer. After every outer
 step the script records the energy ``W`` (nN um), the residual traction (kPa), every cell
-junction's summed length (um; :func:`cryptinfer.model.junction_ratios`) and every apical
+junction's summed length (um; :func:`cryptinfer.model.junction_lengths`) and every apical
 and basal face's area (um^2). The item that collapses is the one the collapse report names
 first: the shortest junction for an intercalation, the smallest face for an extrusion
 (:func:`cryptinfer.model.collapse_mechanism`).
@@ -45,7 +45,7 @@ import torch
 
 from cryptinfer.benchmark import machine, markdown_table
 from cryptinfer.mesh.monolayer import APICAL, BASAL
-from cryptinfer.model import junction_ratios
+from cryptinfer.model import junction_lengths, junction_ratios
 from cryptinfer.scene import default_scene
 from cryptinfer.scene.run import simulate
 
@@ -96,7 +96,7 @@ def run_case(name: str, overrides: dict, n: int) -> dict:
         out["item"] = {"what": f"cell {cell}'s {kind} face", "face": int(face), "cells": [cell],
                        "unit": "um^2", "reference": size0}
     else:
-        pairs0, kinds0, _ = junction_ratios(mono, X0, X0)
+        pairs0, kinds0, _ = junction_lengths(mono, X0)
         target = tuple(sorted(q["shrunk_junctions"][0])) if q.get("shrunk_junctions") else None
         if target is None:   # converged or no shrunk junction: follow the shortest one at the end
             _, _, r = junction_ratios(mono, xs[-1], X0)
@@ -104,8 +104,8 @@ def run_case(name: str, overrides: dict, n: int) -> dict:
         else:
             kind_id = APICAL if q["shrunk_junction_kinds"][0] == "apical" else BASAL
             j = int(np.nonzero((pairs0[:, 0] == target[0]) & (pairs0[:, 1] == target[1]) & (kinds0 == kind_id))[0][0])
-        l0 = _summed_lengths(mono, X0)[j]
-        sizes = [float(_summed_lengths(mono, x)[j]) for x in xs]
+        l0 = junction_lengths(mono, X0)[2][j]
+        sizes = [float(junction_lengths(mono, x)[2][j]) for x in xs]
         cells = [int(c) for c in pairs0[j]]
         out["item"] = {"what": f"{'apical' if kinds0[j] == APICAL else 'basal'} junction {tuple(cells)}",
                        "cells": cells, "unit": "um", "reference": float(l0)}
@@ -122,20 +122,6 @@ def run_case(name: str, overrides: dict, n: int) -> dict:
     out["steps"] = steps
     out["energy_falls"] = bool(all(b["energy"] <= a["energy"] for a, b in zip(steps[:-1], steps[1:])))
     return out
-
-
-def _summed_lengths(mono, x):
-    """(J,) every cell junction's summed sub-edge length at ``x`` (um), in the order of
-    :func:`~cryptinfer.model.junction_ratios`."""
-    X0 = torch.tensor(np.array(mono.X), dtype=x.dtype)
-    _, _, r = junction_ratios(mono, x, X0)
-    e = np.asarray(mono.edges)
-    p0 = np.asarray(mono.X)
-    l0 = np.linalg.norm(p0[e[:, 0]] - p0[e[:, 1]], axis=1)
-    cells = np.sort(np.asarray(mono.edge_cells), axis=1)
-    key = np.column_stack([np.asarray(mono.edge_kind), cells])
-    _, inv = np.unique(key, axis=0, return_inverse=True)
-    return r * np.bincount(inv.reshape(-1), weights=l0)
 
 
 def _row(r: dict) -> dict:

@@ -164,6 +164,7 @@ def solve_punch(n: int, nu: float = 0.49, E: float = 1.0, depth: float = 0.2, pa
     the gel pushes back), ``energy``, ``newton`` (Newton steps or L-BFGS iterations),
     ``ncg`` (CG iterations on the Hessian), ``nproj_cg`` (the multigrid preconditioner's own CG
     iterations on negative curvature, :func:`~cryptinfer.solver.newton_cg.newton_cg`), ``nhvp``,
+    ``restarts`` (the peer's restarts, :func:`_lbfgs`), ``message`` (the solver's last stop),
     ``wall_time`` (s, mesh to answer), ``res``.
     """
     if method not in ("newton-cg", "l-bfgs-b"):
@@ -205,5 +206,6 @@ def solve_punch(n: int, nu: float = 0.49, E: float = 1.0, depth: float = 0.2, pa
             "tets": gel.n_tets, "nodes": len(X), "free_dofs": int(z0.numel()), "success": bool(res.success),
             "force": force, "energy": float(W.detach()), "newton": int(res.nit), "ncg": int(res.get("ncg", 0)),
             "nproj_cg": int(res.get("nproj_cg", 0)), "restarts": int(res.get("restarts", 0)),
+            "message": str(res.get("message", "")),
             "nhvp": int(res.get("nhvp", 0)), "wall_time": time.perf_counter() - t0, "res": res,
             "dtype": str(dtype).replace("torch.", "")}

@@ -131,7 +131,6 @@ class Equilibrium:
             obj = Objective(W, params, self.basis, self.x, hvp_mode="reverse")
             obj.set_point(torch.zeros(self.basis.n_free, dtype=self.x.dtype, device=self.x.device))
             M = build_preconditioner("lu", W, self.x, params, self.basis, block_kind=self.precond_blocks)
-            C = Ct = None
             if getattr(self.basis, "derivative_parts", None):
                 xx = self.x.detach().clone().requires_grad_(True)
                 g0 = self.force(self.x, self.theta()).detach()
@@ -145,6 +144,8 @@ class Equilibrium:
 
                 def Ct(w):
                     return self.basis.restrict(torch.autograd.grad(y, xx, w, retain_graph=True)[0].reshape(-1))
+            else:   # a basis that does not depend on x: K = B^T H B
+                C = Ct = None
             self._op = (obj, M, C, Ct)
         return self._op
 
