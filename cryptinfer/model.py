@@ -278,6 +278,16 @@ SHRUNK_JUNCTION = 0.1
 CONSTRICTED_FACE = 0.01
 
 
+def face_areas(mono: Monolayer, x: torch.Tensor, tri_areas=None) -> np.ndarray:
+    """(F,) float64 area of every face at ``x`` (N, 3), in the unit of ``x`` squared: the sum
+    of its triangles' areas (``tri_areas`` (T,) if already computed)."""
+    if tri_areas is None:
+        with torch.no_grad():
+            tri_areas = triangle_areas(x, torch.tensor(np.array(mono.tri), device=x.device))
+    a = tri_areas.detach().double().cpu().numpy()
+    return np.bincount(mono.tri_face, weights=a, minlength=mono.n_faces)
+
+
 def constricted_faces(mono: Monolayer, x: torch.Tensor, below: float = CONSTRICTED_FACE, count: int = 6,
                       tri_areas=None):
     """The apical and basal faces whose area at ``x`` (N, 3) is smallest against the
@@ -290,11 +300,7 @@ def constricted_faces(mono: Monolayer, x: torch.Tensor, below: float = CONSTRICT
     at most ``count`` faces below ``below``, smallest first, and every apical and basal
     face's ratio sorted ascending (its first ``k`` entries are those faces').
     """
-    if tri_areas is None:
-        with torch.no_grad():
-            tri_areas = triangle_areas(x, torch.tensor(np.array(mono.tri), device=x.device))
-    a = tri_areas.detach().double().cpu().numpy()
-    fa = np.bincount(mono.tri_face, weights=a, minlength=mono.n_faces)
+    fa = face_areas(mono, x, tri_areas)
     ab = np.nonzero((mono.face_kind == APICAL) | (mono.face_kind == BASAL))[0]
     r = fa[ab] / np.maximum(mono.face_areas_reference[ab], 1e-300)
     r = np.where(np.isfinite(r), r, 0.0)
@@ -334,7 +340,7 @@ def junction_lengths(mono: Monolayer, x: torch.Tensor):
 def junction_ratios(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor):
     """Cell-level junctions (:func:`junction_lengths`, in its order) and their length
     relative to ``x_init``. Returns ``(pairs (J, 2) int64, kinds (J,), ratio (J,))`` float64
-    (current / initial summed length; 0 where not finite)."""
+    (current / initial summed length; 1 where the initial length is 0, 0 where not finite)."""
     keys, of_edge = _junctions(mono)
     s1 = _summed_lengths(mono, x, of_edge, len(keys))
     s0 = _summed_lengths(mono, x_init, of_edge, len(keys))

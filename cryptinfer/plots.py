@@ -22,9 +22,13 @@ _MISSING = "matplotlib is not installed: pip install cryptinfer[plot]"
 
 
 def have_matplotlib() -> bool:
-    """True if matplotlib is installed (found on the import path)."""
-    import importlib.util
-    return importlib.util.find_spec("matplotlib") is not None
+    """True if matplotlib can be imported."""
+    import importlib
+    try:
+        importlib.import_module("matplotlib")
+    except ImportError:
+        return False
+    return True
 
 
 def _figure(**kw):

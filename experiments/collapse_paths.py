@@ -3,35 +3,37 @@
 For each scene that collapses (the default pattern on 3 rings; a 0.6 basal ring on 6 rings;
 the Voronoi crypt of seed 0 on 6 rings) and each refinement, the crypt is relaxed on the
 rigid substrate with the default (elastic) rim, without coarse-to-fine continuation, so that
-every refinement follows its own path from the same undeformed monolayer. After every outer
-step the script records the energy ``W`` (nN um), the residual traction (kPa), every cell
-junction's summed length (um; :func:`cryptinfer.model.junction_lengths`) and every apical
-and basal face's area (um^2). The item that collapses is the one the collapse report names
-first: the shortest junction for an intercalation, the smallest face for an extrusion
-(:func:`cryptinfer.model.collapse_mechanism`).
+every refinement follows its own path from the same undeformed monolayer. The item followed
+is the one the collapse report names first among the collapsed cells'
+(:func:`cryptinfer.model.collapse_mechanism`): a junction for an intercalation (its summed
+length, um; :func:`cryptinfer.model.junction_lengths`), an apical or basal face for an
+extrusion (its area, um^2; :func:`cryptinfer.model.face_areas`). After every outer step the
+script records the energy ``W`` (nN um), the residual traction (kPa) and the item's size.
 
 What separates a physical instability of the fixed-topology model from an artefact:
 
-* the same junction or face shrinks at every refinement, to the same fraction at the same
-  outer step (an artefact depends on the mesh);
-* the energy falls at every outer step while it shrinks, and the energy released per unit of
-  shrinkage, ``f = dW/dl`` (nN, an effective tension of the junction: positive when
-  shortening it lowers the energy) or ``dW/dA`` (nN/um = mN/m, of the face), between the last
-  outer steps stays positive and does not fall
-  towards zero: the shrinkage is downhill all the way to zero length, so no equilibrium of
+* the same junction or face shrinks at every refinement, along about the same path (an
+  artefact depends on the mesh);
+* the energy released per unit of shrinkage between outer steps, ``f = dW/dl`` (nN, an
+  effective tension of the junction: positive when shortening it lowers the energy) or
+  ``dW/dA`` (nN/um = mN/m, of the face), stays positive and does not fall towards zero as
+  the item does: the shrinkage is downhill all the way to zero size, so no equilibrium of
   the fixed topology exists on that path (an equilibrium would need ``f -> 0`` before
-  ``l -> 0``);
-* the residual stays far above the tolerance (no stationary point is passed).
+  ``l -> 0``); a step in which the item grows is counted (``grew``);
+* the residual stays far above the tolerance at every outer step (no stationary point is
+  passed).
 
-``f`` also counts the relaxation of everything else in the step, so it bounds the
-junction's own tension from above; in the last steps the shrinking item dominates what
-moves. Writes ``collapse_paths.json`` (every step of every run, with the resolved scene)
-and ``collapse_paths.md``; docs/robustness.md shows the table.
+``W`` itself falls at every outer step whatever the physics: each step minimises ``W`` plus a
+regulariser that is zero at the step's start, so it is no evidence. ``f`` counts the
+relaxation of everything else in the step too; it is the item's own tension only where the
+item dominates what moves, as in the last steps before a collapse. Writes
+``collapse_paths.json`` (every outer step of every run, with the resolved scene),
+``collapse_paths.md`` and ``collapse_paths.png``; docs/robustness.md shows the table.
 
 Reproduce::
 
-    python experiments/collapse_paths.py --out experiments/results/collapse_paths     # about 4 min on 2 cores
-    python experiments/collapse_paths.py --smoke                                     # 3 rings, refinement 1
+    python experiments/collapse_paths.py --out experiments/results/collapse_paths     # about 40 s on 2 cores
+    python experiments/collapse_paths.py --smoke                                     # 3 rings, refinements 1 and 2
 """
 from __future__ import annotations
 
@@ -45,7 +47,7 @@ import torch
 
 from cryptinfer.benchmark import machine, markdown_table
 from cryptinfer.mesh.monolayer import APICAL, BASAL
-from cryptinfer.model import junction_lengths, junction_ratios
+from cryptinfer.model import face_areas, junction_lengths, junction_ratios
 from cryptinfer.scene import default_scene
 from cryptinfer.scene.run import simulate
 
@@ -55,15 +57,7 @@ CASES = (
     ("basal ring 0.6, 6 rings", {"tissue.rings": 6, "tension.basal_peak": 0.6}, (1, 2)),
     ("Voronoi seed 0, 6 rings", {"tissue.rings": 6, "tissue.tessellation": "voronoi", "tissue.seed": 0}, (1, 2)),
 )
-SMOKE = (("default pattern, 3 rings", {"tissue.rings": 3}, (1,)),)
-
-
-def _face_areas(mono, x):
-    """(F,) area of every face at ``x`` (um^2)."""
-    tri = np.asarray(mono.tri)
-    p = x.detach().double().cpu().numpy()
-    a = 0.5 * np.linalg.norm(np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]]), axis=1)
-    return np.bincount(mono.tri_face, weights=a, minlength=mono.n_faces)
+SMOKE = (("default pattern, 3 rings", {"tissue.rings": 3}, (1, 2)),)
 
 
 def run_case(name: str, overrides: dict, n: int) -> dict:
@@ -86,25 +80,28 @@ def run_case(name: str, overrides: dict, n: int) -> dict:
            "end": {k: q.get(k) for k in ("min_face_area_ratio", "constricted_cells", "constricted_face_kinds",
                                          "min_junction_ratio", "shrunk_junctions", "shrunk_junction_kinds")}}
     # the item that collapses: the report's first face (extrusion) or junction (intercalation)
+    # among the collapsed cells', as collapse_mechanism names them
+    cells = set(q.get("collapsed_cells", []))
     if q.get("collapse_mechanism") == "extrusion":
-        cells = set(q["collapsed_cells"])
         face = next(f for f, c in zip(q["constricted_faces"], q["constricted_cells"]) if c in cells)
         size0 = float(mono.face_areas_reference[face])
-        sizes = [float(_face_areas(mono, x)[face]) for x in xs]
+        sizes = [float(face_areas(mono, x)[face]) for x in xs]
         kind = ("apical" if mono.face_kind[face] == APICAL else "basal")
         cell = int(mono.face_cells[face, 0])
         out["item"] = {"what": f"cell {cell}'s {kind} face", "face": int(face), "cells": [cell],
                        "unit": "um^2", "reference": size0}
     else:
-        pairs0, kinds0, _ = junction_lengths(mono, X0)
-        target = tuple(sorted(q["shrunk_junctions"][0])) if q.get("shrunk_junctions") else None
-        if target is None:   # converged or no shrunk junction: follow the shortest one at the end
+        pairs0, kinds0, len0 = junction_lengths(mono, X0)
+        named = [(tuple(sorted(p)), k) for p, k in zip(q.get("shrunk_junctions", []), q.get("shrunk_junction_kinds", []))
+                 if set(p) & cells]
+        if not named:   # converged or no shrunk junction: follow the shortest one at the end
             _, _, r = junction_ratios(mono, xs[-1], X0)
             j = int(np.argmin(r))
         else:
-            kind_id = APICAL if q["shrunk_junction_kinds"][0] == "apical" else BASAL
-            j = int(np.nonzero((pairs0[:, 0] == target[0]) & (pairs0[:, 1] == target[1]) & (kinds0 == kind_id))[0][0])
-        l0 = junction_lengths(mono, X0)[2][j]
+            (c1, c2), kind = named[0]
+            kind_id = APICAL if kind == "apical" else BASAL
+            j = int(np.nonzero((pairs0[:, 0] == c1) & (pairs0[:, 1] == c2) & (kinds0 == kind_id))[0][0])
+        l0 = len0[j]
         sizes = [float(junction_lengths(mono, x)[2][j]) for x in xs]
         cells = [int(c) for c in pairs0[j]]
         out["item"] = {"what": f"{'apical' if kinds0[j] == APICAL else 'basal'} junction {tuple(cells)}",
@@ -115,28 +112,31 @@ def run_case(name: str, overrides: dict, n: int) -> dict:
     for s, size in zip(steps, sizes):
         s["size"] = size
         s["ratio"] = size / out["item"]["reference"]
-    # energy released per unit of shrinkage between successive outer steps (dW/dl > 0: downhill)
+    # energy released per unit of shrinkage between successive outer steps (dW/dl > 0: downhill
+    # as the item shrinks); a step in which the item grew is counted apart
     for a, b in zip(steps[:-1], steps[1:]):
         ds = b["size"] - a["size"]
         b["release"] = (b["energy"] - a["energy"]) / ds if ds < 0 else None
     out["steps"] = steps
-    out["energy_falls"] = bool(all(b["energy"] <= a["energy"] for a, b in zip(steps[:-1], steps[1:])))
+    out["grew"] = sum(b["size"] > a["size"] for a, b in zip(steps[:-1], steps[1:]))
     return out
 
 
 def _row(r: dict) -> dict:
     st = r["steps"]
     rel = [s["release"] for s in st if s.get("release") is not None]
-    mid = st[len(st) // 2]
     item = r["item"]
+    at = lambda k: f"{st[k - 1]['ratio']:.3g}" if k <= len(st) else "-"
+    tol = r["scene"]["solver"]["traction_tol_kPa"]
     where = " / ".join(f"{v:.2g}" for v in item["cell_radius"])
     return {"case": r["case"], "n": r["refinement"], "outcome": r["mechanism"] or ("converged" if r["success"] else "failed"),
             "item (cells at r, cell widths)": f"{item['what']} ({where})", "outer steps": len(st),
-            "left: step 1 / middle / last": f"{st[0]['ratio']:.3g} / {mid['ratio']:.3g} / {st[-1]['ratio']:.3g}",
-            "W falls": "yes" if r["energy_falls"] else "no",
-            "dW/d(length or area): step 2; last 3": (f"{rel[0]:.3g}; " + " / ".join(f"{v:.3g}" for v in rel[-3:])
-                                                      + (" nN" if item["unit"] == "um" else " mN/m")) if rel else "",
-            "residual (kPa)": f"{st[-1]['traction_residual']:.2e}", "wall (s)": round(r["wall_s"], 1)}
+            "left after outer step 3 / 6 / 9": f"{at(3)} / {at(6)} / {at(9)}", "left at the end": f"{st[-1]['ratio']:.3g}",
+            "dW/d(length or area): first; last 3": (f"{rel[0]:.3g}; " + " / ".join(f"{v:.3g}" for v in rel[-3:])
+                                                     + (" nN" if item["unit"] == "um" else " mN/m")) if rel else "",
+            "grew": r["grew"],
+            "residual / tolerance, smallest": f"{min(s['traction_residual'] for s in st) / tol:.3g}",
+            "wall (s)": round(r["wall_s"], 1)}
 
 
 def main(out=None, smoke: bool = False) -> dict:

@@ -133,13 +133,31 @@ def test_gel_margin_smoke(tmp_path):
     assert res["rows"][0]["substrate"] == "rigid"
 
 
-def test_collapse_paths_smoke(tmp_path):
+def test_collapse_paths_smoke_three_rings_downhill_to_the_t1(tmp_path):
+    """The 3-ring collapse is the tissue's, not the mesh's (docs/robustness.md): at refinements
+    1 and 2, without continuation, the same six basal junctions between rim cells (one per
+    side of the hexagon, by symmetry) shrink below 1% of their length, never growing on the
+    way; each unit of shortening still releases more than 10 nN in the last steps (the
+    junction stays under contraction as its length goes to zero: no fixed-topology
+    equilibrium on the way); and the residual stays 20x above the tolerance at every outer
+    step (no stationary point passed)."""
     res = _load("collapse_paths").main(tmp_path, smoke=True)
     assert all((tmp_path / f"collapse_paths.{e}").exists() for e in ("json", "md", "png"))
-    (run,) = res["runs"]
-    assert run["mechanism"] == "intercalation" and run["item"]["what"].startswith("basal junction")
-    assert run["steps"][-1]["ratio"] < 0.01 and run["energy_falls"]
-    assert run["scene"]["tissue"]["rings"] == 3 and run["scene"]["solver"]["continuation"] == 0
+    rim = set(range(19, 37))                         # ring 3 of a 37-cell patch
+    shrunk = []
+    for r in res["runs"]:
+        n = r["refinement"]
+        assert r["scene"]["tissue"]["rings"] == 3 and r["scene"]["solver"]["continuation"] == 0
+        assert r["mechanism"] == "intercalation" and set(r["item"]["cells"]) <= rim, (n, r["message"])
+        assert r["end"]["shrunk_junction_kinds"] == ["basal"] * 6
+        shrunk.append({tuple(p) for p in r["end"]["shrunk_junctions"]})
+        assert r["grew"] == 0 and r["steps"][-1]["ratio"] < 0.01, n
+        release = [s["release"] for s in r["steps"] if s.get("release") is not None]
+        assert min(release[-3:]) > 10.0, (n, release)                  # nN
+        tol = r["scene"]["solver"]["traction_tol_kPa"]
+        assert all(s["traction_residual"] > 20 * tol for s in r["steps"]), n
+    assert [r["refinement"] for r in res["runs"]] == [1, 2]
+    assert shrunk[0] == shrunk[1] and len(shrunk[0]) == 6
 
 
 def test_robustness_map_smoke(tmp_path):

@@ -1,11 +1,8 @@
 """The forward model across patch sizes and in the study's tension regime (docs/robustness.md):
 the stress-free default margin, patch-size convergence of the profile with the default (elastic)
-rim, the 8-ring patch at refinement 2, the pre-run warning for a pattern that reaches the rim,
-and the path to that pattern's collapse at two refinements."""
-import importlib.util
+rim, the 8-ring patch at refinement 2, and the pre-run warning for a pattern that reaches the rim."""
 import logging
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -67,33 +64,6 @@ def test_pattern_on_the_rim_is_warned_about_before_the_run(caplog):
     res = sim.result
     if not res.success:
         assert set(res.quality["collapsed_cells"]) <= rim, res.message
-
-
-def test_the_collapse_on_three_rings_is_downhill_to_the_t1_at_two_refinements():
-    """The 3-ring collapse is the tissue's, not the mesh's (experiments/collapse_paths.py): at
-    refinements 1 and 2, without continuation, the same six basal junctions between rim cells
-    (one per side of the hexagon, by symmetry) shrink; the energy falls at every outer step;
-    the energy released per unit of shortening stays above 10 nN to the end (the junction
-    stays under contraction as its length goes to zero: no fixed-topology equilibrium on the
-    way); and the residual stays 20x above the tolerance (no stationary point passed)."""
-    spec = importlib.util.spec_from_file_location(
-        "collapse_paths", Path(__file__).resolve().parents[1] / "experiments" / "collapse_paths.py")
-    paths = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(paths)
-    rim = set(range(19, 37))                         # ring 3 of a 37-cell patch
-    shrunk = []
-    for n in (1, 2):
-        r = paths.run_case("3 rings", {"tissue.rings": 3}, n)
-        assert r["mechanism"] == "intercalation" and set(r["item"]["cells"]) <= rim, (n, r["message"])
-        assert r["end"]["shrunk_junction_kinds"] == ["basal"] * 6
-        shrunk.append({tuple(p) for p in r["end"]["shrunk_junctions"]})
-        assert r["energy_falls"], n
-        release = [s["release"] for s in r["steps"] if s.get("release") is not None]
-        assert min(release[-3:]) > 10.0, (n, release)                  # nN
-        tol = r["scene"]["solver"]["traction_tol_kPa"]
-        assert all(s["traction_residual"] > 20 * tol for s in r["steps"]), n
-        assert r["steps"][-1]["ratio"] < 0.01
-    assert shrunk[0] == shrunk[1] and len(shrunk[0]) == 6
 
 
 def test_a_junction_heading_for_a_t1_is_named():

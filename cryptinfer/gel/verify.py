@@ -37,8 +37,10 @@ def _lbfgs(obj, z0, gtol, u_scale, f_scale, restarts: int = 20):
     of f <= factr * epsmch") or fails ("abnormal termination"), which a stale curvature
     memory can cause far above the tolerance; the peer then restarts from where it
     stopped with an empty memory, at most ``restarts`` times, until the gradient is at
-    ``gtol`` or a restart makes no progress. ``nit`` counts every iteration, ``restarts``
-    the restarts taken."""
+    ``gtol`` or a run makes no progress. Any other stop (the gradient tolerance, the
+    iteration or evaluation limit, scipy's "rounding errors prevent progress") ends it. The
+    limits (20 000 iterations, 40 000 evaluations) hold per run. ``nit`` counts every
+    iteration, ``restarts`` the restarts taken, ``message`` is the last run's."""
     import scipy.optimize as so
     from scipy.optimize import OptimizeResult
     T = lambda a: torch.as_tensor(a, dtype=z0.dtype, device=z0.device)

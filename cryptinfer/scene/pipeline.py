@@ -275,7 +275,9 @@ def solve(built: Built, callback=None, rigid_start=None) -> Solved:
     """Relax a built scene to its equilibrium.
 
     ``callback``: called after every outer step with :func:`~cryptinfer.solver.relax`'s dict
-    (the step's history entry and ``x``). ``rigid_start``: for a gel scene
+    (the step's history entry and ``x``, the positions of the model that step relaxed: a
+    coarse level's under continuation, the joint tissue-gel model's in a gel solve).
+    ``rigid_start``: for a gel scene
     with ``start = "rigid"``, an already converged rigid-substrate result of the same tissue
     and tensions, used instead of relaxing it again.
     """

@@ -212,7 +212,8 @@ def relax(model, params: dict, dofs: DofMap, x0: torch.Tensor | None = None,
     x0 : (N, 3) start positions (default: the reference monolayer). Fixed DOFs keep x0.
     callback : called after every outer step with that step's ``history`` entry (outer step,
         energy ``W``, residuals, step, Newton steps, regulariser modulus, smallest area ratio)
-        and ``x``, the (N, 3) positions after the step (the run's own tensor: copy it to keep it).
+        and ``x``, the (N, 3) positions after the step, N the nodes of ``model`` (the run's own
+        tensor: copy it to keep it).
 
     Returns
     -------
