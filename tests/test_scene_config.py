@@ -220,3 +220,16 @@ def test_parametric_profile_shape():
 def test_pattern_rejects_unit_mismatch():
     with pytest.raises(ValueError, match="cell width"):
         tension_pattern(hex_monolayer(1, width=1.0, n=1), default_scene())
+
+
+def test_the_scene_offers_the_rims_the_model_and_the_gel_take():
+    """``[substrate] rim`` lists the rim conditions of the rigid-substrate model
+    (:data:`cryptinfer.model.RIMS`; the scene module stays free of torch, so it keeps its own
+    copy), and the gel's are among them."""
+    from dataclasses import fields
+
+    from cryptinfer.gel import GEL_RIMS
+    from cryptinfer.model import RIMS
+    from cryptinfer.scene import SubstrateConfig
+    rim = next(f for f in fields(SubstrateConfig) if f.name == "rim")
+    assert rim.metadata["choices"] == RIMS and set(GEL_RIMS) <= set(RIMS)
