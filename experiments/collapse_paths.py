@@ -61,6 +61,12 @@ SMOKE = (("default pattern, 3 rings", {"tissue.rings": 3}, (1, 2)),)
 
 
 def run_case(name: str, overrides: dict, n: int) -> dict:
+    """Relax the default scene with ``overrides`` at refinement ``n`` (no continuation) and
+    follow its collapsing item. Returns the run's outcome, the item (``what``, ``cells``,
+    ``unit`` um or um^2, ``reference`` size, ``cell_radius`` in cell widths), per outer step
+    ``energy`` (nN um), ``traction_residual`` (kPa), ``size``, ``ratio`` (size / reference)
+    and ``release`` (dW/d size: nN or mN/m, None where the item did not shrink), ``grew``,
+    the final report's junctions and faces (``end``) and the resolved scene."""
     scene = default_scene().updated({**overrides, "tissue.refinement": n, "solver.continuation": 0,
                                      "output.vtu": False, "output.png": False})
     steps, xs = [], []
@@ -185,6 +191,6 @@ def _figure(path, runs):
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=None, help="folder for collapse_paths.json and .md")
-    ap.add_argument("--smoke", action="store_true", help="3 rings at refinement 1 only")
+    ap.add_argument("--smoke", action="store_true", help="3 rings at refinements 1 and 2 only")
     a = ap.parse_args()
     main(a.out, a.smoke)
