@@ -119,6 +119,21 @@ def test_gel_gradients_match_finite_differences(case, request):
     _check_against_fd(gel, eq, obs, ["gamma_max", "E_kPa", "lateral"])
 
 
+def test_gel_adjoint_takes_the_relax_preconditioner_and_agrees_with_the_lu(gel, rigid):
+    """The adjoint solve uses the relax's own preconditioner (the multigrid on a gel, the LU on
+    the rigid substrate); the multigrid and the LU give the same gradient (GMRES to 1e-10)."""
+    assert Equilibrium.from_simulation(rigid).precond == "lu"
+    eq = Equilibrium.from_simulation(gel)
+    assert eq.precond == "amg" and gel.result.options["newton"]["precond"] == "amg"
+    top = torch.as_tensor(np.array(gel.coupled.gel.top_nodes))
+    v = torch.zeros_like(gel.result.x)
+    v[top, 2] = 1.0 / len(top)                    # d(mean vertical displacement of the gel's top)
+    ga = eq.vjp(v, ["gamma_max", "E_kPa"])
+    gl = Equilibrium.from_simulation(gel, precond="lu").vjp(v, ["gamma_max", "E_kPa"])
+    for k in ga:
+        assert float(ga[k]) != 0.0 and abs(float(ga[k] - gl[k])) <= 1e-7 * abs(float(gl[k])), (k, ga[k], gl[k])
+
+
 def test_equilibrium_positions_refuses_other_parameters(rigid):
     eq = Equilibrium.from_simulation(rigid)
     th = eq.theta()

@@ -18,8 +18,9 @@ default crypt at refinement 2 are off by 2e-3; with it they match central finite
 differences of full relaxes to 1e-6 (``tests/test_implicit.py``). ``C`` and ``C^T`` come
 from autograd of the offset directions (:meth:`cryptinfer.solver.slaved.LinearDofs.
 basis_derivative`); ``K`` is not symmetric, so every solve is GMRES
-(:func:`cryptinfer.solver.gmres.gmres`), preconditioned by the sparse-LU preconditioner of
-the relax's own kind at the equilibrium, to a relative residual of ``rtol``.
+(:func:`cryptinfer.solver.gmres.gmres`), preconditioned by the relax's own preconditioner
+(:attr:`Equilibrium.precond`: the sparse LU, or on a gel the multigrid, docs/inference.md)
+built at the equilibrium, to a relative residual of ``rtol``.
 
 * **forward sensitivities** (:meth:`Equilibrium.sensitivity`): one solve ``K s = -B^T
   g_theta`` per parameter; the Jacobian of any observable follows by the chain rule
@@ -64,6 +65,9 @@ class Equilibrium:
     theta0 : the parameter values at which ``x`` is the equilibrium (floats).
     basis : the reduced coordinates at ``x`` (``LinearDofs`` or ``DofMap``).
     precond_blocks : "gauss-newton" or "projected", the preconditioner's element blocks.
+    precond : the preconditioner of every solve, "lu" (sparse LU) or "amg" (the gel block by
+        smoothed-aggregation multigrid, :mod:`cryptinfer.solver.amg`); :meth:`from_simulation`
+        takes the relax's own.
     rtol, maxiter : GMRES stopping rule of every solve.
     """
 
@@ -73,6 +77,7 @@ class Equilibrium:
     theta0: dict
     basis: object
     precond_blocks: str = "gauss-newton"
+    precond: str = "lu"
     rtol: float = 1e-10
     maxiter: int = 2000
     stats: dict = field(default_factory=lambda: {"solves": 0, "iterations": 0})
@@ -97,7 +102,9 @@ class Equilibrium:
         x = res.x.detach().clone()
         par = res.options.get("parametrisation", "slaved") if isinstance(res.options, dict) else "slaved"
         basis = dofs if par == "full" else model.reduced_dofs(x, dofs)
-        blocks = (res.options.get("newton", {}) or {}).get("precond_blocks", "gauss-newton")
+        newton = res.options.get("newton", {}) or {}
+        blocks = newton.get("precond_blocks", "gauss-newton")
+        kw.setdefault("precond", "amg" if newton.get("precond") == "amg" else "lu")
         return cls(x=x, model=model, parameters=pm, theta0=th, basis=basis,
                    precond_blocks=blocks if blocks in ("gauss-newton", "projected") else "gauss-newton", **kw)
 
@@ -130,7 +137,7 @@ class Equilibrium:
             W = self.model.energy
             obj = Objective(W, params, self.basis, self.x, hvp_mode="reverse")
             obj.set_point(torch.zeros(self.basis.n_free, dtype=self.x.dtype, device=self.x.device))
-            M = build_preconditioner("lu", W, self.x, params, self.basis, block_kind=self.precond_blocks)
+            M = build_preconditioner(self.precond, W, self.x, params, self.basis, block_kind=self.precond_blocks)
             if getattr(self.basis, "derivative_parts", None):
                 xx = self.x.detach().clone().requires_grad_(True)
                 g0 = self.force(self.x, self.theta()).detach()
