@@ -122,9 +122,18 @@ def test_gel_gradients_match_finite_differences(case, request):
 def test_gel_adjoint_takes_the_relax_preconditioner_and_agrees_with_the_lu(gel, rigid):
     """The adjoint solve uses the relax's own preconditioner (the multigrid on a gel, the LU on
     the rigid substrate); the multigrid and the LU give the same gradient (GMRES to 1e-10)."""
-    assert Equilibrium.from_simulation(rigid).precond == "lu"
+    er = Equilibrium.from_simulation(rigid)
+    assert er.precond == "lu" and er._operator()[1].kind == "lu"
     eq = Equilibrium.from_simulation(gel)
     assert eq.precond == "amg" and gel.result.options["newton"]["precond"] == "amg"
+    assert eq._operator()[1].kind == "amg"          # the multigrid is what the solves use
+    with pytest.raises(ValueError, match="precond"):
+        Equilibrium.from_simulation(gel, precond="jacobi")
+    from dataclasses import replace
+
+    from scipy.optimize import OptimizeResult
+    bare = replace(gel, result=OptimizeResult({**gel.result, "options": {}}))   # as read back from an archive
+    assert Equilibrium.from_simulation(bare).precond == "amg"                   # the scene's own
     top = torch.as_tensor(np.array(gel.coupled.gel.top_nodes))
     v = torch.zeros_like(gel.result.x)
     v[top, 2] = 1.0 / len(top)                    # d(mean vertical displacement of the gel's top)
@@ -164,6 +173,7 @@ def test_exact_inverse_gamma_max_on_a_gel(gel):
     fm = ForwardModel(gel.scene, R, 6.0, sim=gel)
     fit = fit_nonlinear(fm, _data(fm, {"gamma_max": 3.1}), ["gamma_max"], start={"gamma_max": 4.65}, per_crypt=False)
     assert fit.success and abs(fit.pooled[0] / 3.1 - 1) < 1e-6
+    assert len(fm._cache) > 1 and {eq.precond for eq in fm._cache} == {"amg"}   # every equilibrium's solves
 
 
 @pytest.mark.slow

@@ -111,7 +111,7 @@ class ForwardModel:
             raise ForwardError(f"the relax at {self._fmt(values)} did not converge: {res.message}")
         basis = self.model.reduced_dofs(res.x, self.dofs) if self.options.parametrisation == "slaved" else self.dofs
         eq = Equilibrium(x=res.x.detach().clone(), model=self.model, parameters=self.parameters, theta0=th,
-                         basis=basis, precond_blocks=near.precond_blocks)
+                         basis=basis, precond_blocks=near.precond_blocks, precond=near.precond)
         self._cache = (self._cache + [eq])[-8:]
         return eq
 

@@ -46,7 +46,10 @@ from ..solver.objective import Objective
 from ..solver.precond import build_preconditioner
 from .parameters import SceneParameters
 
-__all__ = ["Equilibrium", "equilibrium_positions", "AdjointError"]
+__all__ = ["Equilibrium", "equilibrium_positions", "AdjointError", "PRECONDS"]
+
+#: the preconditioners of the sensitivity and adjoint solves
+PRECONDS = ("lu", "amg")
 
 
 class AdjointError(RuntimeError):
@@ -66,8 +69,8 @@ class Equilibrium:
     basis : the reduced coordinates at ``x`` (``LinearDofs`` or ``DofMap``).
     precond_blocks : "gauss-newton" or "projected", the preconditioner's element blocks.
     precond : the preconditioner of every solve, "lu" (sparse LU) or "amg" (the gel block by
-        smoothed-aggregation multigrid, :mod:`cryptinfer.solver.amg`); :meth:`from_simulation`
-        takes the relax's own.
+        smoothed-aggregation multigrid, :mod:`cryptinfer.solver.amg`; on the rigid substrate
+        the same as "lu"); :meth:`from_simulation` takes the relax's own.
     rtol, maxiter : GMRES stopping rule of every solve.
     """
 
@@ -81,6 +84,11 @@ class Equilibrium:
     rtol: float = 1e-10
     maxiter: int = 2000
     stats: dict = field(default_factory=lambda: {"solves": 0, "iterations": 0})
+
+    def __post_init__(self):
+        if self.precond not in PRECONDS:
+            raise ValueError(f"precond must be one of {PRECONDS} (a preconditioner that GMRES can solve to "
+                             f"rtol {self.rtol:g} with), got {self.precond!r}")
 
     @classmethod
     def from_simulation(cls, sim, theta0: Mapping[str, float] | None = None, **kw) -> "Equilibrium":
@@ -100,11 +108,18 @@ class Equilibrium:
         else:
             dofs = sim.model.rigid_substrate_dofs(rim=sim.scene.substrate.rim)
         x = res.x.detach().clone()
-        par = res.options.get("parametrisation", "slaved") if isinstance(res.options, dict) else "slaved"
+        opts = res.options if isinstance(res.options, dict) else {}
+        par = opts.get("parametrisation", "slaved")
         basis = dofs if par == "full" else model.reduced_dofs(x, dofs)
-        newton = res.options.get("newton", {}) or {}
+        newton = opts.get("newton", {}) or {}
         blocks = newton.get("precond_blocks", "gauss-newton")
-        kw.setdefault("precond", "amg" if newton.get("precond") == "amg" else "lu")
+        # the relax's preconditioner; a result without options (read back from an archive)
+        # takes the one its scene resolves to
+        if not newton.get("precond"):
+            from ..scene.pipeline import relax_options
+            newton = {"precond": relax_options(sim.scene).newton.precond}
+        kind = newton["precond"]
+        kw.setdefault("precond", "amg" if kind == "amg" else "lu")
         return cls(x=x, model=model, parameters=pm, theta0=th, basis=basis,
                    precond_blocks=blocks if blocks in ("gauss-newton", "projected") else "gauss-newton", **kw)
 
@@ -174,8 +189,8 @@ class Equilibrium:
         self.stats["iterations"] += it
         if status != "converged":
             raise AdjointError(f"the linear solve with the equilibrium's Hessian ended with {status} after {it} GMRES "
-                               f"iterations (rtol {self.rtol:g}): the equilibrium is not a strict minimum of W in "
-                               f"its reduced coordinates")
+                               f"iterations (rtol {self.rtol:g}, preconditioner {self.precond!r}): the equilibrium "
+                               f"is not a strict minimum of W in its reduced coordinates")
         return y
 
     def _mixed(self, u: torch.Tensor, theta: Mapping[str, torch.Tensor]) -> tuple:
