@@ -316,11 +316,11 @@ def _junctions(mono: Monolayer):
     return keys, of_edge.reshape(-1)
 
 
-def _summed_lengths(mono: Monolayer, x: torch.Tensor, of_edge: np.ndarray, n: int) -> np.ndarray:
-    e = torch.tensor(np.array(mono.edges), device=x.device)
+def _summed_lengths(mono: Monolayer, of_edge: np.ndarray, n: int, *xs: torch.Tensor) -> list[np.ndarray]:
+    """(n,) summed edge lengths per junction at each of ``xs`` (one edge index tensor for all)."""
+    e = torch.tensor(np.array(mono.edges), device=xs[0].device)
     with torch.no_grad():
-        le = edge_lengths(x, e).double().cpu().numpy()
-    return np.bincount(of_edge, weights=le, minlength=n)
+        return [np.bincount(of_edge, weights=edge_lengths(x, e).double().cpu().numpy(), minlength=n) for x in xs]
 
 
 def junction_lengths(mono: Monolayer, x: torch.Tensor):
@@ -334,7 +334,8 @@ def junction_lengths(mono: Monolayer, x: torch.Tensor):
     ascending), ``kinds (J,)`` (APICAL or BASAL), ``lengths (J,))`` float64 (the unit of
     ``x``), in an order fixed by the topology."""
     keys, of_edge = _junctions(mono)
-    return keys[:, 1:].astype(np.int64), keys[:, 0].astype(np.int64), _summed_lengths(mono, x, of_edge, len(keys))
+    (lengths,) = _summed_lengths(mono, of_edge, len(keys), x)
+    return keys[:, 1:].astype(np.int64), keys[:, 0].astype(np.int64), lengths
 
 
 def junction_ratios(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor):
@@ -342,8 +343,7 @@ def junction_ratios(mono: Monolayer, x: torch.Tensor, x_init: torch.Tensor):
     relative to ``x_init``. Returns ``(pairs (J, 2) int64, kinds (J,), ratio (J,))`` float64
     (current / initial summed length; 1 where the initial length is 0, 0 where not finite)."""
     keys, of_edge = _junctions(mono)
-    s1 = _summed_lengths(mono, x, of_edge, len(keys))
-    s0 = _summed_lengths(mono, x_init, of_edge, len(keys))
+    s1, s0 = _summed_lengths(mono, of_edge, len(keys), x, x_init)
     ratio = np.where(s0 > 0, s1 / np.where(s0 > 0, s0, 1.0), 1.0)
     ratio = np.where(np.isfinite(ratio), ratio, 0.0)
     return keys[:, 1:].astype(np.int64), keys[:, 0].astype(np.int64), ratio

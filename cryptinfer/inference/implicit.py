@@ -115,10 +115,10 @@ class Equilibrium:
         blocks = newton.get("precond_blocks", "gauss-newton")
         # the relax's preconditioner; a result without options (read back from an archive)
         # takes the one its scene resolves to
-        if not newton.get("precond"):
+        kind = newton.get("precond")
+        if not kind:
             from ..scene.pipeline import relax_options
-            newton = {"precond": relax_options(sim.scene).newton.precond}
-        kind = newton["precond"]
+            kind = relax_options(sim.scene).newton.precond
         kw.setdefault("precond", "amg" if kind == "amg" else "lu")
         return cls(x=x, model=model, parameters=pm, theta0=th, basis=basis,
                    precond_blocks=blocks if blocks in ("gauss-newton", "projected") else "gauss-newton", **kw)
